@@ -1,0 +1,159 @@
+"""``fml``: simulate, experts, inspect, bench.
+
+    fml simulate [--env ENV] [--shards A.npz B.npz ...] [--rounds M] [--local-steps T]
+                 [--aggregate dual|q_only|reward_only|none|centralized] [--seed S] [--out DIR]
+    fml experts --env ENV [--out DIR]
+    fml inspect FILE
+    fml bench sac-speed
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from pydantic import Field
+
+from fmlirl.common.aggregation import AggregateMode, Weighting
+from fmlirl.common.config import ConfigError, add_flags, load_settings
+from fmlirl.common.shards import ShardError, load_shard, summary
+from fmlirl.irl.config import LearnerConfig
+
+DEFAULT_ENV = "fmlirl/Gridworld-v0"
+
+
+class SimulateSettings(LearnerConfig):
+    """An in-process run of Algorithm 1: the run's shape plus the learner settings."""
+
+    env: str = Field(DEFAULT_ENV, description="environment id (gymnasium id or "
+                     "fmlirl/Gridworld-v0)")
+    shards: tuple[str, ...] = Field((), description="client shards; default: data/<env>/*.npz")
+    rounds: int = Field(40, ge=1, description="communication rounds M")
+    local_steps: int = Field(5, ge=1, description="local steps T between aggregations")
+    aggregate: AggregateMode = Field(AggregateMode.DUAL, description="which groups are averaged")
+    weighting: Weighting = Field(Weighting.UNIFORM, description="client weights: uniform (1/N) "
+                                 "or by demonstration count")
+    seed: int = Field(0, description="run seed; client i uses seed*1000+i")
+    eval_every: int = Field(1, ge=1, description="evaluate the true return every this many "
+                            "rounds")
+    out: str = Field("", description="run directory; default runs/<env>-<aggregate>-s<seed>")
+
+
+def data_dir(env_id: str) -> Path:
+    return Path("data") / env_id
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from fmlirl.irl.federation import RunSpec, simulate
+    from fmlirl.irl.learner import space_spec
+
+    settings = load_settings(SimulateSettings, args, args.config)
+    shard_paths = [Path(p) for p in (args.shards or settings.shards)]
+    if not shard_paths:
+        shard_paths = sorted(data_dir(settings.env).glob("*.npz"))
+        if not shard_paths:
+            raise ConfigError(f"no shards given and none bundled under {data_dir(settings.env)}/ "
+                              f"(make them with: fml experts --env {settings.env})")
+    spec_env = space_spec(settings.env)
+    shards = [load_shard(p, spec_env) for p in shard_paths]
+    out = Path(settings.out or
+               f"runs/{settings.env.replace('/', '_')}-{settings.aggregate.value}-s{settings.seed}")
+    spec = RunSpec(settings.env, shards, settings.rounds, settings.local_steps,
+                   settings.aggregate, settings.weighting, settings.seed, settings.eval_every,
+                   LearnerConfig.model_validate(settings.model_dump(
+                       include=set(LearnerConfig.model_fields))))
+    result = simulate(spec, out)
+    print(json.dumps({k: result[k] for k in ("true_return_mean", "true_return_per_client",
+                                             "expert_return_per_client", "random_return",
+                                             "wall_seconds")}, indent=2))
+    print(f"run directory: {out}")
+    return 0
+
+
+def _experts(args: argparse.Namespace) -> int:
+    from fmlirl.irl.learner import is_finite
+
+    out = Path(args.out) if args.out else data_dir(args.env)
+    if is_finite(args.env):
+        from fmlirl.irl.experts import finite_expert_shards
+
+        paths = finite_expert_shards(args.env, out, trajectories=args.trajectories or 5,
+                                     length=args.length, seed=args.seed)
+    else:
+        from fmlirl.irl.experts import continuous_expert_shards
+
+        paths = continuous_expert_shards(args.env, out, steps=args.steps,
+                                         trajectories=args.trajectories or 1,
+                                         length=args.length, seed=args.seed)
+    for p in paths:
+        print(summary(load_shard(p)), end="\n\n")
+    return 0
+
+
+def _inspect(args: argparse.Namespace) -> int:
+    from fmlirl.irl.learner import space_spec
+
+    shard = load_shard(args.file)
+    if args.check_env:
+        load_shard(args.file, space_spec(shard.meta["env_id"]))
+    print(summary(shard))
+    return 0
+
+
+def _bench(args: argparse.Namespace) -> int:
+    if args.what == "sac-speed":
+        from fmlirl.irl.bench_sac import main as sac_speed_main
+
+        return sac_speed_main(args.rest)
+    if args.what == "pendulum":
+        from fmlirl.irl.bench_pendulum import main as pendulum_main
+
+        return pendulum_main(args.rest)
+    raise ConfigError(f"unknown benchmark {args.what!r}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="fml", description="Federated maximum-likelihood IRL")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    sim = sub.add_parser("simulate", help="run Algorithm 1 in one process")
+    sim.add_argument("--config", help="TOML file with the same keys as the flags")
+    sim.add_argument("--shards", nargs="+", help="client shards (one client each)")
+    add_flags(sim, SimulateSettings, skip=("shards",))
+    sim.set_defaults(func=_simulate)
+
+    ex = sub.add_parser("experts", help="make demonstration shards at several expertise levels")
+    ex.add_argument("--env", required=True)
+    ex.add_argument("--out", help="directory (default data/<env>)")
+    ex.add_argument("--trajectories", type=int, help="trajectories per shard")
+    ex.add_argument("--length", type=int, help="trajectory length")
+    ex.add_argument("--steps", type=int, default=30_000, help="SAC training steps (continuous)")
+    ex.add_argument("--seed", type=int, default=0)
+    ex.set_defaults(func=_experts)
+
+    ins = sub.add_parser("inspect", help="print a shard's summary or its error")
+    ins.add_argument("file")
+    ins.add_argument("--check-env", action="store_true",
+                     help="also check it against its environment's spaces")
+    ins.set_defaults(func=_inspect)
+
+    b = sub.add_parser("bench", help="benchmarks")
+    b.add_argument("what", choices=["sac-speed", "pendulum"])
+    b.add_argument("rest", nargs=argparse.REMAINDER)
+    b.set_defaults(func=_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except (ShardError, ConfigError) as e:
+        print(f"fml: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""Shared pieces: shard format, tensor maps, aggregation, config, logging."""

@@ -1,0 +1,125 @@
+"""Settings from flags, a TOML file and ``FMLIRL_*`` environment variables, into pydantic models.
+
+Every field of a (nested) settings model becomes a flag ``--section.field-name`` (top-level
+fields: ``--field-name``), a TOML key ``[section] field_name`` and an environment variable
+``FMLIRL_SECTION__FIELD_NAME``. Precedence: defaults < TOML < environment < flags. Unknown keys
+are rejected with the key named.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tomllib
+import typing
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, TypeVar
+
+from pydantic import BaseModel, ValidationError
+
+M = TypeVar("M", bound=BaseModel)
+ENV_PREFIX = "FMLIRL_"
+
+
+class ConfigError(ValueError):
+    """Settings that cannot be used; the message names the source and key."""
+
+
+def _is_model(tp: Any) -> bool:
+    return isinstance(tp, type) and issubclass(tp, BaseModel)
+
+
+def _leaf_fields(model: type[BaseModel], prefix: tuple[str, ...] = ()) -> list[tuple[tuple[str, ...], Any]]:
+    out: list[tuple[tuple[str, ...], Any]] = []
+    for name, info in model.model_fields.items():
+        if _is_model(info.annotation):
+            out += _leaf_fields(info.annotation, (*prefix, name))  # type: ignore[arg-type]
+        else:
+            out.append(((*prefix, name), info))
+    return out
+
+
+def _parse_text(text: str) -> Any:
+    """A flag or env value: JSON where it parses (numbers, bools, lists), else the string;
+    a comma list becomes a list (for tuple fields such as ``--sac.hidden 64,64``)."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        if "," in text:
+            return [_parse_text(t) for t in text.split(",")]
+        return text
+
+
+def add_flags(parser: argparse.ArgumentParser, model: type[BaseModel],
+              skip: tuple[str, ...] = ()) -> None:
+    """Add one flag per leaf field of ``model`` (default None = not given)."""
+    for path, info in _leaf_fields(model):
+        if path[0] in skip:
+            continue
+        flag = "--" + ".".join(p.replace("_", "-") for p in path)
+        tp = info.annotation
+        origin = typing.get_origin(tp)
+        choices = None
+        if origin is typing.Literal:
+            choices = list(typing.get_args(tp))
+        default = info.default if not callable(info.default_factory) else "..."
+        help_text = f"{info.description or ''} (default: {default})"
+        if tp is bool:
+            parser.add_argument(flag, dest=".".join(path), default=None,
+                                action=argparse.BooleanOptionalAction, help=help_text)
+        else:
+            parser.add_argument(flag, dest=".".join(path), default=None, choices=choices,
+                                type=None if choices else str, metavar=path[-1].upper(),
+                                help=help_text)
+
+
+def _set(tree: dict[str, Any], path: tuple[str, ...], value: Any) -> None:
+    for p in path[:-1]:
+        tree = tree.setdefault(p, {})
+    tree[path[-1]] = value
+
+
+def _merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def load_settings(model: type[M], flags: argparse.Namespace | None = None,
+                  toml_path: str | Path | None = None,
+                  environ: Mapping[str, str] | None = None) -> M:
+    """Build ``model`` from TOML, then ``FMLIRL_*`` variables, then flags."""
+    tree: dict[str, Any] = {}
+    if toml_path is not None:
+        try:
+            tree = tomllib.loads(Path(toml_path).read_text())
+        except (OSError, tomllib.TOMLDecodeError) as e:
+            raise ConfigError(f"{toml_path}: {e}") from None
+    leaves = {".".join(p): p for p, _ in _leaf_fields(model)}
+    env_tree: dict[str, Any] = {}
+    for key, value in (os.environ if environ is None else environ).items():
+        if not key.startswith(ENV_PREFIX):
+            continue
+        dotted = key[len(ENV_PREFIX):].lower().replace("__", ".")
+        if dotted not in leaves:
+            raise ConfigError(f"environment variable {key}: unknown setting {dotted!r}")
+        _set(env_tree, leaves[dotted], _parse_text(value))
+    tree = _merge(tree, env_tree)
+    flag_tree: dict[str, Any] = {}
+    for dotted, value in vars(flags or argparse.Namespace()).items():
+        if dotted in leaves and value is not None:
+            _set(flag_tree, leaves[dotted], value if isinstance(value, bool) else _parse_text(value))
+    tree = _merge(tree, flag_tree)
+    try:
+        return model.model_validate(tree)
+    except ValidationError as e:
+        problems = "; ".join(f"{'.'.join(str(x) for x in err['loc'])}: {err['msg']}"
+                             for err in e.errors())
+        source = f" (from {toml_path})" if toml_path else ""
+        raise ConfigError(f"invalid settings{source}: {problems}") from None
+
+
+__all__ = ["ConfigError", "add_flags", "load_settings"]

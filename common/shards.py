@@ -1,0 +1,247 @@
+"""Demonstration shards: one ``.npz`` file of expert trajectories per client.
+
+Fields (K trajectories, padded to length L):
+
+``observations``
+    float32 (K, L, obs_dim) for continuous tasks; int64 (K, L) state indices for finite MDPs.
+``actions``
+    float32 (K, L, act_dim) in the environment's action units; int64 (K, L) for finite MDPs.
+``lengths``
+    int64 (K,), each in [1, L]: steps t < lengths[k] are real, the rest is padding.
+``terminals`` (optional)
+    bool (K, L): the episode really terminated after step t (not a time limit).
+``rewards`` (optional)
+    float32 (K, L) true rewards, for reporting only: learning never reads them.
+``meta``
+    a JSON object as a 0-d string: ``env_id`` (required), ``expertise``, ``mean_return``, ``source``.
+
+Files are read with ``allow_pickle=False``: an object array is refused, never unpickled.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+REQUIRED = ("observations", "actions", "lengths", "meta")
+OPTIONAL = ("terminals", "rewards")
+
+
+class ShardError(ValueError):
+    """A shard that cannot be used; the message names the file and the field."""
+
+    def __init__(self, path: str | Path, field_name: str | None, problem: str) -> None:
+        where = f"{path}" + (f": field '{field_name}'" if field_name else "")
+        super().__init__(f"{where}: {problem}")
+        self.path = str(path)
+        self.field = field_name
+
+
+@dataclass(frozen=True)
+class SpaceSpec:
+    """What a shard must match: the environment's id and spaces."""
+
+    env_id: str
+    kind: Literal["finite", "continuous"]
+    obs_dim: int  # number of states for a finite MDP
+    act_dim: int  # number of actions for a finite MDP
+    action_low: tuple[float, ...] | None = None
+    action_high: tuple[float, ...] | None = None
+
+
+@dataclass(frozen=True)
+class Shard:
+    observations: np.ndarray
+    actions: np.ndarray
+    lengths: np.ndarray
+    meta: dict[str, Any]
+    terminals: np.ndarray | None = None
+    rewards: np.ndarray | None = None
+    path: str = field(default="<memory>")
+
+    @property
+    def num_trajectories(self) -> int:
+        return int(self.lengths.shape[0])
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.lengths.sum())
+
+    @property
+    def is_finite(self) -> bool:
+        return self.observations.ndim == 2
+
+    def mask(self) -> np.ndarray:
+        """bool (K, L): True on real steps."""
+        L = self.observations.shape[1]
+        return np.arange(L)[None, :] < self.lengths[:, None]
+
+
+def save_shard(path: str | Path, shard: Shard) -> None:
+    """Write a shard (compressed npz, no object arrays)."""
+    arrays: dict[str, np.ndarray] = {
+        "observations": shard.observations,
+        "actions": shard.actions,
+        "lengths": shard.lengths.astype(np.int64),
+        "meta": np.array(json.dumps(shard.meta, sort_keys=True)),
+    }
+    if shard.terminals is not None:
+        arrays["terminals"] = shard.terminals.astype(bool)
+    if shard.rewards is not None:
+        arrays["rewards"] = shard.rewards.astype(np.float32)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, **arrays)  # type: ignore[arg-type]
+
+
+def load_shard(path: str | Path, spec: SpaceSpec | None = None) -> Shard:
+    """Read and validate a shard; raise :class:`ShardError` naming the file and field."""
+    path = Path(path)
+    if not path.is_file():
+        raise ShardError(path, None, "no such file")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            names = set(npz.files)
+            raw: dict[str, np.ndarray] = {}
+            for name in (*REQUIRED, *OPTIONAL):
+                if name not in names:
+                    continue
+                try:
+                    raw[name] = npz[name]
+                except ValueError as e:  # object arrays need pickle, which we refuse
+                    raise ShardError(path, name, f"cannot be read without pickle ({e})") from None
+                except (OSError, EOFError, zipfile.BadZipFile) as e:
+                    raise ShardError(path, name, f"corrupt or truncated data ({e})") from None
+    except ShardError:
+        raise
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as e:
+        raise ShardError(path, None, f"not a readable .npz file ({e})") from None
+    for name in REQUIRED:
+        if name not in raw:
+            raise ShardError(path, name, f"missing (the file has {sorted(names)})")
+    unknown = names - set(REQUIRED) - set(OPTIONAL)
+    if unknown:
+        raise ShardError(path, sorted(unknown)[0], "unknown field")
+    return _validate(path, raw, spec)
+
+
+def _validate(path: Path, raw: dict[str, np.ndarray], spec: SpaceSpec | None) -> Shard:
+    meta = _parse_meta(path, raw["meta"])
+    obs, act, lengths = raw["observations"], raw["actions"], raw["lengths"]
+    finite = obs.ndim == 2
+    if finite:
+        if obs.dtype != np.int64:
+            raise ShardError(path, "observations", f"finite-MDP states must be int64, got {obs.dtype}")
+        if act.dtype != np.int64 or act.shape != obs.shape:
+            raise ShardError(path, "actions", f"must be int64 of shape {obs.shape}, "
+                                              f"got {act.dtype}{act.shape}")
+    elif obs.ndim == 3:
+        if obs.dtype != np.float32:
+            raise ShardError(path, "observations", f"must be float32, got {obs.dtype}")
+        if act.dtype != np.float32 or act.ndim != 3 or act.shape[:2] != obs.shape[:2]:
+            raise ShardError(path, "actions", f"must be float32 of shape {obs.shape[:2]} + "
+                                              f"(act_dim,), got {act.dtype}{act.shape}")
+    else:
+        raise ShardError(path, "observations", f"must have 2 (finite) or 3 dims, got shape {obs.shape}")
+    K, L = obs.shape[:2]
+    if K == 0 or L == 0:
+        raise ShardError(path, "observations", f"holds no steps (shape {obs.shape})")
+    if lengths.dtype.kind not in "iu" or lengths.shape != (K,):
+        raise ShardError(path, "lengths", f"must be integers of shape ({K},), "
+                                          f"got {lengths.dtype}{lengths.shape}")
+    lengths = lengths.astype(np.int64)
+    if (lengths < 1).any() or (lengths > L).any():
+        bad = int(np.flatnonzero((lengths < 1) | (lengths > L))[0])
+        raise ShardError(path, "lengths", f"lengths[{bad}] = {lengths[bad]} outside [1, {L}]")
+    if not finite:
+        for name, arr in (("observations", obs), ("actions", act)):
+            if not np.isfinite(arr).all():
+                raise ShardError(path, name, "contains NaN or Inf")
+    terminals = raw.get("terminals")
+    if terminals is not None and (terminals.dtype != np.bool_ or terminals.shape != (K, L)):
+        raise ShardError(path, "terminals", f"must be bool of shape ({K}, {L}), "
+                                            f"got {terminals.dtype}{terminals.shape}")
+    rewards = raw.get("rewards")
+    if rewards is not None:
+        if rewards.dtype.kind != "f" or rewards.shape != (K, L):
+            raise ShardError(path, "rewards", f"must be float of shape ({K}, {L}), "
+                                              f"got {rewards.dtype}{rewards.shape}")
+        if not np.isfinite(rewards).all():
+            raise ShardError(path, "rewards", "contains NaN or Inf")
+    shard = Shard(obs, act, lengths, meta, terminals, rewards, str(path))
+    if spec is not None:
+        check_against(shard, spec)
+    return shard
+
+
+def _parse_meta(path: Path, meta: np.ndarray) -> dict[str, Any]:
+    if meta.dtype.kind != "U" or meta.shape != ():
+        raise ShardError(path, "meta", f"must be a 0-d JSON string, got {meta.dtype}{meta.shape}")
+    try:
+        parsed = json.loads(str(meta))
+    except json.JSONDecodeError as e:
+        raise ShardError(path, "meta", f"is not valid JSON ({e})") from None
+    if not isinstance(parsed, dict) or not isinstance(parsed.get("env_id"), str):
+        raise ShardError(path, "meta", "must be a JSON object with a string 'env_id'")
+    return parsed
+
+
+def check_against(shard: Shard, spec: SpaceSpec) -> None:
+    """Check a shard against an environment's id and spaces."""
+    path = shard.path
+    if shard.meta["env_id"] != spec.env_id:
+        raise ShardError(path, "meta", f"env_id is {shard.meta['env_id']!r}, "
+                                       f"but the environment is {spec.env_id!r}")
+    mask = shard.mask()
+    if spec.kind == "finite":
+        if not shard.is_finite:
+            raise ShardError(path, "observations", f"{spec.env_id} is a finite MDP: expected "
+                                                   "int64 (K, L) state indices")
+        for name, arr, n in (("observations", shard.observations, spec.obs_dim),
+                             ("actions", shard.actions, spec.act_dim)):
+            real = arr[mask]
+            if real.min() < 0 or real.max() >= n:
+                raise ShardError(path, name, f"indices must lie in [0, {n}), "
+                                             f"got [{real.min()}, {real.max()}]")
+        return
+    if shard.is_finite:
+        raise ShardError(path, "observations", f"{spec.env_id} is continuous: expected "
+                                               "float32 (K, L, obs_dim)")
+    if shard.observations.shape[2] != spec.obs_dim:
+        raise ShardError(path, "observations", f"obs_dim is {shard.observations.shape[2]}, "
+                                               f"{spec.env_id} has {spec.obs_dim}")
+    if shard.actions.shape[2] != spec.act_dim:
+        raise ShardError(path, "actions", f"act_dim is {shard.actions.shape[2]}, "
+                                          f"{spec.env_id} has {spec.act_dim}")
+    if spec.action_low is not None and spec.action_high is not None:
+        real = shard.actions[mask]
+        lo, hi = np.asarray(spec.action_low), np.asarray(spec.action_high)
+        tol = 1e-5 * np.maximum(1.0, hi - lo)
+        if (real < lo - tol).any() or (real > hi + tol).any():
+            raise ShardError(path, "actions", f"outside the action bounds [{lo}, {hi}] "
+                                              f"of {spec.env_id}")
+
+
+def summary(shard: Shard) -> str:
+    """A human-readable summary, for ``fml inspect``."""
+    kind = "finite MDP" if shard.is_finite else "continuous"
+    lines = [
+        f"file:          {shard.path}",
+        f"env_id:        {shard.meta['env_id']}  ({kind})",
+        f"trajectories:  {shard.num_trajectories}  (padded length {shard.observations.shape[1]})",
+        f"steps:         {shard.num_steps}  (lengths {shard.lengths.min()}..{shard.lengths.max()})",
+        f"observations:  {shard.observations.dtype}{tuple(shard.observations.shape)}",
+        f"actions:       {shard.actions.dtype}{tuple(shard.actions.shape)}",
+        f"terminals:     {'yes, ' + str(int(shard.terminals.sum())) if shard.terminals is not None else 'no'}",
+    ]
+    if shard.rewards is not None:
+        returns = (shard.rewards * shard.mask()).sum(axis=1)
+        lines.append(f"true return:   {returns.mean():.3f} +/- {returns.std():.3f} (undiscounted, "
+                     "from the stored rewards)")
+    for key in sorted(k for k in shard.meta if k != "env_id"):
+        lines.append(f"meta.{key}: {shard.meta[key]}")
+    return "\n".join(lines)

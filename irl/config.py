@@ -1,0 +1,64 @@
+"""Learner settings: one frozen, documented model per backend, shared by every front end.
+
+``fml simulate`` and (later) the server and client turn these fields into ``--section.field``
+flags and TOML sections, so the same name means the same thing everywhere.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from fmlirl.irl.sac import SACConfig
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class FiniteConfig(_Frozen):
+    """Finite-MDP F-ML-IRL, exactly the paper's theory (eq. 7-12)."""
+
+    gamma: float | None = Field(
+        None, gt=0, lt=1, description="discount; default per env (gridworld 0.9, toy-text 0.99)")
+    reward: Literal["auto", "tabular", "state", "linear"] = Field(
+        "auto", description="r(s,a;theta): one parameter per (s,a), per state, or linear in the "
+        "env's features; auto = linear for the gridworld, state for toy-text")
+    gradient: Literal["exact", "sampled"] = Field(
+        "exact", description="eq. (10) from occupancy measures, or eq. (11) from sampled "
+        "trajectories")
+    trajectories: int = Field(
+        10, ge=1, description="expert and agent trajectories per sampled gradient (eq. 11)")
+    step_size: float = Field(
+        2.0, gt=0, description="alpha_0 of the reward step (eq. 12), in units of (1 - gamma): "
+        "the gradient (10) grows with the effective horizon 1 / (1 - gamma)")
+    step_decay: float = Field(
+        0.0, ge=0, lt=1, description="sigma of alpha_0 / (mT + k + 1)^sigma; 0 = constant")
+
+
+class ContinuousConfig(_Frozen):
+    """Continuous-control F-ML-IRL: SAC lower level, reward MLP upper level (ML-IRL's recipe)."""
+
+    env_steps: int = Field(
+        5000, ge=1, description="environment steps (each with SAC updates) per local step")
+    agent_trajectories: int = Field(
+        10, ge=1, description="agent trajectories sampled per reward step")
+    horizon: int | None = Field(
+        None, ge=1, description="steps summed per trajectory in the reward loss; default: the "
+        "shard's padded length")
+    reward_input: Literal["s", "sa"] = Field("sa", description="reward r(s) or r(s, a)")
+    reward_hidden: tuple[int, ...] = Field((64, 64), description="reward MLP hidden sizes")
+    reward_lr: float = Field(1e-4, gt=0, description="reward Adam learning rate")
+    reward_weight_decay: float = Field(1e-3, ge=0, description="reward Adam weight decay (L2)")
+    reward_clamp: float = Field(10.0, gt=0, description="reward output clamped to [-c, c]")
+    discount_reward: bool = Field(
+        False, description="weight reward sums by gamma^t as in eq. (10)-(11); off = the "
+        "reference code's undiscounted sums")
+    eval_episodes: int = Field(5, ge=1, description="true-reward episodes per evaluation")
+
+
+class LearnerConfig(_Frozen):
+    finite: FiniteConfig = Field(default_factory=FiniteConfig)
+    irl: ContinuousConfig = Field(default_factory=ContinuousConfig)
+    sac: SACConfig = Field(default_factory=SACConfig)

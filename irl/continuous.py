@@ -1,0 +1,213 @@
+"""F-ML-IRL's local bi-level loop for continuous control: SAC below, a reward MLP above.
+
+One local step (one ML-IRL iteration): ``env_steps`` environment steps, each followed by SAC
+updates whose batch rewards are relabeled by the CURRENT reward net at sampling time; then
+``agent_trajectories`` trajectories from the stochastic policy; then one reward step ascending
+E_expert[sum_t w_t r(s_t, a_t)] - E_agent[sum_t w_t r(s_t, a_t)] (eq. 10-12; w_t = gamma^t or 1).
+Expert and agent sums use the same rule: the first ``horizon`` real steps of each trajectory,
+(s_t, a_t) aligned, stopping at a real termination. The SAC networks, optimisers and replay buffer
+persist across local steps and rounds.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from fmlirl.common.aggregation import Groups
+from fmlirl.common.shards import Shard
+from fmlirl.irl.config import LearnerConfig
+from fmlirl.irl.sac import SAC, ReplayBuffer, evaluate
+
+EVAL_SEED = 1_000_003  # evaluation episodes use fixed env seeds, disjoint from training seeds
+
+
+class RewardNet(nn.Module):
+    """r(s) or r(s, a) (normalised action): ReLU MLP, output clamped to [-c, c]."""
+
+    def __init__(self, in_dim: int, hidden: Sequence[int], clamp: float) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        for i, o in itertools.pairwise([in_dim, *hidden]):
+            layers += [nn.Linear(i, o), nn.ReLU()]
+        layers.append(nn.Linear([in_dim, *hidden][-1], 1))
+        self.net = nn.Sequential(*layers)
+        self.clamp = clamp
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.net(x).squeeze(-1).clamp(-self.clamp, self.clamp)
+
+
+class ContinuousLearner:
+    """One client's state: SAC (actor, twin critic, targets, buffer), reward net, environments."""
+
+    group_names = ("reward", "critic", "actor")
+
+    def __init__(self, env_id: str, shards: Sequence[Shard], config: LearnerConfig,
+                 seed: int) -> None:
+        self.env_id, self.config, self.seed = env_id, config, seed
+        cfg = config.irl
+        self.env = gym.make(env_id)
+        obs_space, act_space = self.env.observation_space, self.env.action_space
+        if not isinstance(act_space, gym.spaces.Box) or not isinstance(obs_space, gym.spaces.Box):
+            raise ValueError(f"{env_id}: continuous learning needs Box spaces")
+        self.obs_dim = int(np.prod(obs_space.shape))
+        self.act_dim = int(np.prod(act_space.shape))
+        self.sac = SAC(self.obs_dim, self.act_dim, act_space.low, act_space.high, config.sac, seed)
+        self.buffer = ReplayBuffer(self.obs_dim, self.act_dim, config.sac.buffer_size)
+        in_dim = self.obs_dim + (self.act_dim if cfg.reward_input == "sa" else 0)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed + 7919)
+            self.reward_net = RewardNet(in_dim, cfg.reward_hidden, cfg.reward_clamp)
+        self.reward_opt = torch.optim.Adam(self.reward_net.parameters(), lr=cfg.reward_lr,
+                                           weight_decay=cfg.reward_weight_decay)
+        self._obs = np.ravel(self.env.reset(seed=seed)[0]).astype(np.float32)
+        self._sample_envs = [gym.make(env_id) for _ in range(cfg.agent_trajectories)]
+        self._sample_resets = 0
+        self._load_expert(shards)
+        self.steps = 0  # local steps done
+        self.env_steps = 0  # learning env steps (SAC steps + agent trajectories)
+
+    # -- data ------------------------------------------------------------------------------
+    def _load_expert(self, shards: Sequence[Shard]) -> None:
+        if not shards:
+            raise ValueError("a learner needs at least one shard")
+        L = max(s.observations.shape[1] for s in shards)
+        self.horizon = self.config.irl.horizon or L
+        obs, act, mask = [], [], []
+        for s in shards:
+            pad = ((0, 0), (0, L - s.observations.shape[1]), (0, 0))
+            obs.append(np.pad(s.observations, pad))
+            act.append(np.pad(self.sac.from_env(s.actions), pad))
+            mask.append(np.pad(s.mask(), pad[:2]))
+        self.expert_obs = torch.as_tensor(np.concatenate(obs)[:, : self.horizon], dtype=torch.float32)
+        self.expert_act = torch.as_tensor(np.concatenate(act)[:, : self.horizon], dtype=torch.float32)
+        self.expert_mask = torch.as_tensor(np.concatenate(mask)[:, : self.horizon], dtype=torch.float32)
+        self.num_demos = int(self.expert_obs.shape[0])
+
+    def _reward_input(self, obs: Tensor, act: Tensor) -> Tensor:
+        return torch.cat([obs, act], -1) if self.config.irl.reward_input == "sa" else obs
+
+    def _weights(self, mask: Tensor) -> Tensor:
+        if not self.config.irl.discount_reward:
+            return mask
+        t = torch.arange(mask.shape[1], dtype=torch.float32)
+        return mask * self.config.sac.gamma ** t
+
+    # -- lower level: SAC under the current reward -------------------------------------------
+    def _sac_steps(self, n: int) -> None:
+        cfg = self.config.sac
+        for _ in range(n):
+            if self.env_steps < cfg.start_steps:
+                action = (torch.rand(self.act_dim, generator=self.sac.generator) * 2 - 1).numpy()
+            else:
+                action = self.sac.act(self._obs)
+            next_obs, reward, terminated, truncated, _ = self.env.step(self.sac.to_env(action))
+            next_obs = np.ravel(next_obs).astype(np.float32)
+            self.buffer.add(self._obs, action, float(reward), next_obs, bool(terminated))
+            self._obs = (np.ravel(self.env.reset()[0]).astype(np.float32)
+                         if terminated or truncated else next_obs)
+            self.env_steps += 1
+            if self.env_steps >= cfg.start_steps and len(self.buffer) >= cfg.batch_size:
+                for _ in range(cfg.updates_per_step):
+                    batch = self.buffer.sample(cfg.batch_size, self.sac.generator)
+                    with torch.no_grad():  # relabel with the current reward at sampling time
+                        r = self.reward_net(self._reward_input(batch.obs, batch.act))
+                    self.sac.update(batch._replace(reward=r))
+
+    def _agent_trajectories(self) -> tuple[Tensor, Tensor, Tensor]:
+        """K trajectories from the stochastic policy, the K envs stepped in lockstep."""
+        K, H = len(self._sample_envs), self.horizon
+        obs = np.zeros((K, H, self.obs_dim), dtype=np.float32)
+        act = np.zeros((K, H, self.act_dim), dtype=np.float32)
+        mask = np.zeros((K, H), dtype=np.float32)
+        cur = np.stack([np.ravel(e.reset(seed=self.seed * 7 + 100_000 + self._sample_resets + i)[0])
+                        for i, e in enumerate(self._sample_envs)]).astype(np.float32)
+        self._sample_resets += K
+        alive = np.ones(K, dtype=bool)
+        for t in range(H):
+            a = self.sac.act(cur)
+            obs[:, t], act[:, t], mask[:, t] = cur, a, alive
+            for i in np.flatnonzero(alive):
+                o, _, terminated, truncated, _ = self._sample_envs[i].step(self.sac.to_env(a[i]))
+                self.env_steps += 1
+                cur[i] = np.ravel(o)
+                if terminated or truncated:
+                    alive[i] = False
+            if not alive.any():
+                break
+        return torch.from_numpy(obs), torch.from_numpy(act), torch.from_numpy(mask)
+
+    # -- the learner interface ---------------------------------------------------------------
+    def local_step(self) -> dict[str, float]:
+        """One ML-IRL iteration: SAC steps, agent samples, one reward gradient step."""
+        self._sac_steps(self.config.irl.env_steps)
+        a_obs, a_act, a_mask = self._agent_trajectories()
+        r_expert = (self.reward_net(self._reward_input(self.expert_obs, self.expert_act))
+                    * self._weights(self.expert_mask)).sum(1).mean()
+        r_agent = (self.reward_net(self._reward_input(a_obs, a_act))
+                   * self._weights(a_mask)).sum(1).mean()
+        loss = r_agent - r_expert  # minimised: gradient ascent on the likelihood (10)-(12)
+        self.reward_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.sqrt(sum((p.grad.square().sum() for p in self.reward_net.parameters()
+                                    if p.grad is not None), torch.zeros(())))
+        self.reward_opt.step()
+        self.steps += 1
+        return {"irl/reward_loss": float(loss), "irl/reward_gap": float(-loss),
+                "irl/grad_norm": float(grad_norm),
+                "irl/agent_length": float(a_mask.sum(1).mean()),
+                **self.sac.metrics()}
+
+    def get_groups(self, names: Sequence[str] | None = None) -> Groups:
+        out: Groups = {}
+        for n in names or self.group_names:
+            if n == "reward":
+                out[n] = {k: v.detach().clone() for k, v in self.reward_net.state_dict().items()}
+            elif n == "critic":
+                out[n] = self.sac.critic_state()
+            elif n == "actor":
+                out[n] = self.sac.actor_state()
+            else:
+                raise KeyError(f"unknown group {n!r}; this learner has {self.group_names}")
+        return out
+
+    def set_groups(self, groups: Groups) -> None:
+        for n, g in groups.items():
+            if n == "reward":
+                self.reward_net.load_state_dict(g)
+            elif n == "critic":
+                self.sac.load_critic(g)
+            elif n == "actor":
+                self.sac.load_actor(g)
+            else:
+                raise KeyError(f"unknown group {n!r}; this learner has {self.group_names}")
+
+    def evaluate(self) -> dict[str, float]:
+        returns = evaluate(self.env_id, self.sac, self.config.irl.eval_episodes, EVAL_SEED)
+        return {"eval/true_return": float(np.mean(returns)),
+                "eval/true_return_std": float(np.std(returns))}
+
+    def random_return(self, episodes: int = 10) -> float:
+        env = gym.make(self.env_id)
+        env.action_space.seed(EVAL_SEED)
+        total = 0.0
+        try:
+            for ep in range(episodes):
+                env.reset(seed=EVAL_SEED + ep)
+                done = False
+                while not done:
+                    _, r, terminated, truncated, _ = env.step(env.action_space.sample())
+                    total += float(r)
+                    done = terminated or truncated
+        finally:
+            env.close()
+        return total / episodes
+
+    def reward_state(self) -> dict[str, Tensor]:
+        return self.get_groups(["reward"])["reward"]

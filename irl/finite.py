@@ -1,0 +1,160 @@
+"""F-ML-IRL's local bi-level loop on a finite MDP with a known model (eq. 7-12).
+
+One local step: exact soft policy evaluation of the current policy under the current reward
+(7)-(8), Boltzmann improvement (9), the likelihood gradient (10) or its trajectory estimate (11),
+and a gradient-ascent step on theta (12). Groups on the wire: ``reward`` = {theta} and
+``critic`` = {q}; the policy is always the Boltzmann policy of q, so setting an averaged q is
+exactly the policy synchronisation of eq. (14).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from fmlirl.common.aggregation import Groups
+from fmlirl.common.shards import Shard, SpaceSpec
+from fmlirl.irl import soft
+from fmlirl.irl.config import FiniteConfig
+from fmlirl.irl.mdp import GRIDWORLD_ID, FiniteMDP, make_mdp
+
+
+def default_gamma(env_id: str) -> float:
+    return 0.9 if env_id == GRIDWORLD_ID else 0.99
+
+
+def default_reward(env_id: str) -> str:
+    return "linear" if env_id == GRIDWORLD_ID else "state"
+
+
+def finite_spec(mdp: FiniteMDP) -> SpaceSpec:
+    return SpaceSpec(mdp.env_id, "finite", mdp.n_states, mdp.n_actions)
+
+
+class FiniteLearner:
+    """One client's F-ML-IRL state on a finite MDP: theta, the soft Q-function, its policy."""
+
+    group_names = ("reward", "critic")
+
+    def __init__(self, env_id: str, shards: Sequence[Shard], config: FiniteConfig,
+                 seed: int) -> None:
+        self.mdp = make_mdp(env_id)
+        self.config = config
+        self.gamma = config.gamma if config.gamma is not None else default_gamma(env_id)
+        kind = default_reward(env_id) if config.reward == "auto" else config.reward
+        self.phi = self.mdp.reward_features(kind)  # (S, A, d)
+        self.rng = np.random.default_rng(seed)
+        self.states, self.actions, self.lengths = _pool(shards)
+        self.horizon = int(self.states.shape[1])
+        # h(tau) per demonstration; their mean is the expert term of eq. (10).
+        self.expert_h = soft.discounted_feature_sums(
+            self.phi, self.states, self.actions, self.lengths, self.gamma)
+        self.expert_features = self.expert_h.mean(axis=0)
+        self.num_demos = int(self.lengths.shape[0])
+        self.theta = np.zeros(self.phi.shape[2])
+        self.q = np.zeros((self.mdp.n_states, self.mdp.n_actions))
+        self.steps = 0  # local steps taken so far, the mT + k of the step-size schedule
+
+    @property
+    def policy(self) -> np.ndarray:
+        return soft.boltzmann_policy(self.q)
+
+    def reward(self, theta: np.ndarray | None = None) -> np.ndarray:
+        return self.phi @ (self.theta if theta is None else theta)
+
+    def local_step(self) -> dict[str, float]:
+        """One local bi-level step (lines 8-13 of Algorithm 1)."""
+        r = self.reward()
+        q = soft.soft_policy_evaluation(self.mdp.P, r, self.policy, self.gamma)  # (7)-(8)
+        policy = soft.boltzmann_policy(q)  # (9)
+        if self.config.gradient == "exact":  # (10)
+            d = soft.state_action_occupancy(
+                self.mdp.P, policy, self.mdp.eta, self.gamma, self.horizon)
+            g = soft.reward_gradient(self.phi, self.expert_features, d)
+        else:  # (11), averaged over a batch of expert and agent trajectories
+            n = self.config.trajectories
+            idx = self.rng.integers(0, self.num_demos, size=n)
+            s, a = self.mdp.sample_trajectories(policy, n, self.horizon, self.rng)
+            agent_h = soft.discounted_feature_sums(
+                self.phi, s, a, np.full(n, self.horizon), self.gamma)
+            g = self.expert_h[idx].mean(axis=0) - agent_h.mean(axis=0)
+        alpha = (self.config.step_size * (1 - self.gamma)
+                 / (self.steps + 1) ** self.config.step_decay)
+        gap = float(self.theta @ g)  # expert minus agent discounted reward, under theta
+        self.theta = self.theta + alpha * g  # (12)
+        self.q = q
+        self.steps += 1
+        return {"irl/grad_norm": float(np.linalg.norm(g)), "irl/reward_gap": gap,
+                "irl/step_size": alpha, "irl/reward_loss": -gap}
+
+    def get_groups(self, names: Sequence[str] | None = None) -> Groups:
+        groups = {"reward": {"theta": torch.from_numpy(self.theta.copy())},
+                  "critic": {"q": torch.from_numpy(self.q.copy())}}
+        return {n: groups[n] for n in (names or self.group_names)}
+
+    def set_groups(self, groups: Groups) -> None:
+        if "reward" in groups:
+            self.theta = _checked(groups["reward"], "theta", self.theta)
+        if "critic" in groups:
+            self.q = _checked(groups["critic"], "q", self.q)
+
+    def soft_optimal_policy(self, theta: np.ndarray | None = None) -> np.ndarray:
+        """pi_theta: the Boltzmann policy of the soft-optimal Q* under r(theta)."""
+        return soft.boltzmann_policy(
+            soft.soft_value_iteration(self.mdp.P, self.reward(theta), self.gamma, q0=self.q))
+
+    def likelihood_gradient(self, theta: np.ndarray,
+                            policy: np.ndarray | None = None) -> np.ndarray:
+        """Exact grad l_i(theta), eq. (10), at pi_theta (Theorem 1 (ii)); ``policy`` may pass a
+        precomputed pi_theta."""
+        if policy is None:
+            policy = self.soft_optimal_policy(theta)
+        d = soft.state_action_occupancy(self.mdp.P, policy, self.mdp.eta, self.gamma,
+                                        self.horizon)
+        return soft.reward_gradient(self.phi, self.expert_features, d)
+
+    def log_policy_distance(self) -> float:
+        """||log pi - log pi_theta||_inf against the soft-optimal policy of theta (Theorem 1 (i))."""
+        q_star = soft.soft_value_iteration(self.mdp.P, self.reward(), self.gamma, q0=self.q)
+        return float(np.max(np.abs(soft.log_boltzmann_policy(self.q)
+                                   - soft.log_boltzmann_policy(q_star))))
+
+    def true_return(self) -> float:
+        """Exact discounted true-reward return of the current (Boltzmann) policy."""
+        return soft.policy_return(self.mdp.P, self.mdp.R, self.policy, self.mdp.eta, self.gamma)
+
+    def random_return(self) -> float:
+        uniform = np.full_like(self.q, 1.0 / self.mdp.n_actions)
+        return soft.policy_return(self.mdp.P, self.mdp.R, uniform, self.mdp.eta, self.gamma)
+
+    def evaluate(self) -> dict[str, float]:
+        return {"eval/true_return": self.true_return(),
+                "eval/log_policy_distance": self.log_policy_distance()}
+
+    def reward_state(self) -> dict[str, torch.Tensor]:
+        return self.get_groups(["reward"])["reward"]
+
+
+def _checked(group: dict[str, torch.Tensor], name: str, like: np.ndarray) -> np.ndarray:
+    if set(group) != {name}:
+        raise ValueError(f"expected exactly tensor {name!r}, got {sorted(group)}")
+    value = group[name].detach().to(torch.float64).numpy()
+    if value.shape != like.shape:
+        raise ValueError(f"tensor {name!r} has shape {value.shape}, expected {like.shape}")
+    return value.copy()
+
+
+def _pool(shards: Sequence[Shard]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Concatenate shards' trajectories, padding to the longest (padding is masked by lengths)."""
+    if not shards:
+        raise ValueError("a learner needs at least one shard")
+    L = max(s.observations.shape[1] for s in shards)
+    states, actions = [], []
+    for s in shards:
+        pad = ((0, 0), (0, L - s.observations.shape[1]))
+        states.append(np.pad(s.observations, pad))
+        actions.append(np.pad(s.actions, pad))
+    lengths = np.concatenate([s.lengths for s in shards])
+    return np.concatenate(states), np.concatenate(actions), lengths
