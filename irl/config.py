@@ -33,6 +33,9 @@ class FiniteConfig(_Frozen):
     step_size: float = Field(
         2.0, gt=0, description="alpha_0 of the reward step (eq. 12), in units of (1 - gamma): "
         "the gradient (10) grows with the effective horizon 1 / (1 - gamma)")
+    l2: float = Field(
+        0.0, ge=0, description="L2 penalty (lambda/2)||theta||^2 on the likelihood; it gives the "
+        "objective a maximiser when no reward reproduces the empirical expert occupancy")
     step_decay: float = Field(
         0.0, ge=0, lt=1, description="sigma of alpha_0 / (mT + k + 1)^sigma; 0 = constant")
 

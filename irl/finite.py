@@ -80,6 +80,7 @@ class FiniteLearner:
             agent_h = soft.discounted_feature_sums(
                 self.phi, s, a, np.full(n, self.horizon), self.gamma)
             g = self.expert_h[idx].mean(axis=0) - agent_h.mean(axis=0)
+        g = g - self.config.l2 * self.theta
         alpha = (self.config.step_size * (1 - self.gamma)
                  / (self.steps + 1) ** self.config.step_decay)
         gap = float(self.theta @ g)  # expert minus agent discounted reward, under theta
@@ -113,7 +114,7 @@ class FiniteLearner:
             policy = self.soft_optimal_policy(theta)
         d = soft.state_action_occupancy(self.mdp.P, policy, self.mdp.eta, self.gamma,
                                         self.horizon)
-        return soft.reward_gradient(self.phi, self.expert_features, d)
+        return soft.reward_gradient(self.phi, self.expert_features, d) - self.config.l2 * theta
 
     def log_policy_distance(self) -> float:
         """||log pi - log pi_theta||_inf against the soft-optimal policy of theta (Theorem 1 (i))."""
