@@ -69,10 +69,12 @@ def add_flags(parser: argparse.ArgumentParser, model: type[BaseModel],
         if tp is bool:
             parser.add_argument(flag, dest=".".join(path), default=None,
                                 action=argparse.BooleanOptionalAction, help=help_text)
-        else:
+        elif choices:
             parser.add_argument(flag, dest=".".join(path), default=None, choices=choices,
-                                type=None if choices else str, metavar=path[-1].upper(),
                                 help=help_text)
+        else:
+            parser.add_argument(flag, dest=".".join(path), default=None,
+                                metavar=path[-1].upper(), help=help_text)
 
 
 def _set(tree: dict[str, Any], path: tuple[str, ...], value: Any) -> None:

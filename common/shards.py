@@ -236,8 +236,9 @@ def summary(shard: Shard) -> str:
         f"steps:         {shard.num_steps}  (lengths {shard.lengths.min()}..{shard.lengths.max()})",
         f"observations:  {shard.observations.dtype}{tuple(shard.observations.shape)}",
         f"actions:       {shard.actions.dtype}{tuple(shard.actions.shape)}",
-        f"terminals:     {'yes, ' + str(int(shard.terminals.sum())) if shard.terminals is not None else 'no'}",
     ]
+    if shard.terminals is not None:
+        lines.append(f"terminations:  {int(shard.terminals.sum())}")
     if shard.rewards is not None:
         returns = (shard.rewards * shard.mask()).sum(axis=1)
         lines.append(f"true return:   {returns.mean():.3f} +/- {returns.std():.3f} (undiscounted, "

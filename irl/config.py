@@ -62,6 +62,6 @@ class ContinuousConfig(_Frozen):
 
 
 class LearnerConfig(_Frozen):
-    finite: FiniteConfig = Field(default_factory=FiniteConfig)
-    irl: ContinuousConfig = Field(default_factory=ContinuousConfig)
-    sac: SACConfig = Field(default_factory=SACConfig)
+    finite: FiniteConfig = FiniteConfig()
+    irl: ContinuousConfig = ContinuousConfig()
+    sac: SACConfig = SACConfig()

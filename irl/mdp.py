@@ -9,6 +9,7 @@ same length and expert and agent are summed over the same horizon.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -104,7 +105,7 @@ def gridworld(size: int = 8, slip: float = 0.2, seed: int = 0) -> FiniteMDP:
     return FiniteMDP(GRIDWORLD_ID, P, R, eta, features, np.zeros(S, dtype=bool))
 
 
-def from_toy_text(env_id: str, **kwargs: object) -> FiniteMDP:
+def from_toy_text(env_id: str, **kwargs: Any) -> FiniteMDP:
     """The model of a gymnasium env with Discrete spaces that exposes ``unwrapped.P``.
 
     Terminal states become absorbing with zero reward. Features for ``linear`` are the one-hot
@@ -129,7 +130,7 @@ def from_toy_text(env_id: str, **kwargs: object) -> FiniteMDP:
                     R[s, a] += prob * reward
                     if terminated:
                         absorbing[s_next] = True
-        for s in np.flatnonzero(absorbing):
+        for s in map(int, np.flatnonzero(absorbing)):
             P[s] = 0.0
             P[s, :, s] = 1.0
             R[s] = 0.0
