@@ -113,7 +113,7 @@ def load_settings(model: type[M], flags: argparse.Namespace | None = None,
     flag_tree: dict[str, Any] = {}
     for dotted, value in vars(flags or argparse.Namespace()).items():
         if dotted in leaves and value is not None:
-            _set(flag_tree, leaves[dotted], value if isinstance(value, bool) else _parse_text(value))
+            _set(flag_tree, leaves[dotted], _parse_text(value) if isinstance(value, str) else value)
     tree = _merge(tree, flag_tree)
     try:
         return model.model_validate(tree)

@@ -159,7 +159,7 @@ class ContinuousLearner:
                                     if p.grad is not None), torch.zeros(())))
         self.reward_opt.step()
         self.steps += 1
-        return {"irl/reward_loss": float(loss), "irl/reward_gap": float(-loss),
+        return {"irl/reward_loss": loss.item(), "irl/reward_gap": -loss.item(),
                 "irl/grad_norm": float(grad_norm),
                 "irl/agent_length": float(a_mask.sum(1).mean()),
                 **self.sac.metrics()}
@@ -194,20 +194,25 @@ class ContinuousLearner:
                 "eval/true_return_std": float(np.std(returns))}
 
     def random_return(self, episodes: int = 10) -> float:
-        env = gym.make(self.env_id)
-        env.action_space.seed(EVAL_SEED)
-        total = 0.0
-        try:
-            for ep in range(episodes):
-                env.reset(seed=EVAL_SEED + ep)
-                done = False
-                while not done:
-                    _, r, terminated, truncated, _ = env.step(env.action_space.sample())
-                    total += float(r)
-                    done = terminated or truncated
-        finally:
-            env.close()
-        return total / episodes
+        return random_policy_return(self.env_id, episodes, EVAL_SEED)
 
     def reward_state(self) -> dict[str, Tensor]:
         return self.get_groups(["reward"])["reward"]
+
+
+def random_policy_return(env_id: str, episodes: int, seed: int) -> float:
+    """Mean true return of uniformly random actions over ``episodes`` seeded episodes."""
+    env = gym.make(env_id)
+    env.action_space.seed(seed)
+    total = 0.0
+    try:
+        for ep in range(episodes):
+            env.reset(seed=seed + ep)
+            done = False
+            while not done:
+                _, r, terminated, truncated, _ = env.step(env.action_space.sample())
+                total += float(r)
+                done = terminated or truncated
+    finally:
+        env.close()
+    return total / episodes

@@ -63,3 +63,83 @@ def _meta(path: Path) -> dict[str, Any]:
         meta: dict[str, Any] = json.loads(str(z["meta"]))
     meta["file"] = path.name
     return meta
+
+
+# Continuous levels: fractions of the best checkpoint's score over random, best first.
+CONTINUOUS_LEVELS = (("expert", 1.0), ("medium", 0.75), ("novice", 0.5))
+
+
+def continuous_expert_shards(env_id: str, out_dir: Path, steps: int = 30_000,
+                             trajectories: int = 5, length: int | None = None, seed: int = 0,
+                             eval_every: int = 2000, sac_config: Any = None) -> list[Path]:
+    """Train SAC on the true reward, keep a checkpoint at every evaluation, and write one shard
+    per expertise level from the checkpoint whose score is nearest the level's fraction of
+    (best - random). Demonstrations use the deterministic (mean) action."""
+    import gymnasium as gym
+    import torch
+
+    from fmlirl.common.tensors import save_tensors
+    from fmlirl.irl.continuous import random_policy_return
+    from fmlirl.irl.sac import SAC, SACConfig, train_sac
+
+    config = sac_config or SACConfig()
+    checkpoints: dict[int, dict[str, torch.Tensor]] = {}
+
+    def keep(step: int, sac: SAC) -> None:
+        if step % eval_every == 0:
+            checkpoints[step] = sac.actor_state()
+
+    sac, history = train_sac(env_id, steps, config, seed, eval_every=eval_every,
+                             eval_episodes=5, callback=keep)
+    random_return = random_policy_return(env_id, episodes=10, seed=seed)
+    best = max(history, key=lambda h: h[1])
+    scale = best[1] - random_return
+    ckpt_dir = out_dir / "checkpoints"
+    paths = []
+    env = gym.make(env_id)
+    spec_len = env.spec.max_episode_steps if env.spec is not None else None
+    max_len = length or int(spec_len or 1000)
+    for i, (name, frac) in enumerate(CONTINUOUS_LEVELS):
+        step, score = min(history, key=lambda h: abs(h[1] - (random_return + frac * scale)))
+        sac.load_actor(checkpoints[step])
+        save_tensors(ckpt_dir / f"{i}_{name}_step{step}.safetensors", checkpoints[step],
+                     {"env_id": env_id, "step": str(step), "eval_return": f"{score:.3f}"})
+        obs, act, rew, term, lengths = _rollouts(env, sac, trajectories, max_len,
+                                                 seed=seed * 100 + 10 * i)
+        meta: dict[str, Any] = {
+            "env_id": env_id, "expertise": name, "level": i, "target_fraction": frac,
+            "checkpoint_step": step, "checkpoint_eval_return": score,
+            "mean_return": float((rew.sum(axis=1)).mean()),
+            "random_return": random_return,
+            "return_kind": "mean undiscounted true return of the shard's trajectories",
+            "source": f"SAC on the true reward, {steps} steps, seed {seed}, deterministic actions",
+        }
+        path = out_dir / f"{i}_{name}.npz"
+        save_shard(path, Shard(obs, act, lengths, meta, terminals=term, rewards=rew))
+        paths.append(path)
+    env.close()
+    (out_dir / "experts.json").write_text(json.dumps(
+        [_meta(p) for p in paths] + [{"training_curve": history}], indent=2) + "\n")
+    return paths
+
+
+def _rollouts(env: Any, sac: Any, n: int, max_len: int, seed: int
+              ) -> tuple[np.ndarray, ...]:
+    obs_dim, act_dim = sac.obs_dim, sac.act_dim
+    obs = np.zeros((n, max_len, obs_dim), np.float32)
+    act = np.zeros((n, max_len, act_dim), np.float32)
+    rew = np.zeros((n, max_len), np.float32)
+    term = np.zeros((n, max_len), bool)
+    lengths = np.zeros(n, np.int64)
+    for k in range(n):
+        o = np.ravel(env.reset(seed=seed + k)[0])
+        for t in range(max_len):
+            a_env = sac.to_env(sac.act(o, deterministic=True))
+            obs[k, t], act[k, t] = o, a_env
+            o, r, terminated, truncated, _ = env.step(a_env)
+            o = np.ravel(o)
+            rew[k, t], term[k, t] = r, terminated
+            lengths[k] = t + 1
+            if terminated or truncated:
+                break
+    return obs, act, rew, term, lengths
