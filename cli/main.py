@@ -107,10 +107,10 @@ def _bench(args: argparse.Namespace) -> int:
         from fmlirl.irl.bench_sac import main as sac_speed_main
 
         return sac_speed_main(args.rest)
-    if args.what == "pendulum":
-        from fmlirl.irl.bench_pendulum import main as pendulum_main
+    if args.what in ("finite", "pendulum"):
+        from fmlirl.irl.bench_federation import main as federation_main
 
-        return pendulum_main(args.rest)
+        return federation_main(args.rest, which=args.what)
     raise ConfigError(f"unknown benchmark {args.what!r}")
 
 
@@ -140,7 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
     ins.set_defaults(func=_inspect)
 
     b = sub.add_parser("bench", help="benchmarks")
-    b.add_argument("what", choices=["sac-speed", "pendulum"])
+    b.add_argument("what", choices=["sac-speed", "finite", "pendulum"])
     b.add_argument("rest", nargs=argparse.REMAINDER)
     b.set_defaults(func=_bench)
     return parser
