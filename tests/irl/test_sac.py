@@ -1,0 +1,283 @@
+"""SAC lower level: batched twin critic vs plain MLPs, the update vs a plain-autograd reference,
+determinism, state round trips, the replay buffer, a Pendulum learning check and a speed smoke."""
+
+from __future__ import annotations
+
+import copy
+import re
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from fmlirl.irl.bench_sac import main as bench_main
+from fmlirl.irl.bench_sac import sac_speed
+from fmlirl.irl.sac import (
+    SAC,
+    Actor,
+    Batch,
+    FusedAdam,
+    ReplayBuffer,
+    SACConfig,
+    TwinQ,
+    evaluate,
+    train_sac,
+)
+
+OBS, ACT = 5, 2
+TINY = SACConfig(hidden=(16, 12), batch_size=32)
+
+
+def plain_mlps(q: TwinQ) -> list[nn.Sequential]:
+    """Two ordinary nn.Linear/ReLU MLPs holding copies of the ensemble members' weights."""
+    nets = []
+    for e in range(2):
+        layers: list[nn.Module] = []
+        for k, (w, b) in enumerate(zip(q.weights, q.biases, strict=True)):
+            lin = nn.Linear(w.shape[1], w.shape[2])
+            with torch.no_grad():
+                lin.weight.copy_(w[e].t())
+                lin.bias.copy_(b[e, 0])
+            layers += [lin] if k == len(q.weights) - 1 else [lin, nn.ReLU()]
+        nets.append(nn.Sequential(*layers))
+    return nets
+
+
+def plain_grads(nets: list[nn.Sequential]) -> list[Tensor]:
+    """Gradients of the plain MLPs in the ensemble's layout: weights (2, in, out), biases (2, 1, out)."""
+    lins = [[m for m in net if isinstance(m, nn.Linear)] for net in nets]
+    ws = [torch.stack([lins[e][k].weight.grad.t() for e in range(2)]) for k in range(len(lins[0]))]
+    bs = [torch.stack([lins[e][k].bias.grad[None] for e in range(2)]) for k in range(len(lins[0]))]
+    return ws + bs
+
+
+def random_batch(n: int, seed: int, terminal_rate: float = 0.2) -> Batch:
+    g = torch.Generator().manual_seed(seed)
+    return Batch(
+        torch.randn(n, OBS, generator=g),
+        torch.rand(n, ACT, generator=g) * 2 - 1,
+        torch.randn(n, generator=g),
+        torch.randn(n, OBS, generator=g),
+        (torch.rand(n, generator=g) < terminal_rate).float(),
+    )
+
+
+@pytest.mark.parametrize("tied", [False, True])
+def test_batched_twin_critic_equals_two_plain_mlps(tied: bool) -> None:
+    torch.manual_seed(0)
+    q = TwinQ(OBS + ACT, (16, 12))
+    if tied:  # identical members: every min is a tie and its gradient is split between both
+        with torch.no_grad():
+            for p in q.parameters():
+                p[1].copy_(p[0])
+    nets = plain_mlps(q)
+    x = torch.randn(40, OBS + ACT, requires_grad=True)
+    y = torch.randn(40)
+    ref_q = torch.stack([net(x).squeeze(-1) for net in nets])
+    torch.testing.assert_close(q(x), ref_q)
+    with torch.no_grad():
+        torch.testing.assert_close(q(x), ref_q)  # the no-grad path
+
+    # Critic loss: gradients w.r.t. every parameter.
+    ((ref_q - y).square().mean(1).sum()).backward(retain_graph=True)
+    grads = torch.autograd.grad((q(x) - y).square().mean(1).sum(), list(q.parameters()))
+    for ours, ref in zip(grads, plain_grads(nets), strict=True):
+        torch.testing.assert_close(ours, ref)
+
+    # Actor loss: gradient of min(Q1, Q2) w.r.t. the input, critic frozen or not.
+    (ref_gx,) = torch.autograd.grad(ref_q.amin(0).mean(), x)
+    for frozen in (False, True):
+        (gx,) = torch.autograd.grad(q(x, frozen=frozen).amin(0).mean(), x)
+        torch.testing.assert_close(gx, ref_gx)
+
+
+def test_squashed_gaussian_log_prob() -> None:
+    torch.manual_seed(0)
+    actor = Actor(OBS, ACT, (16,))
+    obs, noise = torch.randn(64, OBS), torch.randn(64, ACT)
+    action, logp = actor(obs, noise)
+    mean, log_std = actor._mean_log_std(obs)
+    std = log_std.clamp(-20, 2).exp()
+    u = mean + std * noise
+    ref = (torch.distributions.Normal(mean, std).log_prob(u) - torch.log1p(-(torch.tanh(u) ** 2))).sum(-1)
+    torch.testing.assert_close(logp, ref)
+    torch.testing.assert_close(action, torch.tanh(u))
+    assert torch.equal(actor.mean_action(obs), torch.tanh(mean))
+
+
+def test_fused_adam_equals_torch_adam() -> None:
+    torch.manual_seed(0)
+    a = [torch.randn(3, 4), torch.randn(5)]
+    b = [p.clone().requires_grad_() for p in a]
+    ours, ref = FusedAdam(a, lr=1e-2), torch.optim.Adam(b, lr=1e-2, fused=True)
+    for _ in range(4):
+        grads = [torch.randn_like(p) for p in a]
+        ours.step(grads)
+        for p, g in zip(b, grads, strict=True):
+            p.grad = g.clone()
+        ref.step()
+    for p, q in zip(a, b, strict=True):
+        assert torch.equal(p, q.detach())
+
+
+def reference_update(sac: SAC, batch: Batch, noise: Tensor) -> tuple[nn.Module, list[nn.Sequential]]:
+    """A plain SAC update (Spinning Up order: critic, actor on the updated critic, polyak) with
+    nn.Linear critics, torch.optim.Adam and plain autograd, from copies of `sac`'s networks."""
+    cfg = sac.config
+    actor, q_nets = copy.deepcopy(sac.actor), plain_mlps(sac.critic)
+    q_targ = plain_mlps(sac.critic_target)
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr)
+    q_opt = torch.optim.Adam([p for n in q_nets for p in n.parameters()], lr=cfg.critic_lr)
+    obs, act, r, obs2, d = batch
+    with torch.no_grad():
+        a2, logp2 = actor(obs2, noise[1])
+        x2 = torch.cat([obs2, a2], 1)
+        q_pi_targ = torch.minimum(q_targ[0](x2), q_targ[1](x2)).squeeze(-1)
+        backup = r + cfg.gamma * (1 - d) * (q_pi_targ - cfg.alpha * logp2)
+    x = torch.cat([obs, act], 1)
+    loss_q = sum(F.mse_loss(n(x).squeeze(-1), backup) for n in q_nets)
+    q_opt.zero_grad()
+    loss_q.backward()  # type: ignore[union-attr]
+    q_opt.step()
+    for p in (p for n in q_nets for p in n.parameters()):
+        p.requires_grad_(False)
+    pi, logp = actor(obs, noise[0])
+    xp = torch.cat([obs, pi], 1)
+    loss_pi = (cfg.alpha * logp - torch.minimum(q_nets[0](xp), q_nets[1](xp)).squeeze(-1)).mean()
+    actor_opt.zero_grad()
+    loss_pi.backward()
+    actor_opt.step()
+    with torch.no_grad():
+        for n, t in zip(q_nets, q_targ, strict=True):
+            for p, pt in zip(n.parameters(), t.parameters(), strict=True):
+                pt.mul_(1 - cfg.tau).add_(cfg.tau * p)
+    return actor, q_nets + q_targ
+
+
+def test_update_equals_plain_autograd_sac() -> None:
+    sac = SAC(OBS, ACT, -np.ones(ACT), np.ones(ACT), TINY, seed=3)
+    batch = random_batch(32, seed=0)
+    # The update draws its (2, B, act) noise first from sac.generator: replay the same draw.
+    noise = torch.randn((2, 32, ACT), generator=torch.Generator().set_state(sac.generator.get_state()))
+    ref_actor, ref_q = reference_update(sac, batch, noise)
+    sac.update(batch)
+    for p, q in zip(sac.actor.parameters(), ref_actor.parameters(), strict=True):
+        torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-6)
+    ours_q = plain_mlps(sac.critic) + plain_mlps(sac.critic_target)
+    for net, ref in zip(ours_q, ref_q, strict=True):
+        for p, q in zip(net.parameters(), ref.parameters(), strict=True):
+            torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-6)
+    m = sac.metrics()
+    assert set(m) == {"sac/critic_loss", "sac/actor_loss", "sac/q_mean", "sac/entropy"}
+    assert all(np.isfinite(v) for v in m.values())
+
+
+def all_params(sac: SAC) -> list[Tensor]:
+    return [*sac.actor.parameters(), *sac.critic.parameters(), *sac.critic_target.parameters()]
+
+
+def test_same_seed_same_batches_bitwise_identical() -> None:
+    global_state = torch.random.get_rng_state()
+    a, b = (SAC(OBS, ACT, -np.ones(ACT), np.ones(ACT), TINY, seed=7) for _ in range(2))
+    c = SAC(OBS, ACT, -np.ones(ACT), np.ones(ACT), TINY, seed=8)
+    assert not torch.equal(next(a.actor.parameters()), next(c.actor.parameters()))
+    for i in range(5):
+        batch = random_batch(32, seed=i)
+        a.update(batch)
+        b.update(batch)
+    assert all(torch.equal(p, q) for p, q in zip(all_params(a), all_params(b), strict=True))
+    assert a.metrics() == b.metrics()
+    obs = np.random.default_rng(0).normal(size=OBS)
+    np.testing.assert_array_equal(a.act(obs), b.act(obs))
+    assert torch.equal(torch.random.get_rng_state(), global_state)  # torch's global RNG untouched
+
+
+def test_load_critic_copies_into_target_and_state_round_trips() -> None:
+    a = SAC(OBS, ACT, -np.ones(ACT), np.ones(ACT), TINY, seed=0)
+    b = SAC(OBS, ACT, -np.ones(ACT), np.ones(ACT), TINY, seed=1)
+    for i in range(3):
+        a.update(random_batch(32, seed=i))
+        b.update(random_batch(32, seed=10 + i))
+    moments = [m.clone() for m in b.critic_opt.exp_avg + b.actor_opt.exp_avg]
+    critic, actor = a.critic_state(), a.actor_state()
+    b.load_critic(critic)
+    b.load_actor(actor)
+    for k, v in b.critic_state().items():
+        assert torch.equal(v, critic[k])
+    for k, v in b.actor_state().items():
+        assert torch.equal(v, actor[k])
+    for (k, _), t in zip(b.critic.named_parameters(), b.critic_target.parameters(), strict=True):
+        assert torch.equal(t, critic[k])  # the target restarts from the loaded critic
+    after = b.critic_opt.exp_avg + b.actor_opt.exp_avg
+    assert all(torch.equal(m, n) for m, n in zip(moments, after, strict=True))  # Adam untouched
+    critic["weights.0"].add_(1.0)  # the states are clones, not views of the live parameters
+    assert not torch.equal(b.critic.weights[0], critic["weights.0"])
+    b.update(random_batch(32, seed=99))  # the loaded networks still train
+    assert b.critic_target._ws[0] is b.critic_target.weights[0]  # deepcopy kept the cached views
+
+
+def test_replay_buffer_grows_wraps_and_samples() -> None:
+    buf = ReplayBuffer(OBS, ACT, capacity=3000)
+    assert len(buf) == 0
+    for i in range(3500):  # past the first 1024-row chunk and past capacity
+        buf.add(np.full(OBS, i), np.full(ACT, 0.5), float(i), np.full(OBS, i + 1), i % 7 == 0)
+    assert len(buf) == 3000
+    batch = buf.sample(4000, torch.Generator().manual_seed(0))
+    assert batch.obs.shape == (4000, OBS) and batch.act.shape == (4000, ACT)
+    assert batch.reward.shape == batch.terminal.shape == (4000,)
+    assert batch.obs.dtype == torch.float32
+    torch.testing.assert_close(batch.obs[:, 0], batch.reward)  # rows stay together
+    torch.testing.assert_close(batch.next_obs[:, 0], batch.reward + 1)
+    torch.testing.assert_close(batch.terminal, (batch.reward % 7 == 0).float())
+    assert batch.reward.min() >= 500  # the 500 oldest were overwritten
+    again = buf.sample(4000, torch.Generator().manual_seed(0))
+    assert torch.equal(again.obs, batch.obs)
+
+
+def test_action_normalisation_and_act_shapes() -> None:
+    low, high = np.array([-2.0, 0.0]), np.array([2.0, 1.0])
+    sac = SAC(OBS, ACT, low, high, TINY, seed=0)
+    np.testing.assert_allclose(sac.to_env(np.array([-1.0, 1.0])), [-2.0, 1.0])
+    np.testing.assert_allclose(sac.to_env(np.zeros(2)), [0.0, 0.5])
+    np.testing.assert_allclose(sac.from_env(np.array([1.0, 0.25])), [0.5, -0.5])
+    np.testing.assert_allclose(sac.from_env(np.array([5.0, -3.0])), [1.0, -1.0])  # clipped
+    obs = np.random.default_rng(0).normal(size=(6, OBS)).astype(np.float32)
+    assert sac.act(obs[0]).shape == (ACT,)
+    batch_actions = sac.act(obs, deterministic=True)
+    assert batch_actions.shape == (6, ACT) and np.all(np.abs(batch_actions) <= 1)
+    np.testing.assert_array_equal(batch_actions, sac.act(obs, deterministic=True))
+
+
+def test_train_sac_history_and_callback() -> None:
+    steps: list[int] = []
+    cfg = SACConfig(hidden=(8, 8), batch_size=16, start_steps=100)
+    sac, history = train_sac(
+        "Pendulum-v1", 300, cfg, seed=0, eval_every=150, eval_episodes=1, progress=False,
+        callback=lambda step, _: steps.append(step),
+    )  # fmt: skip
+    assert [s for s, _ in history] == [150, 300]
+    assert steps == list(range(1, 301))
+    assert sac.metrics()  # it updated after start_steps
+    assert len(evaluate("Pendulum-v1", sac, 2, seed=0)) == 2
+
+
+@pytest.mark.slow
+def test_sac_learns_pendulum() -> None:
+    # Small nets and batches (64x64, batch 64) learn Pendulum as well as 256x256 do, at a fraction
+    # of the CPU time; 7,000 steps leave a margin over the ~5,000 most seeds need (checked by hand
+    # with seeds 0-4). -200 is a solved swing-up; a random policy scores about -1,200.
+    cfg = SACConfig(hidden=(64, 64), batch_size=64, start_steps=1000)
+    sac, _ = train_sac("Pendulum-v1", 7000, cfg, seed=0, progress=False)
+    returns = evaluate("Pendulum-v1", sac, episodes=10, seed=12345)
+    assert np.mean(returns) >= -200, returns
+
+
+def test_sac_speed_smoke(capsys: pytest.CaptureFixture[str]) -> None:
+    r = sac_speed(batch_size=32, hidden=32, iters=5, warmup=1)
+    assert r["ours_ms"] > 0 and r["sb3_ms"] > 0
+    assert r["ratio"] == pytest.approx(r["ours_ms"] / r["sb3_ms"])
+    assert bench_main(["--iters", "5", "--hidden", "16", "--batch-size", "16"]) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert re.fullmatch(r"ratio=\d+\.\d{3}", last)
