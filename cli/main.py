@@ -14,12 +14,13 @@ import json
 import sys
 from pathlib import Path
 
-from pydantic import Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from fmlirl.common.aggregation import AggregateMode, Weighting
 from fmlirl.common.config import ConfigError, add_flags, load_settings
 from fmlirl.common.shards import ShardError, load_shard, summary
 from fmlirl.irl.config import LearnerConfig
+from fmlirl.irl.sac import SACConfig
 
 DEFAULT_ENV = "fmlirl/Gridworld-v0"
 
@@ -39,6 +40,13 @@ class SimulateSettings(LearnerConfig):
     eval_every: int = Field(1, ge=1, description="evaluate the true return every this many "
                             "rounds")
     out: str = Field("", description="run directory; default runs/<env>-<aggregate>-s<seed>")
+
+
+class ExpertSettings(BaseModel):
+    """SAC settings of the expert trainer (continuous tasks)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    sac: SACConfig = SACConfig()
 
 
 def data_dir(env_id: str) -> Path:
@@ -84,9 +92,11 @@ def _experts(args: argparse.Namespace) -> int:
     else:
         from fmlirl.irl.experts import continuous_expert_shards
 
+        sac = load_settings(ExpertSettings, args).sac
         paths = continuous_expert_shards(args.env, out, steps=args.steps,
-                                         trajectories=args.trajectories or 1,
-                                         length=args.length, seed=args.seed)
+                                         trajectories=args.trajectories or 5,
+                                         length=args.length, seed=args.seed,
+                                         eval_every=args.eval_every, sac_config=sac)
     for p in paths:
         print(summary(load_shard(p)), end="\n\n")
     return 0
@@ -131,6 +141,9 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--length", type=int, help="trajectory length")
     ex.add_argument("--steps", type=int, default=30_000, help="SAC training steps (continuous)")
     ex.add_argument("--seed", type=int, default=0)
+    ex.add_argument("--eval-every", type=int, default=1000,
+                    help="SAC steps between checkpoints (continuous)")
+    add_flags(ex, ExpertSettings)
     ex.set_defaults(func=_experts)
 
     ins = sub.add_parser("inspect", help="print a shard's summary or its error")

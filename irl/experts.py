@@ -80,7 +80,7 @@ def continuous_expert_shards(env_id: str, out_dir: Path, steps: int = 30_000,
 
     from fmlirl.common.tensors import save_tensors
     from fmlirl.irl.continuous import random_policy_return
-    from fmlirl.irl.sac import SAC, SACConfig, train_sac
+    from fmlirl.irl.sac import SAC, SACConfig, evaluate, train_sac
 
     config = sac_config or SACConfig()
     checkpoints: dict[int, dict[str, torch.Tensor]] = {}
@@ -91,8 +91,14 @@ def continuous_expert_shards(env_id: str, out_dir: Path, steps: int = 30_000,
 
     sac, history = train_sac(env_id, steps, config, seed, eval_every=eval_every,
                              eval_episodes=5, callback=keep)
-    random_return = random_policy_return(env_id, episodes=10, seed=seed)
-    best = max(history, key=lambda h: h[1])
+    # The training curve's 5-episode scores are noisy; score every checkpoint again on 20
+    # fresh episodes before choosing levels, so that the levels come out in order.
+    scores: list[tuple[int, float]] = []
+    for step, state in sorted(checkpoints.items()):
+        sac.load_actor(state)
+        scores.append((step, float(np.mean(evaluate(env_id, sac, 20, seed + 50_000)))))
+    random_return = random_policy_return(env_id, episodes=20, seed=seed)
+    best = max(scores, key=lambda h: h[1])
     scale = best[1] - random_return
     ckpt_dir = out_dir / "checkpoints"
     paths = []
@@ -100,7 +106,7 @@ def continuous_expert_shards(env_id: str, out_dir: Path, steps: int = 30_000,
     spec_len = env.spec.max_episode_steps if env.spec is not None else None
     max_len = length or int(spec_len or 1000)
     for i, (name, frac) in enumerate(CONTINUOUS_LEVELS):
-        step, score = min(history, key=lambda h: abs(h[1] - (random_return + frac * scale)))
+        step, score = min(scores, key=lambda h: abs(h[1] - (random_return + frac * scale)))
         sac.load_actor(checkpoints[step])
         save_tensors(ckpt_dir / f"{i}_{name}_step{step}.safetensors", checkpoints[step],
                      {"env_id": env_id, "step": str(step), "eval_return": f"{score:.3f}"})
@@ -119,7 +125,8 @@ def continuous_expert_shards(env_id: str, out_dir: Path, steps: int = 30_000,
         paths.append(path)
     env.close()
     (out_dir / "experts.json").write_text(json.dumps(
-        [_meta(p) for p in paths] + [{"training_curve": history}], indent=2) + "\n")
+        [*(_meta(p) for p in paths), {"training_curve": history, "checkpoint_scores": scores}],
+        indent=2) + "\n")
     return paths
 
 
