@@ -46,7 +46,7 @@ class RewardNet(nn.Module):
 class ContinuousLearner:
     """One client's state: SAC (actor, twin critic, targets, buffer), reward net, environments."""
 
-    group_names = ("reward", "critic", "actor")
+    group_names: tuple[str, ...] = ("reward", "critic", "actor")
 
     def __init__(self, env_id: str, shards: Sequence[Shard], config: LearnerConfig,
                  seed: int) -> None:

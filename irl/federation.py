@@ -83,13 +83,15 @@ class _FiniteDiagnostics:
         self.weights = client_weights(spec.weighting, [j.num_demos for j in self.judges])
 
     def __call__(self, learners: Sequence[Learner]) -> dict[str, float]:
-        fl = [lr for lr in learners if isinstance(lr, type(self.judges[0]))]
+        from fmlirl.irl.finite import FiniteLearner
+
+        fl = [lr for lr in learners if isinstance(lr, FiniteLearner)]
         w, judges = self.weights, self.judges
         norms = []
         for lr in fl:
             pi_theta = lr.soft_optimal_policy()
-            grad = sum(wi * j.likelihood_gradient(lr.theta, pi_theta)
-                       for wi, j in zip(w, judges, strict=True))
+            grad = np.sum([wi * j.likelihood_gradient(lr.theta, pi_theta)
+                           for wi, j in zip(w, judges, strict=True)], axis=0)
             norms.append(float(np.linalg.norm(grad)))
         return {"fed/grad_L_norm": float(np.mean(norms)),
                 "fed/log_policy_distance": float(np.mean([lr.log_policy_distance()

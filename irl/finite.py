@@ -36,7 +36,7 @@ def finite_spec(mdp: FiniteMDP) -> SpaceSpec:
 class FiniteLearner:
     """One client's F-ML-IRL state on a finite MDP: theta, the soft Q-function, its policy."""
 
-    group_names = ("reward", "critic")
+    group_names: tuple[str, ...] = ("reward", "critic")
 
     def __init__(self, env_id: str, shards: Sequence[Shard], config: FiniteConfig,
                  seed: int) -> None:

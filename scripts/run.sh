@@ -25,6 +25,25 @@ bootstrap() {
     echo "$want" > "$stamp"
 }
 
+typecheck() {
+    # mypy cannot follow the editable install's package-dir mapping (it would see every
+    # fmlirl.* import as Any): give it a tree of links laid out as the installed package.
+    local tree=build/typecheck
+    rm -rf "$tree"
+    "$PY" - "$tree" <<'PYEOF'
+import os, pathlib, sys, tomllib
+tree = pathlib.Path(sys.argv[1])
+dirs = tomllib.loads(pathlib.Path("pyproject.toml").read_text())["tool"]["setuptools"]["package-dir"]
+for pkg, src in sorted(dirs.items(), key=lambda kv: kv[0].count(".")):
+    dest = tree.joinpath(*pkg.split("."))
+    dest.mkdir(parents=True, exist_ok=True)
+    for f in pathlib.Path(src).iterdir():
+        if f.suffix in (".py", ".pyi") or f.name == "py.typed":
+            (dest / f.name).symlink_to(os.path.relpath(f.resolve(), dest))
+PYEOF
+    (cd "$tree" && "../../$VENV/bin/mypy" --config-file ../../pyproject.toml -p fmlirl)
+}
+
 check_wheel() {
     # The package-dir mapping only works for listed packages: build the wheel and check that it
     # holds every module of the source tree.
@@ -62,8 +81,9 @@ case "$cmd" in
     test)
         bootstrap
         "$VENV/bin/ruff" check .
-        "$VENV/bin/mypy" common irl cli fmlirl
+        typecheck
         check_wheel
+        bash scripts/check_proto.sh
         exec "$PY" -m pytest "$@"
         ;;
     fml)
