@@ -40,6 +40,8 @@ class SimulateSettings(LearnerConfig):
     eval_every: int = Field(1, ge=1, description="evaluate the true return every this many "
                             "rounds")
     out: str = Field("", description="run directory; default runs/<env>-<aggregate>-s<seed>")
+    threads: int = Field(1, ge=1, description="torch intra-op threads (small nets run fastest "
+                         "on one; the clients of a simulation share the cores anyway)")
 
 
 class ExpertSettings(BaseModel):
@@ -58,6 +60,9 @@ def _simulate(args: argparse.Namespace) -> int:
     from fmlirl.irl.learner import space_spec
 
     settings = load_settings(SimulateSettings, args, args.config)
+    import torch
+
+    torch.set_num_threads(settings.threads)
     shard_paths = [Path(p) for p in (args.shards or settings.shards)]
     if not shard_paths:
         shard_paths = sorted(data_dir(settings.env).glob("*.npz"))
