@@ -49,7 +49,7 @@ class ContinuousLearner:
     group_names: tuple[str, ...] = ("reward", "critic", "actor")
 
     def __init__(self, env_id: str, shards: Sequence[Shard], config: LearnerConfig,
-                 seed: int) -> None:
+                 seed: int, init_seed: int | None = None) -> None:
         self.env_id, self.config, self.seed = env_id, config, seed
         cfg = config.irl
         self.env = gym.make(env_id)
@@ -59,10 +59,16 @@ class ContinuousLearner:
         self.obs_dim = int(np.prod(obs_space.shape))
         self.act_dim = int(np.prod(act_space.shape))
         self.sac = SAC(self.obs_dim, self.act_dim, act_space.low, act_space.high, config.sac, seed)
+        init_seed = seed if init_seed is None else init_seed
+        if init_seed != seed:  # common initial networks, own noise generator
+            init = SAC(self.obs_dim, self.act_dim, act_space.low, act_space.high, config.sac,
+                       init_seed)
+            self.sac.load_actor(init.actor_state())
+            self.sac.load_critic(init.critic_state())
         self.buffer = ReplayBuffer(self.obs_dim, self.act_dim, config.sac.buffer_size)
         in_dim = self.obs_dim + (self.act_dim if cfg.reward_input == "sa" else 0)
         with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed + 7919)
+            torch.manual_seed(init_seed + 7919)
             self.reward_net = RewardNet(in_dim, cfg.reward_hidden, cfg.reward_clamp)
         self.reward_opt = torch.optim.Adam(self.reward_net.parameters(), lr=cfg.reward_lr,
                                            weight_decay=cfg.reward_weight_decay)

@@ -48,9 +48,13 @@ def client_seed(seed: int, client: int) -> int:
 
 
 def build_learners(spec: RunSpec) -> list[Learner]:
+    """One learner per shard (all pooled for ``centralized``), each with its own seed and the
+    run's common initialisation."""
     if spec.aggregate is AggregateMode.CENTRALIZED:
-        return [make_learner(spec.env_id, list(spec.shards), spec.learner, client_seed(spec.seed, 0))]
-    return [make_learner(spec.env_id, [s], spec.learner, client_seed(spec.seed, i))
+        return [make_learner(spec.env_id, list(spec.shards), spec.learner,
+                             client_seed(spec.seed, 0), init_seed=spec.seed)]
+    return [make_learner(spec.env_id, [s], spec.learner, client_seed(spec.seed, i),
+                         init_seed=spec.seed)
             for i, s in enumerate(spec.shards)]
 
 

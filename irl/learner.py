@@ -85,12 +85,19 @@ def space_spec(env_id: str) -> SpaceSpec:
 
 
 def make_learner(env_id: str, shards: Sequence[Shard], config: LearnerConfig,
-                 seed: int) -> Learner:
-    """A learner for ``env_id`` on ``shards`` (several shards = their pooled demonstrations)."""
+                 seed: int, init_seed: int | None = None) -> Learner:
+    """A learner for ``env_id`` on ``shards`` (several shards = their pooled demonstrations).
+
+    ``seed`` drives the client's environments and sampling; ``init_seed`` (default: ``seed``)
+    its initial parameters. A federation gives every client the same ``init_seed``: averaging
+    networks only makes sense from a common initialisation (as in FedAvg), while every client
+    keeps its own environment seed.
+    """
     if is_finite(env_id):
         from fmlirl.irl.finite import FiniteLearner
 
-        return FiniteLearner(env_id, shards, config.finite, seed)
+        return FiniteLearner(env_id, shards, config.finite, seed)  # starts at theta = 0, Q = 0
     from fmlirl.irl.continuous import ContinuousLearner
 
-    return ContinuousLearner(env_id, shards, config, seed)
+    return ContinuousLearner(env_id, shards, config, seed,
+                             init_seed=seed if init_seed is None else init_seed)

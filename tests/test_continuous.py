@@ -89,3 +89,16 @@ def test_simulate_writes_the_run_directory(tmp_path: Path) -> None:
     assert len(summary["true_return_per_client"]) == 2
     assert summary["true_return_per_client"][0] == summary["true_return_per_client"][1]
     assert summary["env_steps"] == 2 * 2 * (120 + 2 * 50)
+
+
+def test_federation_clients_share_their_initialisation() -> None:
+    from fmlirl.irl.federation import build_learners
+
+    spec = RunSpec("Pendulum-v1", [fake_shard(0), fake_shard(1)], 1, 1, AggregateMode.DUAL,
+                   seed=3, learner=TINY)
+    a, b = build_learners(spec)
+    for name, g in a.get_groups().items():
+        for k, v in g.items():
+            torch.testing.assert_close(v, b.get_groups()[name][k], rtol=0, atol=0)
+    # ... but not their noise: the first local steps differ.
+    assert a.local_step() != b.local_step()
