@@ -25,10 +25,11 @@ from fmlirl.irl.learner import space_spec
 MODES = ("centralized", "dual", "q_only", "reward_only", "none")
 
 # Pendulum-v1 at a CPU budget: small SAC nets learn this task fastest here; one local step is
-# 1,000 SAC steps plus 10 agent trajectories.
-PENDULUM_ROUNDS, PENDULUM_T = 8, 5
+# 500 SAC steps plus 5 agent trajectories, and the reward moves at lr 1e-3 (the reference's 1e-4
+# is sized for hundreds of iterations; this run has 80 reward steps).
+PENDULUM_ROUNDS, PENDULUM_T = 16, 5
 PENDULUM_LEARNER = LearnerConfig.model_validate({
-    "irl": {"env_steps": 1000, "agent_trajectories": 10, "eval_episodes": 5},
+    "irl": {"env_steps": 500, "agent_trajectories": 5, "reward_lr": 1e-3, "eval_episodes": 5},
     "sac": {"hidden": (64, 64), "batch_size": 100, "start_steps": 1000},
 })
 
@@ -123,6 +124,9 @@ def main(argv: list[str] | None = None, which: str = "finite") -> int:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2] if which == "finite" else [0])
     p.add_argument("--rounds", type=int, default=None)
     args = p.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)  # small nets: one thread is fastest, and it avoids oversubscription
     docs = Path(args.docs)
     docs.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
