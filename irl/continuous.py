@@ -199,7 +199,7 @@ class ContinuousLearner:
         return {"eval/true_return": float(np.mean(returns)),
                 "eval/true_return_std": float(np.std(returns))}
 
-    def random_return(self, episodes: int = 10) -> float:
+    def random_return(self, episodes: int = 30) -> float:
         return random_policy_return(self.env_id, episodes, EVAL_SEED)
 
     def reward_state(self) -> dict[str, Tensor]:
