@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n fmlirl/proto/v1/federation.proto\x12\tfmlirl.v1\"B\n\x06Tensor\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05\x64type\x18\x02 \x01(\t\x12\r\n\x05shape\x18\x03 \x03(\x03\x12\x0c\n\x04\x64\x61ta\x18\x04 \x01(\x0c\"9\n\x05Group\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\"\n\x07tensors\x18\x02 \x03(\x0b\x32\x11.fmlirl.v1.Tensor\",\n\x08GroupSet\x12 \n\x06groups\x18\x01 \x03(\x0b\x32\x10.fmlirl.v1.Group\"^\n\x0cPayloadChunk\x12\r\n\x05index\x18\x01 \x01(\r\x12\r\n\x05total\x18\x02 \x01(\r\x12\x12\n\ntotal_size\x18\x03 \x01(\x04\x12\x0e\n\x06sha256\x18\x04 \x01(\x0c\x12\x0c\n\x04\x64\x61ta\x18\x05 \x01(\x0c\";\n\tSpaceSpec\x12\x0c\n\x04kind\x18\x01 \x01(\t\x12\x0f\n\x07obs_dim\x18\x02 \x01(\r\x12\x0f\n\x07\x61\x63t_dim\x18\x03 \x01(\r\"\x1c\n\x0b\x43redentials\x12\r\n\x05token\x18\x01 \x01(\t\"\x99\x02\n\x0bJoinRequest\x12\x11\n\tclient_id\x18\x01 \x01(\t\x12\x18\n\x10protocol_version\x18\x02 \x01(\r\x12\x12\n\nshard_size\x18\x03 \x01(\x04\x12\x0e\n\x06\x65nv_id\x18\x04 \x01(\t\x12#\n\x05space\x18\x05 \x01(\x0b\x32\x14.fmlirl.v1.SpaceSpec\x12+\n\x0b\x63redentials\x18\x06 \x01(\x0b\x32\x16.fmlirl.v1.Credentials\x12\x36\n\x08metadata\x18\x07 \x03(\x0b\x32$.fmlirl.v1.JoinRequest.MetadataEntry\x1a/\n\rMetadataEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\"\xd0\x01\n\tJoinReply\x12\x10\n\x08\x61\x63\x63\x65pted\x18\x01 \x01(\x08\x12\x12\n\nsession_id\x18\x02 \x01(\t\x12\x15\n\rcurrent_round\x18\x03 \x01(\x04\x12\x13\n\x0blocal_steps\x18\x04 \x01(\r\x12\x0e\n\x06groups\x18\x05 \x03(\t\x12\x1f\n\x17server_protocol_version\x18\x06 \x01(\r\x12\x0e\n\x06reason\x18\x07 \x01(\t\x12\x12\n\nchunk_size\x18\x08 \x01(\r\x12\x1c\n\x14heartbeat_interval_s\x18\t \x01(\x01\"c\n\x10WaitRoundRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\r\n\x05round\x18\x02 \x01(\x04\x12\x13\n\x0b\x63hunk_index\x18\x03 \x01(\r\x12\x17\n\x0fwait_timeout_ms\x18\x04 \x01(\r\"\x99\x01\n\nRoundChunk\x12\r\n\x05ready\x18\x01 \x01(\x08\x12\r\n\x05round\x18\x02 \x01(\x04\x12\x13\n\x0blocal_steps\x18\x03 \x01(\r\x12\x10\n\x08\x66inished\x18\x04 \x01(\x08\x12\x0e\n\x06groups\x18\x05 \x03(\t\x12&\n\x05\x63hunk\x18\x06 \x01(\x0b\x32\x17.fmlirl.v1.PayloadChunk\x12\x0e\n\x06reason\x18\x07 \x01(\t\"\xe6\x01\n\x0bUpdateChunk\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\r\n\x05round\x18\x02 \x01(\x04\x12\r\n\x05nonce\x18\x03 \x01(\t\x12&\n\x05\x63hunk\x18\x04 \x01(\x0b\x32\x17.fmlirl.v1.PayloadChunk\x12\x34\n\x07metrics\x18\x05 \x03(\x0b\x32#.fmlirl.v1.UpdateChunk.MetricsEntry\x12\x17\n\x0fnum_local_steps\x18\x06 \x01(\x04\x1a.\n\x0cMetricsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"l\n\tPushReply\x12\x10\n\x08\x61\x63\x63\x65pted\x18\x01 \x01(\x08\x12\x0e\n\x06reason\x18\x02 \x01(\t\x12\x18\n\x10next_chunk_index\x18\x03 \x01(\r\x12\x10\n\x08\x63omplete\x18\x04 \x01(\x08\x12\x11\n\tduplicate\x18\x05 \x01(\x08\"\xdc\x01\n\x10HeartbeatRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\r\n\x05round\x18\x02 \x01(\x04\x12\x12\n\nlocal_step\x18\x03 \x01(\r\x12\x13\n\x0blocal_steps\x18\x04 \x01(\r\x12\x11\n\tenv_steps\x18\x05 \x01(\x04\x12\x39\n\x07metrics\x18\x06 \x03(\x0b\x32(.fmlirl.v1.HeartbeatRequest.MetricsEntry\x1a.\n\x0cMetricsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"e\n\x0eHeartbeatReply\x12\n\n\x02ok\x18\x01 \x01(\x08\x12\x15\n\rcurrent_round\x18\x02 \x01(\x04\x12\x10\n\x08\x66inished\x18\x03 \x01(\x08\x12\x0e\n\x06rejoin\x18\x04 \x01(\x08\x12\x0e\n\x06reason\x18\x05 \x01(\t\"2\n\x0cLeaveRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x0e\n\x06reason\x18\x02 \x01(\t\"\x18\n\nLeaveReply\x12\n\n\x02ok\x18\x01 \x01(\x08\x32\xbd\x02\n\nFederation\x12\x34\n\x04Join\x12\x16.fmlirl.v1.JoinRequest\x1a\x14.fmlirl.v1.JoinReply\x12?\n\tWaitRound\x12\x1b.fmlirl.v1.WaitRoundRequest\x1a\x15.fmlirl.v1.RoundChunk\x12:\n\nPushUpdate\x12\x16.fmlirl.v1.UpdateChunk\x1a\x14.fmlirl.v1.PushReply\x12\x43\n\tHeartbeat\x12\x1b.fmlirl.v1.HeartbeatRequest\x1a\x19.fmlirl.v1.HeartbeatReply\x12\x37\n\x05Leave\x12\x17.fmlirl.v1.LeaveRequest\x1a\x15.fmlirl.v1.LeaveReplyb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n fmlirl/proto/v1/federation.proto\x12\tfmlirl.v1\"B\n\x06Tensor\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05\x64type\x18\x02 \x01(\t\x12\r\n\x05shape\x18\x03 \x03(\x03\x12\x0c\n\x04\x64\x61ta\x18\x04 \x01(\x0c\"9\n\x05Group\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\"\n\x07tensors\x18\x02 \x03(\x0b\x32\x11.fmlirl.v1.Tensor\",\n\x08GroupSet\x12 \n\x06groups\x18\x01 \x03(\x0b\x32\x10.fmlirl.v1.Group\"^\n\x0cPayloadChunk\x12\r\n\x05index\x18\x01 \x01(\r\x12\r\n\x05total\x18\x02 \x01(\r\x12\x12\n\ntotal_size\x18\x03 \x01(\x04\x12\x0e\n\x06sha256\x18\x04 \x01(\x0c\x12\x0c\n\x04\x64\x61ta\x18\x05 \x01(\x0c\";\n\tSpaceSpec\x12\x0c\n\x04kind\x18\x01 \x01(\t\x12\x0f\n\x07obs_dim\x18\x02 \x01(\r\x12\x0f\n\x07\x61\x63t_dim\x18\x03 \x01(\r\"\x1c\n\x0b\x43redentials\x12\r\n\x05token\x18\x01 \x01(\t\"\xf9\x02\n\x0bJoinRequest\x12\x11\n\tclient_id\x18\x01 \x01(\t\x12\x18\n\x10protocol_version\x18\x02 \x01(\r\x12\x12\n\nshard_size\x18\x03 \x01(\x04\x12\x0e\n\x06\x65nv_id\x18\x04 \x01(\t\x12#\n\x05space\x18\x05 \x01(\x0b\x32\x14.fmlirl.v1.SpaceSpec\x12+\n\x0b\x63redentials\x18\x06 \x01(\x0b\x32\x16.fmlirl.v1.Credentials\x12\x36\n\x08metadata\x18\x07 \x03(\x0b\x32$.fmlirl.v1.JoinRequest.MetadataEntry\x12\x1c\n\x0frequested_index\x18\x08 \x01(\rH\x00\x88\x01\x01\x12\x1a\n\rexpert_return\x18\t \x01(\x01H\x01\x88\x01\x01\x1a/\n\rMetadataEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\x42\x12\n\x10_requested_indexB\x10\n\x0e_expert_return\"\xb4\x02\n\tJoinReply\x12\x10\n\x08\x61\x63\x63\x65pted\x18\x01 \x01(\x08\x12\x12\n\nsession_id\x18\x02 \x01(\t\x12\x15\n\rcurrent_round\x18\x03 \x01(\x04\x12\x13\n\x0blocal_steps\x18\x04 \x01(\r\x12\x0e\n\x06groups\x18\x05 \x03(\t\x12\x1f\n\x17server_protocol_version\x18\x06 \x01(\r\x12\x0e\n\x06reason\x18\x07 \x01(\t\x12\x12\n\nchunk_size\x18\x08 \x01(\r\x12\x1c\n\x14heartbeat_interval_s\x18\t \x01(\x01\x12\x1b\n\x13learner_config_json\x18\n \x01(\t\x12\x0c\n\x04seed\x18\x0b \x01(\x04\x12\x14\n\x0c\x63lient_index\x18\x0c \x01(\r\x12\x0e\n\x06\x65nv_id\x18\r \x01(\t\x12\x11\n\taggregate\x18\x0e \x01(\t\"c\n\x10WaitRoundRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\r\n\x05round\x18\x02 \x01(\x04\x12\x13\n\x0b\x63hunk_index\x18\x03 \x01(\r\x12\x17\n\x0fwait_timeout_ms\x18\x04 \x01(\r\"\xbd\x01\n\nRoundChunk\x12\r\n\x05ready\x18\x01 \x01(\x08\x12\r\n\x05round\x18\x02 \x01(\x04\x12\x13\n\x0blocal_steps\x18\x03 \x01(\r\x12\x10\n\x08\x66inished\x18\x04 \x01(\x08\x12\x0e\n\x06groups\x18\x05 \x03(\t\x12&\n\x05\x63hunk\x18\x06 \x01(\x0b\x32\x17.fmlirl.v1.PayloadChunk\x12\x0e\n\x06reason\x18\x07 \x01(\t\x12\x10\n\x08selected\x18\x08 \x01(\x08\x12\x10\n\x08\x65valuate\x18\t \x01(\x08\"\xe6\x01\n\x0bUpdateChunk\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\r\n\x05round\x18\x02 \x01(\x04\x12\r\n\x05nonce\x18\x03 \x01(\t\x12&\n\x05\x63hunk\x18\x04 \x01(\x0b\x32\x17.fmlirl.v1.PayloadChunk\x12\x34\n\x07metrics\x18\x05 \x03(\x0b\x32#.fmlirl.v1.UpdateChunk.MetricsEntry\x12\x17\n\x0fnum_local_steps\x18\x06 \x01(\x04\x1a.\n\x0cMetricsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"l\n\tPushReply\x12\x10\n\x08\x61\x63\x63\x65pted\x18\x01 \x01(\x08\x12\x0e\n\x06reason\x18\x02 \x01(\t\x12\x18\n\x10next_chunk_index\x18\x03 \x01(\r\x12\x10\n\x08\x63omplete\x18\x04 \x01(\x08\x12\x11\n\tduplicate\x18\x05 \x01(\x08\"\xf0\x01\n\x10HeartbeatRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\r\n\x05round\x18\x02 \x01(\x04\x12\x12\n\nlocal_step\x18\x03 \x01(\r\x12\x13\n\x0blocal_steps\x18\x04 \x01(\r\x12\x11\n\tenv_steps\x18\x05 \x01(\x04\x12\x39\n\x07metrics\x18\x06 \x03(\x0b\x32(.fmlirl.v1.HeartbeatRequest.MetricsEntry\x12\x12\n\neval_round\x18\x07 \x01(\x04\x1a.\n\x0cMetricsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"e\n\x0eHeartbeatReply\x12\n\n\x02ok\x18\x01 \x01(\x08\x12\x15\n\rcurrent_round\x18\x02 \x01(\x04\x12\x10\n\x08\x66inished\x18\x03 \x01(\x08\x12\x0e\n\x06rejoin\x18\x04 \x01(\x08\x12\x0e\n\x06reason\x18\x05 \x01(\t\"2\n\x0cLeaveRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x0e\n\x06reason\x18\x02 \x01(\t\"\x18\n\nLeaveReply\x12\n\n\x02ok\x18\x01 \x01(\x08\x32\xbd\x02\n\nFederation\x12\x34\n\x04Join\x12\x16.fmlirl.v1.JoinRequest\x1a\x14.fmlirl.v1.JoinReply\x12?\n\tWaitRound\x12\x1b.fmlirl.v1.WaitRoundRequest\x1a\x15.fmlirl.v1.RoundChunk\x12:\n\nPushUpdate\x12\x16.fmlirl.v1.UpdateChunk\x1a\x14.fmlirl.v1.PushReply\x12\x43\n\tHeartbeat\x12\x1b.fmlirl.v1.HeartbeatRequest\x1a\x19.fmlirl.v1.HeartbeatReply\x12\x37\n\x05Leave\x12\x17.fmlirl.v1.LeaveRequest\x1a\x15.fmlirl.v1.LeaveReplyb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -50,31 +50,31 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_CREDENTIALS']._serialized_start=377
   _globals['_CREDENTIALS']._serialized_end=405
   _globals['_JOINREQUEST']._serialized_start=408
-  _globals['_JOINREQUEST']._serialized_end=689
-  _globals['_JOINREQUEST_METADATAENTRY']._serialized_start=642
-  _globals['_JOINREQUEST_METADATAENTRY']._serialized_end=689
-  _globals['_JOINREPLY']._serialized_start=692
-  _globals['_JOINREPLY']._serialized_end=900
-  _globals['_WAITROUNDREQUEST']._serialized_start=902
-  _globals['_WAITROUNDREQUEST']._serialized_end=1001
-  _globals['_ROUNDCHUNK']._serialized_start=1004
-  _globals['_ROUNDCHUNK']._serialized_end=1157
-  _globals['_UPDATECHUNK']._serialized_start=1160
-  _globals['_UPDATECHUNK']._serialized_end=1390
-  _globals['_UPDATECHUNK_METRICSENTRY']._serialized_start=1344
-  _globals['_UPDATECHUNK_METRICSENTRY']._serialized_end=1390
-  _globals['_PUSHREPLY']._serialized_start=1392
-  _globals['_PUSHREPLY']._serialized_end=1500
-  _globals['_HEARTBEATREQUEST']._serialized_start=1503
-  _globals['_HEARTBEATREQUEST']._serialized_end=1723
-  _globals['_HEARTBEATREQUEST_METRICSENTRY']._serialized_start=1344
-  _globals['_HEARTBEATREQUEST_METRICSENTRY']._serialized_end=1390
-  _globals['_HEARTBEATREPLY']._serialized_start=1725
-  _globals['_HEARTBEATREPLY']._serialized_end=1826
-  _globals['_LEAVEREQUEST']._serialized_start=1828
-  _globals['_LEAVEREQUEST']._serialized_end=1878
-  _globals['_LEAVEREPLY']._serialized_start=1880
-  _globals['_LEAVEREPLY']._serialized_end=1904
-  _globals['_FEDERATION']._serialized_start=1907
-  _globals['_FEDERATION']._serialized_end=2224
+  _globals['_JOINREQUEST']._serialized_end=785
+  _globals['_JOINREQUEST_METADATAENTRY']._serialized_start=700
+  _globals['_JOINREQUEST_METADATAENTRY']._serialized_end=747
+  _globals['_JOINREPLY']._serialized_start=788
+  _globals['_JOINREPLY']._serialized_end=1096
+  _globals['_WAITROUNDREQUEST']._serialized_start=1098
+  _globals['_WAITROUNDREQUEST']._serialized_end=1197
+  _globals['_ROUNDCHUNK']._serialized_start=1200
+  _globals['_ROUNDCHUNK']._serialized_end=1389
+  _globals['_UPDATECHUNK']._serialized_start=1392
+  _globals['_UPDATECHUNK']._serialized_end=1622
+  _globals['_UPDATECHUNK_METRICSENTRY']._serialized_start=1576
+  _globals['_UPDATECHUNK_METRICSENTRY']._serialized_end=1622
+  _globals['_PUSHREPLY']._serialized_start=1624
+  _globals['_PUSHREPLY']._serialized_end=1732
+  _globals['_HEARTBEATREQUEST']._serialized_start=1735
+  _globals['_HEARTBEATREQUEST']._serialized_end=1975
+  _globals['_HEARTBEATREQUEST_METRICSENTRY']._serialized_start=1576
+  _globals['_HEARTBEATREQUEST_METRICSENTRY']._serialized_end=1622
+  _globals['_HEARTBEATREPLY']._serialized_start=1977
+  _globals['_HEARTBEATREPLY']._serialized_end=2078
+  _globals['_LEAVEREQUEST']._serialized_start=2080
+  _globals['_LEAVEREQUEST']._serialized_end=2130
+  _globals['_LEAVEREPLY']._serialized_start=2132
+  _globals['_LEAVEREPLY']._serialized_end=2156
+  _globals['_FEDERATION']._serialized_start=2159
+  _globals['_FEDERATION']._serialized_end=2476
 # @@protoc_insertion_point(module_scope)

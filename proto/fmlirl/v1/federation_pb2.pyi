@@ -63,7 +63,7 @@ class Credentials(_message.Message):
     def __init__(self, token: _Optional[str] = ...) -> None: ...
 
 class JoinRequest(_message.Message):
-    __slots__ = ("client_id", "protocol_version", "shard_size", "env_id", "space", "credentials", "metadata")
+    __slots__ = ("client_id", "protocol_version", "shard_size", "env_id", "space", "credentials", "metadata", "requested_index", "expert_return")
     class MetadataEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -78,6 +78,8 @@ class JoinRequest(_message.Message):
     SPACE_FIELD_NUMBER: _ClassVar[int]
     CREDENTIALS_FIELD_NUMBER: _ClassVar[int]
     METADATA_FIELD_NUMBER: _ClassVar[int]
+    REQUESTED_INDEX_FIELD_NUMBER: _ClassVar[int]
+    EXPERT_RETURN_FIELD_NUMBER: _ClassVar[int]
     client_id: str
     protocol_version: int
     shard_size: int
@@ -85,10 +87,12 @@ class JoinRequest(_message.Message):
     space: SpaceSpec
     credentials: Credentials
     metadata: _containers.ScalarMap[str, str]
-    def __init__(self, client_id: _Optional[str] = ..., protocol_version: _Optional[int] = ..., shard_size: _Optional[int] = ..., env_id: _Optional[str] = ..., space: _Optional[_Union[SpaceSpec, _Mapping]] = ..., credentials: _Optional[_Union[Credentials, _Mapping]] = ..., metadata: _Optional[_Mapping[str, str]] = ...) -> None: ...
+    requested_index: int
+    expert_return: float
+    def __init__(self, client_id: _Optional[str] = ..., protocol_version: _Optional[int] = ..., shard_size: _Optional[int] = ..., env_id: _Optional[str] = ..., space: _Optional[_Union[SpaceSpec, _Mapping]] = ..., credentials: _Optional[_Union[Credentials, _Mapping]] = ..., metadata: _Optional[_Mapping[str, str]] = ..., requested_index: _Optional[int] = ..., expert_return: _Optional[float] = ...) -> None: ...
 
 class JoinReply(_message.Message):
-    __slots__ = ("accepted", "session_id", "current_round", "local_steps", "groups", "server_protocol_version", "reason", "chunk_size", "heartbeat_interval_s")
+    __slots__ = ("accepted", "session_id", "current_round", "local_steps", "groups", "server_protocol_version", "reason", "chunk_size", "heartbeat_interval_s", "learner_config_json", "seed", "client_index", "env_id", "aggregate")
     ACCEPTED_FIELD_NUMBER: _ClassVar[int]
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     CURRENT_ROUND_FIELD_NUMBER: _ClassVar[int]
@@ -98,6 +102,11 @@ class JoinReply(_message.Message):
     REASON_FIELD_NUMBER: _ClassVar[int]
     CHUNK_SIZE_FIELD_NUMBER: _ClassVar[int]
     HEARTBEAT_INTERVAL_S_FIELD_NUMBER: _ClassVar[int]
+    LEARNER_CONFIG_JSON_FIELD_NUMBER: _ClassVar[int]
+    SEED_FIELD_NUMBER: _ClassVar[int]
+    CLIENT_INDEX_FIELD_NUMBER: _ClassVar[int]
+    ENV_ID_FIELD_NUMBER: _ClassVar[int]
+    AGGREGATE_FIELD_NUMBER: _ClassVar[int]
     accepted: bool
     session_id: str
     current_round: int
@@ -107,7 +116,12 @@ class JoinReply(_message.Message):
     reason: str
     chunk_size: int
     heartbeat_interval_s: float
-    def __init__(self, accepted: _Optional[bool] = ..., session_id: _Optional[str] = ..., current_round: _Optional[int] = ..., local_steps: _Optional[int] = ..., groups: _Optional[_Iterable[str]] = ..., server_protocol_version: _Optional[int] = ..., reason: _Optional[str] = ..., chunk_size: _Optional[int] = ..., heartbeat_interval_s: _Optional[float] = ...) -> None: ...
+    learner_config_json: str
+    seed: int
+    client_index: int
+    env_id: str
+    aggregate: str
+    def __init__(self, accepted: _Optional[bool] = ..., session_id: _Optional[str] = ..., current_round: _Optional[int] = ..., local_steps: _Optional[int] = ..., groups: _Optional[_Iterable[str]] = ..., server_protocol_version: _Optional[int] = ..., reason: _Optional[str] = ..., chunk_size: _Optional[int] = ..., heartbeat_interval_s: _Optional[float] = ..., learner_config_json: _Optional[str] = ..., seed: _Optional[int] = ..., client_index: _Optional[int] = ..., env_id: _Optional[str] = ..., aggregate: _Optional[str] = ...) -> None: ...
 
 class WaitRoundRequest(_message.Message):
     __slots__ = ("session_id", "round", "chunk_index", "wait_timeout_ms")
@@ -122,7 +136,7 @@ class WaitRoundRequest(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., round: _Optional[int] = ..., chunk_index: _Optional[int] = ..., wait_timeout_ms: _Optional[int] = ...) -> None: ...
 
 class RoundChunk(_message.Message):
-    __slots__ = ("ready", "round", "local_steps", "finished", "groups", "chunk", "reason")
+    __slots__ = ("ready", "round", "local_steps", "finished", "groups", "chunk", "reason", "selected", "evaluate")
     READY_FIELD_NUMBER: _ClassVar[int]
     ROUND_FIELD_NUMBER: _ClassVar[int]
     LOCAL_STEPS_FIELD_NUMBER: _ClassVar[int]
@@ -130,6 +144,8 @@ class RoundChunk(_message.Message):
     GROUPS_FIELD_NUMBER: _ClassVar[int]
     CHUNK_FIELD_NUMBER: _ClassVar[int]
     REASON_FIELD_NUMBER: _ClassVar[int]
+    SELECTED_FIELD_NUMBER: _ClassVar[int]
+    EVALUATE_FIELD_NUMBER: _ClassVar[int]
     ready: bool
     round: int
     local_steps: int
@@ -137,7 +153,9 @@ class RoundChunk(_message.Message):
     groups: _containers.RepeatedScalarFieldContainer[str]
     chunk: PayloadChunk
     reason: str
-    def __init__(self, ready: _Optional[bool] = ..., round: _Optional[int] = ..., local_steps: _Optional[int] = ..., finished: _Optional[bool] = ..., groups: _Optional[_Iterable[str]] = ..., chunk: _Optional[_Union[PayloadChunk, _Mapping]] = ..., reason: _Optional[str] = ...) -> None: ...
+    selected: bool
+    evaluate: bool
+    def __init__(self, ready: _Optional[bool] = ..., round: _Optional[int] = ..., local_steps: _Optional[int] = ..., finished: _Optional[bool] = ..., groups: _Optional[_Iterable[str]] = ..., chunk: _Optional[_Union[PayloadChunk, _Mapping]] = ..., reason: _Optional[str] = ..., selected: _Optional[bool] = ..., evaluate: _Optional[bool] = ...) -> None: ...
 
 class UpdateChunk(_message.Message):
     __slots__ = ("session_id", "round", "nonce", "chunk", "metrics", "num_local_steps")
@@ -177,7 +195,7 @@ class PushReply(_message.Message):
     def __init__(self, accepted: _Optional[bool] = ..., reason: _Optional[str] = ..., next_chunk_index: _Optional[int] = ..., complete: _Optional[bool] = ..., duplicate: _Optional[bool] = ...) -> None: ...
 
 class HeartbeatRequest(_message.Message):
-    __slots__ = ("session_id", "round", "local_step", "local_steps", "env_steps", "metrics")
+    __slots__ = ("session_id", "round", "local_step", "local_steps", "env_steps", "metrics", "eval_round")
     class MetricsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -191,13 +209,15 @@ class HeartbeatRequest(_message.Message):
     LOCAL_STEPS_FIELD_NUMBER: _ClassVar[int]
     ENV_STEPS_FIELD_NUMBER: _ClassVar[int]
     METRICS_FIELD_NUMBER: _ClassVar[int]
+    EVAL_ROUND_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     round: int
     local_step: int
     local_steps: int
     env_steps: int
     metrics: _containers.ScalarMap[str, float]
-    def __init__(self, session_id: _Optional[str] = ..., round: _Optional[int] = ..., local_step: _Optional[int] = ..., local_steps: _Optional[int] = ..., env_steps: _Optional[int] = ..., metrics: _Optional[_Mapping[str, float]] = ...) -> None: ...
+    eval_round: int
+    def __init__(self, session_id: _Optional[str] = ..., round: _Optional[int] = ..., local_step: _Optional[int] = ..., local_steps: _Optional[int] = ..., env_steps: _Optional[int] = ..., metrics: _Optional[_Mapping[str, float]] = ..., eval_round: _Optional[int] = ...) -> None: ...
 
 class HeartbeatReply(_message.Message):
     __slots__ = ("ok", "current_round", "finished", "rejoin", "reason")

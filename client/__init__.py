@@ -1,0 +1,1 @@
+"""``fml-client``: one federation client, wrapping a learner on one private shard."""

@@ -1,0 +1,82 @@
+"""``fml-client``: take part in a federated run with one private shard.
+
+    fml-client --data shard.npz --server HOST:PORT [--env ENV] [--client-id ID] [--index I]
+               [--seed S]
+
+The shard is loaded and checked against the environment before anything is sent; a bad shard
+exits with status 2 and one line naming the file and the field. ``--env`` defaults to the
+shard's ``meta.env_id``. The server assigns every client_id a stable index i (the lowest free
+one, or ``--index``) and the client seeds its learner with ``client_seed(seed, i)``, exactly as
+client i of ``fml simulate``; a client that rejoins (after its own or the server's restart)
+keeps its index. The run seed and every learner setting come from the server (``--seed`` only
+checks it). Exit status: 0 when the run finished, 1 when the server refused us or stayed
+unreachable, 2 for a bad shard or flags.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+import sys
+
+LOG_LEVELS = ("debug", "info", "warning", "error")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="fml-client", description="F-ML-IRL federation client")
+    p.add_argument("--data", required=True, help="this client's demonstration shard (.npz)")
+    p.add_argument("--server", required=True, help="HOST:PORT of fml-server")
+    p.add_argument("--env", help="environment id (default: the shard's meta.env_id)")
+    p.add_argument("--client-id", help="stable id of this client (default: HOST-PID)")
+    p.add_argument("--index", type=int, help="ask for client index I (seed slot seed*1000+I)")
+    p.add_argument("--seed", type=int, help="expected run seed (checked against the server's)")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    p.add_argument("--give-up-s", type=float, default=120.0,
+                   help="stop retrying an unreachable server after this long")
+    p.add_argument("--log-level", default="info", choices=LOG_LEVELS)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    import torch
+
+    from fmlirl.common.logs import configure_logging
+    from fmlirl.common.shards import ShardError, load_shard
+
+    torch.set_num_threads(args.threads)
+    configure_logging(args.log_level)
+    try:
+        from fmlirl.irl.learner import space_spec
+
+        shard = load_shard(args.data)
+        env_id = args.env or shard.meta["env_id"]
+        space = space_spec(env_id)
+        shard = load_shard(args.data, space)
+    except ShardError as e:
+        print(f"fml-client: error: {e}", file=sys.stderr)
+        return 2
+    if args.index is not None and args.index < 0:
+        print("fml-client: error: --index must be >= 0", file=sys.stderr)
+        return 2
+    import grpc
+
+    from fmlirl.client.session import Backoff, ClientError, Session, run_client
+    from fmlirl.common.wire import WireError
+
+    client_id = args.client_id or f"{socket.gethostname()}-{os.getpid()}"
+    session = Session(args.server, client_id, shard, space, args.index,
+                      Backoff(give_up_s=args.give_up_s))
+    try:
+        return run_client(session, env_id, args.seed)
+    except (ClientError, WireError, grpc.RpcError) as e:
+        detail = e.details() if isinstance(e, grpc.RpcError) else str(e)
+        print(f"fml-client: error: {detail}", file=sys.stderr)
+        return 1
+    finally:
+        session.close()
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

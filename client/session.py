@@ -1,0 +1,258 @@
+"""A client's side of the protocol: calls with retries, rejoining, and the round loop.
+
+Per round: WaitRound (long poll, one chunk per call) -> ``set_groups`` (nothing in round 1: every
+client starts from its own initialisation) -> ``evaluate`` if the server asks, reported at once in
+a Heartbeat with ``eval_round`` -> T local steps with a progress Heartbeat after each -> the
+update's chunks with one nonce, retried with the same nonce. After the last round the server
+answers WaitRound with ``finished`` and the final state: the client loads it, evaluates, reports
+that (with ``final/*`` metrics) and leaves.
+"""
+
+from __future__ import annotations
+
+import random
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import partial
+from typing import TypeVar
+
+import grpc
+
+from fmlirl.common.aggregation import Groups
+from fmlirl.common.grpc_options import channel_options
+from fmlirl.common.logs import get_logger
+from fmlirl.common.shards import Shard, SpaceSpec
+from fmlirl.common.wire import (
+    PROTOCOL_VERSION,
+    GroupsSpec,
+    Reassembler,
+    WireLimits,
+    chunk_groups,
+    deserialize_groups,
+    group_spec,
+)
+from fmlirl.irl.config import LearnerConfig
+from fmlirl.irl.federation import client_seed
+from fmlirl.irl.learner import Learner, make_learner
+from fmlirl.proto.v1 import federation_pb2 as pb
+from fmlirl.proto.v1 import federation_pb2_grpc as pb_grpc
+
+T = TypeVar("T")
+RETRY = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED,
+         grpc.StatusCode.RESOURCE_EXHAUSTED, grpc.StatusCode.ABORTED)
+FINAL_REPORT_GIVE_UP_S = 10.0
+"""How long the final evaluation report is retried (the finished server lingers only briefly)."""
+log = get_logger("fmlirl.client")
+
+
+class RejoinError(Exception):
+    """The server does not know our session (it restarted, or dropped us): join again."""
+
+
+class ClientError(RuntimeError):
+    """The server refused us for good, or stayed unreachable too long."""
+
+
+@dataclass(frozen=True)
+class Backoff:
+    """Exponential backoff with full jitter."""
+
+    base_s: float = 0.2
+    cap_s: float = 5.0
+    give_up_s: float = 120.0
+
+    def delay(self, attempt: int, rng: random.Random) -> float:
+        return rng.uniform(0, min(self.cap_s, self.base_s * 2 ** attempt))
+
+
+class Session:
+    """One client process's connection to the server."""
+
+    def __init__(self, target: str, client_id: str, shard: Shard, space: SpaceSpec,
+                 index: int | None = None, backoff: Backoff | None = None,
+                 limits: WireLimits | None = None, rpc_timeout_s: float = 30.0) -> None:
+        self.target, self.client_id, self.shard, self.space = target, client_id, shard, space
+        self.requested_index = index
+        self.backoff = backoff or Backoff()
+        self.limits = limits or WireLimits()
+        self.rpc_timeout_s = rpc_timeout_s
+        self.rng = random.Random()
+        self.channel = grpc.insecure_channel(target, options=channel_options())
+        self.stub = pb_grpc.FederationStub(self.channel)
+        self.session_id = ""
+        self.join_reply = pb.JoinReply()
+
+    def close(self) -> None:
+        self.channel.close()
+
+    def call(self, fn: Callable[[], T], give_up_s: float | None = None) -> T:
+        """``fn()`` retried with backoff while the server is unreachable; NOT_FOUND -> RejoinError."""
+        give_up = self.backoff.give_up_s if give_up_s is None else give_up_s
+        start = time.monotonic()
+        attempt = 0
+        while True:
+            try:
+                return fn()
+            except grpc.RpcError as e:
+                code = e.code()
+                if code == grpc.StatusCode.NOT_FOUND:
+                    raise RejoinError(e.details()) from None
+                if code not in RETRY or time.monotonic() - start > give_up:
+                    raise
+                delay = self.backoff.delay(attempt, self.rng)
+                log.info("retry", code=code.name, delay_s=round(delay, 3))
+                time.sleep(delay)
+                attempt += 1
+
+    def join(self) -> pb.JoinReply:
+        sp = self.space
+        req = pb.JoinRequest(client_id=self.client_id, protocol_version=PROTOCOL_VERSION,
+                             shard_size=self.shard.num_trajectories, env_id=sp.env_id,
+                             space=pb.SpaceSpec(kind=sp.kind, obs_dim=sp.obs_dim, act_dim=sp.act_dim))
+        if self.requested_index is not None:
+            req.requested_index = self.requested_index
+        mean_return = self.shard.meta.get("mean_return")
+        if isinstance(mean_return, int | float):
+            req.expert_return = float(mean_return)
+        reply = self.call(lambda: self.stub.Join(req, timeout=self.rpc_timeout_s))
+        self.session_id = reply.session_id
+        self.requested_index = reply.client_index  # a rejoin keeps the same seed slot
+        self.join_reply = reply
+        log.info("joined", client_id=self.client_id, index=reply.client_index,
+                 round=reply.current_round)
+        return reply
+
+    def fetch(self, round_: int, spec: GroupsSpec | None,
+              wait_ms: int = 5000) -> tuple[pb.RoundChunk, Groups]:
+        """The global state of round ``round_`` or later: its first chunk's header and the groups."""
+        while True:
+            asm = Reassembler(self.limits)
+            head: pb.RoundChunk | None = None
+            index, want = 0, round_
+            while True:
+                req = pb.WaitRoundRequest(session_id=self.session_id, round=want, chunk_index=index,
+                                          wait_timeout_ms=wait_ms)
+                rc: pb.RoundChunk = self.call(partial(self.stub.WaitRound, req,
+                                                      timeout=wait_ms / 1000 + 30))
+                if not rc.ready:
+                    break
+                head = head or rc
+                want = rc.round
+                if asm.add(rc.chunk):
+                    groups = deserialize_groups(asm.result(), self.limits,
+                                                spec if asm.result() else None)
+                    return head, groups
+                index = asm.next_index
+            if head is not None:
+                log.info("round moved on while fetching", reason=rc.reason)
+
+    def push(self, round_: int, groups: Groups, metrics: dict[str, float], steps: int) -> bool:
+        """Upload one update, retrying with the same nonce; False if the server refused it."""
+        chunks = chunk_groups(groups, self.join_reply.chunk_size or (1 << 20))
+        nonce = uuid.uuid4().hex
+        i = 0
+        while i < len(chunks):
+            last = i == len(chunks) - 1
+            msg = pb.UpdateChunk(session_id=self.session_id, round=round_, nonce=nonce,
+                                 chunk=chunks[i], metrics=metrics if last else {},
+                                 num_local_steps=steps if last else 0)
+            try:
+                reply: pb.PushReply = self.call(partial(self.stub.PushUpdate, msg,
+                                                        timeout=self.rpc_timeout_s))
+            except grpc.RpcError as e:
+                if e.code() in (grpc.StatusCode.FAILED_PRECONDITION,
+                                grpc.StatusCode.INVALID_ARGUMENT):
+                    log.warning("update refused", round=round_, reason=e.details())
+                    return False
+                raise
+            if reply.complete:
+                return True
+            i = reply.next_chunk_index
+        return True
+
+    def heartbeat(self, round_: int, k: int, steps: int, env_steps: int,
+                  metrics: dict[str, float] | None = None, eval_round: int = 0,
+                  give_up_s: float | None = None) -> pb.HeartbeatReply:
+        req = pb.HeartbeatRequest(session_id=self.session_id, round=round_, local_step=k,
+                                  local_steps=steps, env_steps=env_steps, metrics=metrics or {},
+                                  eval_round=eval_round)
+        return self.call(lambda: self.stub.Heartbeat(req, timeout=self.rpc_timeout_s), give_up_s)
+
+    def leave(self) -> None:
+        try:
+            self.stub.Leave(pb.LeaveRequest(session_id=self.session_id, reason="done"), timeout=5)
+        except grpc.RpcError as e:
+            log.info("leave failed", code=e.code().name)
+
+
+def run_client(session: Session, env_id: str, seed: int | None = None) -> int:
+    """Join and take part in rounds until the run is finished; returns the exit status.
+
+    ``seed``, when given, must equal the server's run seed (a guard, never an override).
+    """
+    reply = session.join()
+    if seed is not None and seed != reply.seed:
+        raise ClientError(f"the server's run seed is {reply.seed}, not {seed}")
+    index = reply.client_index
+    config = LearnerConfig.model_validate_json(reply.learner_config_json)
+    # As build_learners in simulate: own env/noise seed, the run's common initialisation.
+    learner: Learner = make_learner(env_id, [session.shard], config, client_seed(reply.seed, index),
+                                    init_seed=int(reply.seed))
+    names = list(reply.groups)
+    spec: GroupsSpec | None = group_spec(learner.get_groups(names)) if names else None
+    want = reply.current_round
+    while True:
+        try:
+            want = _one_round(session, learner, names, spec, want)
+        except RejoinError as e:
+            log.info("rejoining", reason=str(e))
+            reply = session.join()
+            if reply.client_index != index:
+                raise ClientError(f"the server moved us from index {index} to "
+                                  f"{reply.client_index}") from None
+            want = reply.current_round
+            continue
+        if want < 0:
+            return 0
+
+
+def _one_round(session: Session, learner: Learner, names: list[str],
+               spec: GroupsSpec | None, want: int) -> int:
+    """One WaitRound..push cycle; returns the next round to ask for (-1: finished)."""
+    head, groups = session.fetch(want, spec)
+    r = head.round
+    blog = log.bind(round=r, client_id=session.client_id)
+    if groups:
+        learner.set_groups(groups)
+    env_steps = int(getattr(learner, "env_steps", 0))
+    if head.evaluate or head.finished:
+        metrics = learner.evaluate()
+        if head.finished:
+            metrics["final/random_return"] = learner.random_return()
+            metrics["final/env_steps"] = float(env_steps)
+        if not head.finished:
+            session.heartbeat(r, 0, 0, env_steps, metrics, eval_round=r - 1)
+        else:  # the server may already be gone if we were slower than its grace period
+            try:
+                session.heartbeat(r, 0, 0, env_steps, metrics, eval_round=r - 1,
+                                  give_up_s=FINAL_REPORT_GIVE_UP_S)
+            except grpc.RpcError as e:
+                blog.warning("final evaluation not delivered", code=e.code().name)
+    if head.finished:
+        blog.info("run finished")
+        session.leave()
+        return -1
+    if not head.selected:
+        return r + 1
+    steps = head.local_steps
+    blog.info("training", local_steps=steps)
+    sums: dict[str, float] = {}
+    for k in range(steps):
+        for key, v in learner.local_step().items():
+            sums[key] = sums.get(key, 0.0) + v / steps
+        session.heartbeat(r, k + 1, steps, int(getattr(learner, "env_steps", 0)))
+    ok = session.push(r, learner.get_groups(names) if names else {}, sums, steps)
+    blog.info("pushed", counted=ok)
+    return r + 1

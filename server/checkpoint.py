@@ -1,0 +1,112 @@
+"""The server's durable state: one atomic checkpoint per completed round, and the run's outputs.
+
+``state.json`` names the safetensors file of the global groups (``global-rNNNN.safetensors``,
+written first), so a crash between the two writes leaves the previous checkpoint intact.
+``metrics.jsonl`` is rewritten from the checkpoint's history each time (temporary file, then
+``os.replace``), so a resumed run never duplicates or loses a line.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from fmlirl.common.aggregation import Groups
+from fmlirl.common.tensors import load_tensors, save_tensors
+
+STATE_FILE = "state.json"
+_SEP = "/"
+
+
+@dataclass
+class ClientEntry:
+    """A client of the run: its stable index (seed slot) and what it declared at join."""
+
+    client_id: str
+    index: int
+    shard_size: int
+    expert_return: float | None = None
+
+
+@dataclass
+class RunState:
+    """Everything a restarted server needs to resume after the last completed round."""
+
+    identity: dict[str, Any]
+    round_done: int = 0
+    finished: bool = False
+    roster: dict[str, ClientEntry] = field(default_factory=dict)
+    nonces: list[str] = field(default_factory=list)
+    history: list[dict[str, Any]] = field(default_factory=list)
+    pending: dict[str, Any] | None = None
+    spec: dict[str, list[list[Any]]] | None = None
+    """group -> [[tensor, dtype, shape], ...], in order; None until the first valid update."""
+    final: dict[str, dict[str, float]] = field(default_factory=dict)
+    """client index (as str) -> final/* metrics (random return, env steps)."""
+    elapsed_s: float = 0.0
+    """Wall seconds of the run up to this checkpoint, over all server starts."""
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and ``os.replace``."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _flatten(groups: Groups) -> dict[str, torch.Tensor]:
+    return {f"{g}{_SEP}{n}": t for g, ts in groups.items() for n, t in ts.items()}
+
+
+def save_checkpoint(run_dir: Path, state: RunState, global_groups: Groups) -> None:
+    """Persist ``state`` and the global groups; then refresh metrics.jsonl."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    name = f"global-r{state.round_done:04d}.safetensors"
+    save_tensors(run_dir / name, _flatten(global_groups))
+    doc = asdict(state)
+    doc["global_file"] = name
+    write_atomic(run_dir / STATE_FILE, json.dumps(doc) + "\n")
+    for old in run_dir.glob("global-r*.safetensors"):
+        if old.name != name:
+            old.unlink(missing_ok=True)
+    write_metrics(run_dir, state.history)
+
+
+def write_metrics(run_dir: Path, history: list[dict[str, Any]]) -> None:
+    """metrics.jsonl: one line per completed round, like ``fml simulate``'s."""
+    write_atomic(run_dir / "metrics.jsonl", "".join(json.dumps(row) + "\n" for row in history))
+
+
+def load_checkpoint(run_dir: Path) -> tuple[RunState, Groups] | None:
+    """The last checkpoint under ``run_dir`` (state and global groups in spec order), or None."""
+    path = run_dir / STATE_FILE
+    if not path.is_file():
+        return None
+    doc = json.loads(path.read_text())
+    flat = load_tensors(run_dir / doc.pop("global_file"))
+    doc["roster"] = {k: ClientEntry(**v) for k, v in doc["roster"].items()}
+    state = RunState(**doc)
+    groups: Groups = {}
+    for g, tensors in (state.spec or {}).items():
+        if any(f"{g}{_SEP}{n}" in flat for n, _, _ in tensors):
+            groups[g] = {n: flat[f"{g}{_SEP}{n}"] for n, _, _ in tensors}
+    return state, groups
+
+
+def write_outputs(run_dir: Path, summary: dict[str, Any], reward: dict[str, torch.Tensor] | None,
+                  metadata: dict[str, str]) -> None:
+    """summary.json and, when the run aggregates the reward, reward.safetensors."""
+    if reward is not None:
+        save_tensors(run_dir / "reward.safetensors", reward, metadata)
+    write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")

@@ -1,0 +1,385 @@
+"""The rounds of a networked run, without gRPC: joins, round state, validated streaming aggregation.
+
+Every refusal raises :class:`RefusedError` with a :class:`Code`; the gRPC servicer turns it into the
+status of the same name (``NOT_FOUND``: unknown session, join again; ``FAILED_PRECONDITION``: the
+request does not fit the run's state, e.g. a stale or future round; ``INVALID_ARGUMENT``: the
+message itself is malformed, e.g. wrong groups, shapes, dtypes or NaN). A refused update leaves
+the global model untouched. Reply objects only describe successes.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import uuid
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fmlirl.common.aggregation import AggregateMode, Groups, RunningMean, client_weights, groups_for_mode
+from fmlirl.common.logs import get_logger
+from fmlirl.common.shards import SpaceSpec
+from fmlirl.common.wire import (
+    PROTOCOL_VERSION,
+    GroupsSpec,
+    Reassembler,
+    WireError,
+    WireLimits,
+    chunk_payload,
+    group_spec,
+    serialize_groups,
+)
+from fmlirl.proto.v1 import federation_pb2 as pb
+from fmlirl.server.checkpoint import ClientEntry, RunState, load_checkpoint, save_checkpoint
+from fmlirl.server.report import finalize_row, round_row, summary_of
+from fmlirl.server.rounds import MAX_METRICS, Code, OpenRound, PushResult, RefusedError, RoundView
+from fmlirl.server.settings import ServerSettings, learner_groups, run_identity
+
+__all__ = ["Code", "Coordinator", "JoinResult", "RefusedError"]
+log = get_logger("fmlirl.server")
+
+
+@dataclass
+class Session:
+    """A live connection of a roster client (sessions do not survive a server restart)."""
+
+    session_id: str
+    client_id: str
+    index: int
+    last_seen: float
+    left: bool = False
+
+
+@dataclass(frozen=True)
+class JoinResult:
+    session_id: str
+    index: int
+    next_round: int
+
+
+class Coordinator:
+    """Owns the rounds of one run; thread-safe; :meth:`run` drives it to the end."""
+
+    def __init__(self, settings: ServerSettings, space: SpaceSpec, limits: WireLimits | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        if settings.aggregate is AggregateMode.CENTRALIZED:
+            raise ValueError("aggregate=centralized pools every shard in one learner: it is not a "
+                             "federation; run it with `fml simulate --aggregate centralized`")
+        self.settings, self.space, self.clock = settings, space, clock
+        self.limits = limits or WireLimits()
+        self.names = groups_for_mode(settings.aggregate, learner_groups(settings.env))
+        self.run_dir = Path(settings.run_dir)
+        self.cond = threading.Condition()
+        self.epoch = uuid.uuid4().hex[:8]
+        self.sessions: dict[str, Session] = {}
+        self.evals: dict[int, dict[int, dict[str, float]]] = {}
+        self.round: OpenRound | None = None
+        self._final_chunks: list[pb.PayloadChunk] | None = None
+        self.started = clock()
+        loaded = load_checkpoint(self.run_dir)
+        identity = run_identity(settings)
+        if loaded is None:
+            self.state = RunState(identity=identity)
+            self.global_groups: Groups = {}
+        else:
+            self.state, self.global_groups = loaded
+            if self.state.identity != identity:
+                diff = sorted(k for k in identity if self.state.identity.get(k) != identity[k])
+                raise ValueError(f"{self.run_dir} holds a different run: its {', '.join(diff)} "
+                                 f"differ from these settings; use another --run-dir")
+        self.training_done = self.state.round_done >= settings.rounds
+
+    # -- joins and liveness ---------------------------------------------------------------
+    def join(self, client_id: str, protocol_version: int, shard_size: int, env_id: str,
+             space: tuple[str, int, int], requested_index: int | None = None,
+             expert_return: float | None = None) -> JoinResult:
+        """Register a client (idempotent per client_id); returns its session and index."""
+        if protocol_version != PROTOCOL_VERSION:
+            raise RefusedError(Code.FAILED_PRECONDITION, f"protocol version {protocol_version}; the "
+                          f"server speaks {PROTOCOL_VERSION}")
+        if not client_id or len(client_id) > 128:
+            raise RefusedError(Code.INVALID_ARGUMENT, "client_id must have 1..128 characters")
+        if shard_size <= 0:
+            raise RefusedError(Code.INVALID_ARGUMENT, f"shard_size must be positive, got {shard_size}")
+        sp = self.space
+        if env_id != sp.env_id or space != (sp.kind, sp.obs_dim, sp.act_dim):
+            raise RefusedError(Code.FAILED_PRECONDITION, f"client has {env_id} {space}; the run is "
+                          f"{sp.env_id} {(sp.kind, sp.obs_dim, sp.act_dim)}")
+        with self.cond:
+            entry = self.state.roster.get(client_id)
+            taken = {e.index: e.client_id for e in self.state.roster.values()}
+            if entry is None:
+                if requested_index is not None and requested_index in taken:
+                    raise RefusedError(Code.FAILED_PRECONDITION, f"index {requested_index} belongs to "
+                                  f"client {taken[requested_index]!r}")
+                index = requested_index if requested_index is not None else next(
+                    i for i in range(len(taken) + 1) if i not in taken)
+                entry = ClientEntry(client_id, index, shard_size, expert_return)
+                self.state.roster[client_id] = entry
+            elif requested_index is not None and requested_index != entry.index:
+                raise RefusedError(Code.FAILED_PRECONDITION, f"client {client_id!r} has index "
+                              f"{entry.index} in this run, not {requested_index}")
+            if entry.shard_size != shard_size:
+                raise RefusedError(Code.FAILED_PRECONDITION, f"client {client_id!r} joined with "
+                              f"{entry.shard_size} demonstrations, now {shard_size}")
+            session = next((s for s in self.sessions.values()
+                            if s.client_id == client_id and not s.left), None)
+            if session is None:
+                session = Session(f"{self.epoch}-{uuid.uuid4().hex}", client_id, entry.index,
+                                  self.clock())
+                self.sessions[session.session_id] = session
+            session.last_seen = self.clock()
+            log.info("join", client_id=client_id, index=entry.index, session=session.session_id)
+            self.cond.notify_all()
+            nxt = self.round.number if self.round is not None else self.state.round_done + 1
+            return JoinResult(session.session_id, entry.index, nxt)
+
+    def _session(self, session_id: str) -> Session:
+        s = self.sessions.get(session_id)
+        if s is None or s.left:
+            raise RefusedError(Code.NOT_FOUND, f"unknown session {session_id[:40]!r}: join again")
+        s.last_seen = self.clock()
+        return s
+
+    def heartbeat(self, session_id: str, round_: int, eval_round: int,
+                  metrics: Mapping[str, float]) -> tuple[int, bool]:
+        """Liveness, progress and evaluation reports; returns (current round, finished)."""
+        if len(metrics) > MAX_METRICS:
+            raise RefusedError(Code.INVALID_ARGUMENT, f"{len(metrics)} metrics, limit {MAX_METRICS}")
+        with self.cond:
+            s = self._session(session_id)
+            log.debug("heartbeat", round=round_, client_id=s.client_id, eval_round=eval_round)
+            if eval_round > 0:
+                if eval_round > self.state.round_done:
+                    raise RefusedError(Code.FAILED_PRECONDITION, f"evaluation of round {eval_round}, "
+                                  f"which is not complete (last: {self.state.round_done})")
+                self.evals.setdefault(eval_round, {})[s.index] = {
+                    k: float(v) for k, v in metrics.items() if k.startswith("eval/")}
+            final = {k: float(v) for k, v in metrics.items() if k.startswith("final/")}
+            if final:
+                self.state.final[str(s.index)] = final
+            self.cond.notify_all()
+            return self.current_round(), self.state.finished
+
+    def leave(self, session_id: str) -> None:
+        with self.cond:
+            s = self.sessions.get(session_id)
+            if s is not None:
+                s.left = True
+                log.info("leave", client_id=s.client_id)
+            self.cond.notify_all()
+
+    def current_round(self) -> int:
+        return self.round.number if self.round is not None else self.state.round_done
+
+    def _active(self) -> list[Session]:
+        now = self.clock()
+        return [s for s in self.sessions.values()
+                if not s.left and now - s.last_seen <= self.settings.liveness_timeout_s]
+
+    # -- rounds ---------------------------------------------------------------------------
+    def _evaluate_flag(self, r: int) -> bool:
+        done = r - 1
+        return done >= 1 and (done % self.settings.eval_every == 0 or done == self.settings.rounds)
+
+    def open_round(self) -> int:
+        """Open round round_done + 1 with the current global state; returns its number."""
+        with self.cond:
+            r = self.state.round_done + 1
+            active = sorted({s.index for s in self._active()})
+            k = self.settings.clients_per_round
+            if k and k < len(active):
+                rng = np.random.default_rng([self.settings.seed, r])
+                active = sorted(int(i) for i in rng.choice(active, size=k, replace=False))
+            sizes = {e.index: e.shard_size for e in self.state.roster.values()}
+            w = client_weights(self.settings.weighting, [sizes[i] for i in active]) if active else []
+            payload = serialize_groups(self.global_groups)
+            gset = pb.GroupSet.FromString(payload)
+            now = self.clock()
+            self.round = OpenRound(r, active, dict(zip(active, w, strict=True)),
+                                chunk_payload(payload, self.settings.chunk_size),
+                                {g.name: g.ByteSize() for g in gset.groups}, now,
+                                now + self.settings.round_deadline_s,
+                                sums={g: RunningMean() for g in self.names})
+            log.info("round open", round=r, selected=active)
+            self.cond.notify_all()
+            return r
+
+    def round_complete(self) -> bool:
+        """Whether the open round has every selected update or is past its deadline."""
+        rnd = self.round
+        return rnd is not None and (len(rnd.arrived) == len(rnd.selected)
+                                    or self.clock() >= rnd.deadline)
+
+    def close_round(self) -> dict[str, Any]:
+        """Set the new global state from the arrived updates, checkpoint; returns the round's row."""
+        with self.cond:
+            rnd = self.round
+            if rnd is None:
+                raise RuntimeError("no round is open")
+            if rnd.arrived and self.names:
+                self.global_groups = {g: rnd.sums[g].result() for g in self.names}
+            missing = [i for i in rnd.selected if i not in rnd.arrived]
+            blog = log.bind(round=rnd.number)
+            if missing:
+                blog.warning("round closed with missing updates", missing=missing,
+                             arrived=sorted(rnd.arrived))
+            row = round_row(rnd.number, self.settings.local_steps, rnd.arrived, rnd.selected,
+                            missing, rnd.bytes_in,
+                            {g: b * rnd.fetches for g, b in rnd.group_bytes.items()},
+                            rnd.received, sorted(rnd.metric_keys), self.clock() - rnd.opened)
+            if self.state.pending is not None:
+                self._finalize_pending()
+            self.state.pending = row
+            self.state.round_done = rnd.number
+            self.round = None
+            self.training_done = rnd.number >= self.settings.rounds
+            self._checkpoint()
+            blog.info("round closed", updates=len(rnd.arrived))
+            self.cond.notify_all()
+            return row
+
+    def _finalize_pending(self) -> None:
+        row = self.state.pending
+        assert row is not None
+        evals = self.evals.pop(int(row["round"]), {})
+        row["wall_seconds"] = self._elapsed()
+        self.state.history.append(finalize_row(row, evals))
+        self.state.pending = None
+
+    def _elapsed(self) -> float:
+        return self.state.elapsed_s + (self.clock() - self.started)
+
+    def _checkpoint(self) -> None:
+        elapsed = self._elapsed()
+        self.state.elapsed_s, self.started = elapsed, self.clock()
+        save_checkpoint(self.run_dir, self.state, self.global_groups)
+
+    def finish(self) -> dict[str, Any]:
+        """Write the last row with its evaluations, summary.json and reward.safetensors."""
+        from fmlirl.server.checkpoint import write_outputs
+
+        with self.cond:
+            if self.state.pending is not None:
+                self._finalize_pending()
+            self.state.finished = True
+            self._checkpoint()
+            summary = summary_of(self.settings, self.state)
+            reward = self.global_groups.get("reward")
+            write_outputs(self.run_dir, summary, reward,
+                          {"env_id": self.settings.env, "aggregate": self.settings.aggregate.value})
+            log.info("run finished", true_return_mean=summary["true_return_mean"])
+            self.cond.notify_all()
+            return summary
+
+    def final_evals_in(self) -> bool:
+        """Whether every active client has reported its evaluation of the last round."""
+        got = self.evals.get(self.settings.rounds, {})
+        return all(s.index in got for s in self._active())
+
+    def run(self, stop: threading.Event | None = None, poll_s: float = 0.2) -> dict[str, Any] | None:
+        """Drive rounds until the run is finished (returns the summary) or ``stop`` is set."""
+        while stop is None or not stop.is_set():
+            with self.cond:
+                if self.state.finished:
+                    return summary_of(self.settings, self.state)
+                if self.training_done:
+                    end = self.clock() + self.settings.final_grace_s
+                    while not self.final_evals_in() and self.clock() < end:
+                        self.cond.wait(poll_s)
+                    return self.finish()
+                if self.round is None:
+                    if len({s.index for s in self._active()}) < self.settings.min_clients:
+                        self.cond.wait(poll_s)
+                        continue
+                    self.open_round()
+                while not self.round_complete():
+                    self.cond.wait(poll_s)
+                    if stop is not None and stop.is_set():
+                        return None
+                self.close_round()
+        return None
+
+    # -- serving the global state ---------------------------------------------------------
+    def wait_round(self, session_id: str, round_: int, chunk_index: int, timeout_s: float) -> RoundView:
+        """Long-poll for round ``round_`` (or a later one) and serve one chunk of its state."""
+        end = self.clock() + timeout_s
+        with self.cond:
+            s = self._session(session_id)
+            while True:
+                if self.training_done:
+                    if self._final_chunks is None:
+                        self._final_chunks = chunk_payload(serialize_groups(self.global_groups),
+                                                           self.settings.chunk_size)
+                    chunks = self._final_chunks
+                    r, finished, selected = self.settings.rounds + 1, True, False
+                    break
+                rnd = self.round
+                if rnd is not None and rnd.number >= round_:
+                    chunks, r, finished = rnd.chunks, rnd.number, False
+                    selected = s.index in rnd.selected
+                    break
+                left = end - self.clock()
+                if left <= 0:
+                    return RoundView(False, round_, reason="round not open yet")
+                self.cond.wait(min(left, 0.5))
+            if chunk_index > 0 and r != round_:
+                return RoundView(False, r, finished, reason=f"round {round_} is over; fetch "
+                                 f"round {r} from chunk 0")
+            if chunk_index >= len(chunks):
+                raise RefusedError(Code.INVALID_ARGUMENT, f"chunk {chunk_index} of {len(chunks)}")
+            if chunk_index == len(chunks) - 1 and not finished and self.round is not None:
+                self.round.fetches += 1
+            return RoundView(True, r, finished, selected, self._evaluate_flag(r), chunks[chunk_index])
+
+    # -- updates --------------------------------------------------------------------------
+    def push(self, session_id: str, round_: int, nonce: str, chunk: pb.PayloadChunk,
+             metrics: Mapping[str, float], num_local_steps: int) -> PushResult:
+        """Take one chunk of an update; on the last, validate it and fold it into the round."""
+        with self.cond:
+            s = self._session(session_id)
+            if not nonce or len(nonce) > 128:
+                raise RefusedError(Code.INVALID_ARGUMENT, "nonce must have 1..128 characters")
+            if nonce in self.state.nonces:
+                return PushResult(chunk.total, True, duplicate=True)
+            rnd = self.round
+            if rnd is None or round_ != rnd.number:
+                now = rnd.number if rnd is not None else None
+                kind = "stale" if round_ <= self.state.round_done else "future"
+                raise RefusedError(Code.FAILED_PRECONDITION, f"{kind} round {round_}: the open round "
+                              f"is {now}")
+            if s.index not in rnd.selected:
+                raise RefusedError(Code.FAILED_PRECONDITION, f"client {s.index} is not in round {round_}")
+            if s.index in rnd.arrived:
+                raise RefusedError(Code.FAILED_PRECONDITION, f"round {round_} already counted an update "
+                              f"of client {s.index}")
+            if nonce not in rnd.uploads:  # one upload in flight per client: drop an abandoned one
+                for other in [n for n, (i, _) in rnd.uploads.items() if i == s.index]:
+                    del rnd.uploads[other]
+            owner, asm = rnd.uploads.setdefault(nonce, (s.index, Reassembler(self.limits)))
+            if owner != s.index:
+                raise RefusedError(Code.INVALID_ARGUMENT, "nonce belongs to another client's upload")
+            try:
+                done = asm.add(chunk)
+            except WireError as e:
+                raise RefusedError(Code.INVALID_ARGUMENT, f"chunk {chunk.index}: {e}") from None
+            if not done:
+                return PushResult(asm.next_index, False)
+            del rnd.uploads[nonce]
+            groups = rnd.fold(s.index, asm.result(), metrics, num_local_steps, self.names,
+                              self.settings.local_steps, self._expected(), self.limits)
+            if self.state.spec is None:
+                self.state.spec = {g: [[n, d, list(sh)] for n, (d, sh) in ts.items()]
+                                   for g, ts in group_spec(groups).items()}
+            log.info("update counted", round=rnd.number, client_id=s.client_id, index=s.index)
+            self.state.nonces.append(nonce)
+            self.cond.notify_all()
+            return PushResult(asm.next_index, True)
+
+    def _expected(self) -> GroupsSpec | None:
+        if self.state.spec is None:
+            return None
+        return {g: {n: (d, tuple(sh)) for n, d, sh in ts} for g, ts in self.state.spec.items()}

@@ -1,0 +1,84 @@
+"""``fml-server``: serve one federated run until it is finished, resuming from RUN_DIR if present.
+
+    fml-server [--config run.toml] [--port 0] [--env ENV] [--rounds M] [--local-steps T]
+               [--aggregate dual|q_only|reward_only|none] [--min-clients N] [--run-dir DIR]
+               [--sac.* / --irl.* / --finite.* learner settings, as in fml simulate]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from fmlirl.common.config import ConfigError, add_flags, load_settings
+from fmlirl.common.logs import configure_logging, get_logger
+from fmlirl.server.settings import ServerSettings
+
+LINGER_S = 1.0
+"""How long the finished server keeps answering (so clients learn that the run is over)."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="fml-server", description="F-ML-IRL federation server")
+    parser.add_argument("--config", help="TOML file with the same keys as the flags")
+    add_flags(parser, ServerSettings)
+    return parser
+
+
+def serve(settings: ServerSettings) -> int:
+    """Run the federation; returns the exit status."""
+    import torch
+
+    from fmlirl.common.aggregation import AggregateMode
+    from fmlirl.irl.learner import space_spec
+    from fmlirl.server.checkpoint import write_atomic
+    from fmlirl.server.coordinator import Coordinator
+    from fmlirl.server.service import start_server
+    from fmlirl.server.settings import learner_json
+
+    torch.set_num_threads(settings.threads)
+    if settings.aggregate is AggregateMode.CENTRALIZED:
+        raise ConfigError("aggregate=centralized is not a federation (one learner on all shards "
+                          "pooled); use `fml simulate --aggregate centralized`")
+    log = get_logger("fmlirl.server")
+    try:
+        coordinator = Coordinator(settings, space_spec(settings.env))
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    if coordinator.state.finished:
+        print(f"fml-server: the run in {settings.run_dir} is already finished")
+        return 0
+    server, port, _ = start_server(coordinator, learner_json(settings), settings.host, settings.port,
+                                   settings.grpc_workers)
+    try:
+        run_dir = Path(settings.run_dir)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_atomic(run_dir / "port", f"{port}\n")
+        print(f"fml-server: listening on {settings.host}:{port}", flush=True)
+        log.info("listening", host=settings.host, port=port, resumed_after=coordinator.state.round_done)
+        summary = coordinator.run()
+        time.sleep(LINGER_S)
+        print(json.dumps({k: summary[k] for k in ("true_return_mean", "true_return_per_client",
+                                                  "random_return", "wall_seconds")} if summary
+                         else {}, indent=2))
+    finally:
+        server.stop(grace=1.0).wait(5)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        settings = load_settings(ServerSettings, args, args.config)
+        configure_logging(settings.log_level)
+        return serve(settings)
+    except (ConfigError, OSError) as e:
+        print(f"fml-server: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

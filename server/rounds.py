@@ -1,0 +1,119 @@
+"""One open round: what the coordinator replies, why it refuses, and validated folding-in.
+
+Refusals carry a :class:`Code`, the name of the gRPC status the servicer answers with.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import torch
+from google.protobuf.message import DecodeError
+
+from fmlirl.common.aggregation import Groups, RunningMean
+from fmlirl.common.wire import GroupsSpec, Reassembler, WireError, WireLimits, decode_groups
+from fmlirl.proto.v1 import federation_pb2 as pb
+
+MAX_METRICS = 128
+"""Metrics one update or heartbeat may carry."""
+
+
+class Code(StrEnum):
+    """Why a request was refused; the names of the gRPC status codes used."""
+
+    INVALID_ARGUMENT = "INVALID_ARGUMENT"
+    FAILED_PRECONDITION = "FAILED_PRECONDITION"
+    NOT_FOUND = "NOT_FOUND"
+
+
+class RefusedError(Exception):
+    """A request the coordinator will not carry out; nothing was changed."""
+
+    def __init__(self, code: Code, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+@dataclass(frozen=True)
+class RoundView:
+    """One WaitRound answer: ``chunk`` is None when not ready."""
+
+    ready: bool
+    round: int
+    finished: bool = False
+    selected: bool = False
+    evaluate: bool = False
+    chunk: pb.PayloadChunk | None = None
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class PushResult:
+    next_chunk_index: int
+    complete: bool
+    duplicate: bool = False
+
+
+@dataclass
+class OpenRound:
+    """The state of the open round: its selection, payload and the running aggregates."""
+
+    number: int
+    selected: list[int]
+    weights: dict[int, float]
+    chunks: list[pb.PayloadChunk]
+    group_bytes: dict[str, int]
+    opened: float
+    deadline: float
+    sums: dict[str, RunningMean] = field(default_factory=dict)
+    arrived: dict[int, dict[str, float]] = field(default_factory=dict)
+    bytes_in: dict[str, int] = field(default_factory=dict)
+    fetches: int = 0
+    uploads: dict[str, tuple[int, Reassembler]] = field(default_factory=dict)
+    received: dict[str, list[str]] = field(default_factory=dict)
+    metric_keys: set[str] = field(default_factory=set)
+    ints: Groups = field(default_factory=dict)
+
+    def fold(self, index: int, payload: bytes, metrics: Mapping[str, float], num_local_steps: int,
+             names: Sequence[str], local_steps: int, expected: GroupsSpec | None,
+             limits: WireLimits) -> Groups:
+        """Validate client ``index``'s complete update and add it to the round; returns its groups.
+
+        Raises :class:`RefusedError` (INVALID_ARGUMENT) and changes nothing when the update is not
+        exactly the run's groups (names, shapes, dtypes, equal integer tensors), all finite.
+        """
+        bad = Code.INVALID_ARGUMENT
+        if num_local_steps != local_steps:
+            raise RefusedError(bad, f"update after {num_local_steps} local steps; the run does "
+                               f"{local_steps}")
+        if len(metrics) > MAX_METRICS:
+            raise RefusedError(bad, f"{len(metrics)} metrics, limit {MAX_METRICS}")
+        try:
+            gset = pb.GroupSet.FromString(payload)
+        except DecodeError as e:
+            raise RefusedError(bad, f"update is not a GroupSet: {e}") from None
+        got = [g.name for g in gset.groups]
+        if sorted(got) != sorted(names):
+            raise RefusedError(bad, f"update carries groups {got}; the run aggregates {list(names)}")
+        try:
+            groups = decode_groups(gset.groups, limits, expected)
+        except WireError as e:
+            raise RefusedError(bad, str(e)) from None
+        for g, ts in groups.items():
+            for n, t in ts.items():
+                ref = self.ints.get(g, {}).get(n)
+                if not t.is_floating_point() and ref is not None and not torch.equal(t, ref):
+                    raise RefusedError(bad, f"group {g!r}, integer tensor {n!r} differs between "
+                                       "clients")
+        for g, ts in groups.items():
+            self.ints.setdefault(g, {}).update(
+                {n: t for n, t in ts.items() if not t.is_floating_point()})
+            self.sums[g].add(ts, self.weights[index])
+        self.arrived[index] = {k: float(v) for k, v in metrics.items()}
+        self.metric_keys.update(metrics)
+        for gm in gset.groups:
+            self.bytes_in[gm.name] = self.bytes_in.get(gm.name, 0) + gm.ByteSize()
+            self.received[gm.name] = [t.name for t in gm.tensors]
+        return groups

@@ -1,0 +1,74 @@
+"""Settings of ``fml-server``: the run's shape, the network, and the learner sections."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import Field
+
+from fmlirl.common.aggregation import AggregateMode, Weighting
+from fmlirl.common.wire import DEFAULT_CHUNK_SIZE
+from fmlirl.irl.config import LearnerConfig
+
+DEFAULT_ENV = "fmlirl/Gridworld-v0"
+
+
+class ServerSettings(LearnerConfig):
+    """A networked run of Algorithm 1; the learner sections mean what they mean in ``fml simulate``."""
+
+    host: str = Field("127.0.0.1", description="address to listen on")
+    port: int = Field(0, ge=0, le=65535, description="port; 0 = the OS picks (written to RUN_DIR/port)")
+    env: str = Field(DEFAULT_ENV, description="environment id every client's shard must match")
+    rounds: int = Field(40, ge=1, description="communication rounds M")
+    local_steps: int = Field(5, ge=1, description="local steps T between aggregations")
+    aggregate: AggregateMode = Field(AggregateMode.DUAL, description="which groups are averaged "
+                                     "(centralized is not a federation and is refused)")
+    weighting: Weighting = Field(Weighting.UNIFORM, description="client weights: uniform (1/N) "
+                                 "or by demonstration count, re-normalised over the arrived updates")
+    min_clients: int = Field(1, ge=1, description="joined clients needed before a round opens")
+    clients_per_round: int = Field(0, ge=0, description="clients sampled per round; 0 = all joined")
+    round_deadline_s: float = Field(600.0, gt=0, description="a round closes this long after it "
+                                    "opened, with the updates that arrived")
+    final_grace_s: float = Field(30.0, ge=0, description="how long to wait after the last round "
+                                 "for the clients' final evaluations")
+    liveness_timeout_s: float = Field(300.0, gt=0, description="a client silent this long is not "
+                                      "selected for new rounds")
+    heartbeat_interval_s: float = Field(10.0, gt=0, description="heartbeat interval asked of clients")
+    chunk_size: int = Field(DEFAULT_CHUNK_SIZE, ge=1024, le=4 * DEFAULT_CHUNK_SIZE,
+                            description="bytes per payload chunk")
+    eval_every: int = Field(1, ge=1, description="clients evaluate every this many rounds (and "
+                            "after the last)")
+    run_dir: str = Field("runs/server", description="checkpoints, metrics.jsonl, summary.json")
+    seed: int = Field(0, description="run seed; client i uses seed*1000+i")
+    threads: int = Field(1, ge=1, description="torch intra-op threads")
+    grpc_workers: int = Field(64, ge=4, description="gRPC handler threads; every waiting client "
+                              "holds one during its long poll (at most 10 s)")
+    log_level: str = Field("info", description="structlog level")
+
+
+def learner_groups(env_id: str) -> tuple[str, ...]:
+    """The groups a learner for ``env_id`` has."""
+    from fmlirl.irl.learner import is_finite
+
+    if is_finite(env_id):
+        from fmlirl.irl.finite import FiniteLearner
+
+        return FiniteLearner.group_names
+    from fmlirl.irl.continuous import ContinuousLearner
+
+    return ContinuousLearner.group_names
+
+
+def run_identity(s: ServerSettings) -> dict[str, Any]:
+    """What must not change when a run is resumed."""
+    return {"env": s.env, "rounds": s.rounds, "local_steps": s.local_steps,
+            "aggregate": s.aggregate.value, "weighting": s.weighting.value, "seed": s.seed,
+            "learner": learner_json(s)}
+
+
+def learner_json(s: ServerSettings) -> str:
+    """The LearnerConfig sections of ``s`` as JSON, sent to every client."""
+    from fmlirl.irl.config import LearnerConfig
+
+    return LearnerConfig.model_validate(s.model_dump(include=set(LearnerConfig.model_fields))
+                                        ).model_dump_json()
