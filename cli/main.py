@@ -4,7 +4,8 @@
                  [--aggregate dual|q_only|reward_only|none|centralized] [--seed S] [--out DIR]
     fml experts --env ENV [--out DIR]
     fml inspect FILE
-    fml bench sac-speed
+    fml demo [--env Pendulum-v1]
+    fml bench sac-speed | finite | pendulum
 """
 
 from __future__ import annotations
@@ -156,6 +157,12 @@ def build_parser() -> argparse.ArgumentParser:
     ins.add_argument("--check-env", action="store_true",
                      help="also check it against its environment's spaces")
     ins.set_defaults(func=_inspect)
+
+    from fmlirl.cli import demo
+
+    d = sub.add_parser("demo", help="server + one client process per bundled shard, over gRPC")
+    demo.add_arguments(d)
+    d.set_defaults(func=demo.run)
 
     b = sub.add_parser("bench", help="benchmarks")
     b.add_argument("what", choices=["sac-speed", "finite", "pendulum"])

@@ -1,0 +1,145 @@
+"""``fml demo``: a real federation on localhost, one server and one client process per shard.
+
+The server and the clients are separate processes talking gRPC on loopback, exactly as
+deployed; only the shards come from ``data/<env>/``. Progress is read from the server's
+checkpoint as rounds complete; the run ends with a table of each client's expert return against
+the return of the policy the federation recovered, and a learning-curve PNG.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+# Learner settings per task, sized so the demo ends in a few minutes on 2 cores.
+DEMO_TASKS: dict[str, dict[str, Any]] = {
+    "fmlirl/Gridworld-v0": {"rounds": 30, "local_steps": 5, "flags": []},
+    "FrozenLake8x8-v1": {"rounds": 20, "local_steps": 5, "flags": []},
+    "Pendulum-v1": {"rounds": 16, "local_steps": 5, "flags": [
+        "--irl.env-steps", "500", "--irl.agent-trajectories", "5", "--irl.reward-lr", "1e-3",
+        "--sac.hidden", "64,64", "--sac.batch-size", "100", "--eval-every", "2"]},
+}
+
+
+def _wait_for_port(run_dir: Path, server: subprocess.Popen[bytes], timeout_s: float) -> int:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if server.poll() is not None:
+            raise RuntimeError(f"fml-server exited with {server.returncode}: see "
+                               f"{run_dir / 'server.log'}")
+        try:
+            return int((run_dir / "port").read_text())
+        except (OSError, ValueError):
+            time.sleep(0.1)
+    raise RuntimeError(f"fml-server did not start within {timeout_s:.0f} s")
+
+
+def _rounds_done(run_dir: Path) -> int:
+    try:
+        return int(json.loads((run_dir / "state.json").read_text())["round_done"])
+    except (OSError, ValueError, KeyError):
+        return 0
+
+
+def _table(summary: dict[str, Any], shards: list[Path]) -> list[str]:
+    rand = summary["random_return"]
+    lines = ["| client | shard | expert return | recovered policy's return | normalised |",
+             "|---|---|---|---|---|"]
+    for i, (shard, expert, got) in enumerate(zip(shards, summary["expert_return_per_client"],
+                                                 summary["true_return_per_client"], strict=True)):
+        norm = "-" if None in (expert, got, rand) else f"{(got - rand) / (expert - rand):.3f}"
+        e = "-" if expert is None else f"{expert:.4g}"
+        g = "-" if got is None else f"{got:.4g}"
+        lines.append(f"| {i} | {shard.name} | {e} | {g} | {norm} |")
+    lines.append(f"| | random policy | {rand:.4g} | | 0 |" if rand is not None else "")
+    return lines
+
+
+def run_demo(env_id: str, run_dir: Path, rounds: int | None, local_steps: int | None,
+             timeout_s: float) -> int:
+    task = DEMO_TASKS.get(env_id, {"rounds": 10, "local_steps": 5, "flags": []})
+    shards = sorted((Path("data") / env_id).glob("*.npz"))
+    if not shards:
+        print(f"fml demo: no bundled shards under data/{env_id}/", file=sys.stderr)
+        return 2
+    rounds = rounds or task["rounds"]
+    local_steps = local_steps or task["local_steps"]
+    if run_dir.exists():  # a demo starts afresh (a real server would resume from it)
+        shutil.rmtree(run_dir)
+    run_dir.mkdir(parents=True)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    py = sys.executable
+    server_cmd = [py, "-m", "fmlirl.server.main", "--env", env_id, "--rounds", str(rounds),
+                  "--local-steps", str(local_steps), "--min-clients", str(len(shards)),
+                  "--run-dir", str(run_dir), "--port", "0", "--round-deadline-s", "600",
+                  *task["flags"]]
+    procs: list[subprocess.Popen[bytes]] = []
+    t0 = time.perf_counter()
+    try:
+        with (run_dir / "server.log").open("wb") as log:
+            server = subprocess.Popen(server_cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+        procs.append(server)
+        port = _wait_for_port(run_dir, server, 60)
+        print(f"fml demo: server on 127.0.0.1:{port}, {len(shards)} clients, {env_id}, "
+              f"M={rounds}, T={local_steps}; logs in {run_dir}/")
+        for i, shard in enumerate(shards):
+            with (run_dir / f"client{i}.log").open("wb") as log:
+                procs.append(subprocess.Popen(
+                    [py, "-m", "fmlirl.client.main", "--data", str(shard), "--server",
+                     f"127.0.0.1:{port}", "--client-id", f"client{i}", "--index", str(i)],
+                    stdout=log, stderr=subprocess.STDOUT, env=env))
+        with tqdm(total=rounds, desc="rounds", unit="round") as bar:
+            while server.poll() is None:
+                if time.perf_counter() - t0 > timeout_s:
+                    raise RuntimeError(f"the demo did not finish within {timeout_s:.0f} s")
+                bar.update(_rounds_done(run_dir) - bar.n)
+                time.sleep(0.5)
+            bar.update(_rounds_done(run_dir) - bar.n)
+        if server.returncode != 0:
+            raise RuntimeError(f"fml-server exited with {server.returncode}: see "
+                               f"{run_dir / 'server.log'}")
+        for p in procs[1:]:
+            p.wait(timeout=30)
+    except (RuntimeError, subprocess.TimeoutExpired) as e:
+        print(f"fml demo: {e}", file=sys.stderr)
+        return 1
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    summary = json.loads((run_dir / "summary.json").read_text())
+    history = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    from fmlirl.irl.plots import convergence_plot
+
+    convergence_plot(history, summary, run_dir / "convergence.png")
+    lines = [f"# fml demo: {env_id}, {summary['aggregate']}, {len(shards)} client processes "
+             f"over gRPC", "", f"{rounds} rounds x {local_steps} local steps, "
+             f"{time.perf_counter() - t0:.0f} s wall.", "", *_table(summary, shards), "",
+             "![learning curve](convergence.png)", ""]
+    (run_dir / "demo.md").write_text("\n".join(lines))
+    print("\n".join(lines[:-2]))
+    print(f"learning curve: {run_dir / 'convergence.png'}; table: {run_dir / 'demo.md'}")
+    return 0
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--env", default="Pendulum-v1", choices=sorted(DEMO_TASKS),
+                   help="task with bundled shards (default Pendulum-v1)")
+    p.add_argument("--run-dir", default="runs/demo", help="server run directory (made afresh)")
+    p.add_argument("--rounds", type=int, help="rounds M (default per task)")
+    p.add_argument("--local-steps", type=int, help="local steps T (default per task)")
+    p.add_argument("--timeout-s", type=float, default=900.0, help="give up after this long")
+
+
+def run(args: argparse.Namespace) -> int:
+    return run_demo(args.env, Path(args.run_dir), args.rounds, args.local_steps, args.timeout_s)
