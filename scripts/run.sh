@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # One entry point that also does all the set-up on a fresh machine:
-#   bash scripts/run.sh simulate [fml simulate flags]   the main job on the bundled default
+#   bash scripts/run.sh demo [fml demo flags]           the main job: server + clients over gRPC
+#   bash scripts/run.sh simulate [fml simulate flags]   Algorithm 1 in one process
 #   bash scripts/run.sh test [pytest args]               lint, types, packaging, tests
 #   bash scripts/run.sh fml ARGS...                      any fml command
 set -euo pipefail
@@ -71,12 +72,12 @@ PYEOF
     rm -rf "$dir"
 }
 
-cmd=${1:-simulate}
+cmd=${1:-demo}
 shift || true
 case "$cmd" in
-    simulate)
+    demo|simulate)
         bootstrap
-        exec "$VENV/bin/fml" simulate "$@"
+        exec "$VENV/bin/fml" "$cmd" "$@"
         ;;
     test)
         bootstrap
@@ -91,7 +92,7 @@ case "$cmd" in
         exec "$VENV/bin/fml" "$@"
         ;;
     *)
-        echo "usage: bash scripts/run.sh {simulate|test|fml} [args]" >&2
+        echo "usage: bash scripts/run.sh {demo|simulate|test|fml} [args]" >&2
         exit 2
         ;;
 esac
