@@ -1,0 +1,408 @@
+"""The container deployment: docker-compose.yml, deploy/Dockerfile, the generator, the probe.
+
+Without a Docker engine (these machines, CI) the compose files are validated by Debian's
+``docker-compose`` 1.29 (``docker-compose config`` needs no engine) and the Dockerfile by the
+checks below; the end-to-end ``docker compose up`` runs only where ``docker info`` answers.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+import uuid
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from fmlirl.common.config import load_settings
+from fmlirl.server.settings import ServerSettings
+
+from .conftest import ROOT
+
+COMPOSE = ROOT / "docker-compose.yml"
+DOCKERFILE = ROOT / "deploy" / "Dockerfile"
+DOCKERIGNORE = ROOT / ".dockerignore"
+GENERATOR = ROOT / "deploy" / "make_compose.py"
+PROBE = ROOT / "deploy" / "healthcheck.py"
+GRIDWORLD_GLOB = "data/fmlirl/Gridworld-v0/*.npz"
+SHARD_TARGET = "/data/shard.npz"
+SERVER_ADDRESS = "server:50051"
+
+needs_compose = pytest.mark.skipif(shutil.which("docker-compose") is None,
+                                   reason="docker-compose (Debian package, 1.29) is not installed: "
+                                   "apt-get install docker-compose (.ci/run does)")
+
+
+def _clean_env() -> dict[str, str]:
+    """The environment without the compose file's interpolation variables (FML_*)."""
+    return {k: v for k, v in os.environ.items() if not k.startswith("FML_")}
+
+
+def compose_config(*files: Path, stdin: str | None = None) -> subprocess.CompletedProcess[str]:
+    """``docker-compose [-f FILE ...] config`` in the repository root (``-f -`` reads ``stdin``)."""
+    args = ["docker-compose"]
+    for f in files:
+        args += ["-f", str(f)]
+    if stdin is not None:
+        args += ["-f", "-"]
+    return subprocess.run([*args, "config"], cwd=ROOT, input=stdin, capture_output=True, text=True,
+                          env=_clean_env(), timeout=60)
+
+
+def parse_yaml(text: str) -> Any:
+    """Parse YAML with PyYAML: the test's own if importable, else docker-compose's interpreter's
+    (docker-compose 1.29 is a Python program that depends on PyYAML); no new dependency."""
+    try:
+        import yaml  # type: ignore[import-untyped]
+
+        return yaml.safe_load(text)
+    except ImportError:
+        pass
+    exe = shutil.which("docker-compose")
+    assert exe is not None
+    with open(exe, "rb") as f:
+        first = f.readline().decode(errors="replace").strip()
+    if not first.startswith("#!") or "python" not in first:
+        pytest.skip(f"no PyYAML here and {exe} is not a Python script: cannot parse its output")
+    interpreter = shlex.split(first[2:])
+    out = subprocess.run([*interpreter, "-c", "import json, sys, yaml; "
+                          "json.dump(yaml.safe_load(sys.stdin), sys.stdout)"],
+                         input=text, capture_output=True, text=True, timeout=60, check=True)
+    return json.loads(out.stdout)
+
+
+def resolved(*files: Path, stdin: str | None = None) -> dict[str, Any]:
+    proc = compose_config(*files, stdin=stdin)
+    assert proc.returncode == 0, f"docker-compose config failed:\n{proc.stderr}"
+    cfg = parse_yaml(proc.stdout)
+    assert isinstance(cfg, dict)
+    return cfg
+
+
+def generate(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, str(GENERATOR), *args], capture_output=True, text=True,
+                          timeout=60, env=_clean_env())
+
+
+def clients_of(cfg: dict[str, Any]) -> dict[str, Any]:
+    return {name: svc for name, svc in cfg["services"].items() if name != "server"}
+
+
+def check_federation(cfg: dict[str, Any], n: int, env_id: str) -> list[Path]:
+    """A server and ``n`` clients wired as deploy/README.md says; returns the mounted shards."""
+    services = cfg["services"]
+    assert set(services) == {"server", *(f"client{i}" for i in range(n))}
+
+    server = services["server"]
+    settings = load_settings(ServerSettings, environ=server["environment"])  # unknown keys raise
+    assert settings.host == "0.0.0.0" and settings.port == 50051
+    assert settings.env == env_id
+    assert settings.min_clients == n
+    assert server["command"] == ["fml-server"]
+    assert server["healthcheck"]["test"][:2] == ["CMD", "fml-healthcheck"]
+    mounts = {v.split(":")[1]: v.split(":")[0] for v in server["volumes"]}
+    assert "/runs" in mounts and mounts["/runs"] in cfg["volumes"], "the run dir needs a named volume"
+    assert settings.run_dir.startswith("/runs/")
+    assert server["restart"].startswith("on-failure")
+
+    shards = []
+    for i in range(n):
+        name = f"client{i}"
+        svc = services[name]
+        cmd = svc["command"]
+        flag = {cmd[k]: cmd[k + 1] for k in range(1, len(cmd) - 1) if cmd[k].startswith("--")}
+        assert cmd[0] == "fml-client"
+        assert flag == {"--data": SHARD_TARGET, "--server": SERVER_ADDRESS, "--client-id": name,
+                        "--index": str(i)}
+        assert len(svc["volumes"]) == 1, f"{name} must mount its own shard and nothing else"
+        source, target, mode = svc["volumes"][0].split(":")
+        assert target == SHARD_TARGET and mode == "ro"
+        path = Path(source)
+        assert path.is_file(), f"{name} mounts {source}, which does not exist"
+        assert path.is_relative_to(ROOT / "data")
+        shards.append(path)
+        assert "server" in svc["depends_on"]
+        assert svc["restart"].startswith("on-failure")
+        assert "environment" not in svc, "clients get every setting from the server"
+    return shards
+
+
+# --- the committed compose file ---------------------------------------------------------------
+
+@needs_compose
+def test_compose_file_validates_and_wires_server_and_three_clients() -> None:
+    cfg = resolved(COMPOSE)
+    shards = check_federation(cfg, 3, "fmlirl/Gridworld-v0")
+    assert len(set(shards)) == 3, "each client holds a different shard"
+    assert shards == sorted((ROOT / "data" / "fmlirl" / "Gridworld-v0").glob("*.npz"))
+
+
+@needs_compose
+def test_compose_services_and_volumes_listing() -> None:
+    def listing(flag: str) -> set[str]:
+        proc = subprocess.run(["docker-compose", "-f", str(COMPOSE), "config", flag], cwd=ROOT,
+                              capture_output=True, text=True, env=_clean_env(), timeout=60)
+        assert proc.returncode == 0, proc.stderr
+        return set(proc.stdout.split())
+
+    assert listing("--services") == {"server", "client0", "client1", "client2"}
+    assert listing("--volumes") == {"runs"}
+
+
+@needs_compose
+def test_round_count_is_overridable_at_up_time() -> None:
+    env = {**_clean_env(), "FML_ROUNDS": "3", "FML_LOCAL_STEPS": "2"}
+    proc = subprocess.run(["docker-compose", "-f", str(COMPOSE), "config"], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    server = parse_yaml(proc.stdout)["services"]["server"]["environment"]
+    assert server["FMLIRL_ROUNDS"] == "3" and server["FMLIRL_LOCAL_STEPS"] == "2"
+    assert server["FMLIRL_RUN_DIR"].endswith("-r3-t2"), "other settings: another run directory"
+
+
+@needs_compose
+def test_validator_rejects_a_broken_compose_file(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yml"
+    bad.write_text('version: "3.8"\nservices:\n  server:\n    image: fmlirl\n    restart_when: x\n')
+    proc = compose_config(bad)
+    assert proc.returncode != 0 and "restart_when" in proc.stderr
+
+
+def test_committed_compose_file_is_the_generator_output() -> None:
+    proc = generate("3", GRIDWORLD_GLOB)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout == COMPOSE.read_text(), (
+        f"docker-compose.yml is stale: python deploy/make_compose.py 3 '{GRIDWORLD_GLOB}' "
+        "> docker-compose.yml")
+
+
+# --- the generator ----------------------------------------------------------------------------
+
+@needs_compose
+def test_generator_five_clients_validate() -> None:
+    proc = generate("5", GRIDWORLD_GLOB)
+    assert proc.returncode == 0, proc.stderr
+    assert "3 shards for 5 clients" in proc.stderr
+    shards = check_federation(resolved(stdin=proc.stdout), 5, "fmlirl/Gridworld-v0")
+    assert shards[3] == shards[0] and shards[4] == shards[1]
+
+
+@needs_compose
+def test_generator_pendulum_with_learner_settings() -> None:
+    proc = generate("3", "data/Pendulum-v1/*.npz", "--rounds", "4", "--set", "sac.batch_size=64")
+    assert proc.returncode == 0, proc.stderr
+    cfg = resolved(stdin=proc.stdout)
+    shards = check_federation(cfg, 3, "Pendulum-v1")
+    assert all(s.parent.name == "Pendulum-v1" for s in shards)
+    settings = load_settings(ServerSettings, environ=cfg["services"]["server"]["environment"])
+    assert settings.rounds == 4 and settings.sac.batch_size == 64
+    assert settings.irl.env_steps == 500 and settings.sac.hidden == (64, 64)
+    assert settings.run_dir == "/runs/Pendulum-v1-r4-t5"
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["3", "data/nowhere/*.npz"], "no shard file matches"),
+    (["0", GRIDWORLD_GLOB], "N must be >= 1"),
+    (["3", GRIDWORLD_GLOB, "--set", "rounds=9"], "use the generator's own flag"),
+    (["3", GRIDWORLD_GLOB, "--set", "novalue"], "expected KEY=VALUE"),
+    (["3", GRIDWORLD_GLOB, "--min-clients", "4"], "between 1 and N=3"),
+])
+def test_generator_refuses_bad_arguments(args: list[str], message: str) -> None:
+    proc = generate(*args)
+    assert proc.returncode == 2 and message in proc.stderr and proc.stdout == ""
+
+
+# --- the Dockerfile ---------------------------------------------------------------------------
+
+KNOWN_INSTRUCTIONS = {"FROM", "RUN", "CMD", "LABEL", "EXPOSE", "ENV", "ADD", "COPY", "ENTRYPOINT",
+                      "VOLUME", "USER", "WORKDIR", "ARG", "ONBUILD", "STOPSIGNAL", "HEALTHCHECK",
+                      "SHELL"}
+
+
+def dockerfile_instructions(text: str) -> list[tuple[str, str]]:
+    """(INSTRUCTION, arguments) with continuation lines joined and comments dropped."""
+    out: list[tuple[str, str]] = []
+    pending = ""
+    for raw in text.splitlines():
+        line = raw.strip()
+        if not pending and (not line or line.startswith("#")):
+            continue
+        if pending and line.startswith("#"):
+            continue  # a comment inside a continued instruction
+        if line.endswith("\\"):
+            pending += line[:-1] + " "
+            continue
+        full = (pending + line).strip()
+        pending = ""
+        word, _, rest = full.partition(" ")
+        out.append((word, rest.strip()))
+    assert not pending, "the Dockerfile ends inside a continued line"
+    return out
+
+
+def package_dirs() -> set[str]:
+    cfg = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    return {Path(src).parts[0] for src in cfg["tool"]["setuptools"]["package-dir"].values()}
+
+
+def test_dockerfile_instructions() -> None:
+    steps = dockerfile_instructions(DOCKERFILE.read_text())
+    words = [w for w, _ in steps]
+    assert set(words) <= KNOWN_INSTRUCTIONS, f"unknown: {set(words) - KNOWN_INSTRUCTIONS}"
+    assert all(w == w.upper() for w in words)
+    assert words[0] == "FROM" and steps[0][1] == "python:3.11-slim"
+    assert words.count("FROM") == 1
+    for word, arg in steps:
+        if word in ("CMD", "ENTRYPOINT") or (word == "RUN" and arg.startswith("[")):
+            assert isinstance(json.loads(arg), list), f"{word} {arg}: exec form must be JSON"
+        if word == "ADD":
+            assert not re.search(r"https?://", arg), "no ADD from a URL"
+        if word == "COPY":
+            for src in arg.split()[:-1]:
+                if not src.startswith("--"):
+                    assert (ROOT / src).exists(), f"COPY {src}: not in the repository"
+
+
+def test_dockerfile_pins_cpu_torch_before_the_project() -> None:
+    steps = dockerfile_instructions(DOCKERFILE.read_text())
+    runs = [(i, arg) for i, (w, arg) in enumerate(steps) if w == "RUN"]
+    torch_pin = re.search(r'"torch==([^"]+)"', (ROOT / "pyproject.toml").read_text())
+    assert torch_pin
+    torch_steps = [i for i, arg in runs if f"torch=={torch_pin.group(1)}" in arg
+                   and "--index-url https://download.pytorch.org/whl/cpu" in arg]
+    project_steps = [i for i, arg in runs if re.search(r"pip install \.(\s|&|$)", arg)]
+    assert torch_steps and project_steps, "expected the CPU torch pin and `pip install .`"
+    assert torch_steps[0] < project_steps[0], "torch must be installed before the project"
+    assert not any("[dev]" in arg or "-e " in arg for _, arg in runs), "no dev extras, no editable"
+    copied = {arg.split()[0].rstrip("/") for w, arg in steps if w == "COPY"}
+    assert package_dirs() <= copied, f"pyproject packages not copied: {package_dirs() - copied}"
+
+
+def test_dockerfile_runs_unprivileged_without_secrets() -> None:
+    steps = dockerfile_instructions(DOCKERFILE.read_text())
+    users = [(i, arg) for i, (w, arg) in enumerate(steps) if w == "USER"]
+    assert users, "the image must switch to a non-root user"
+    last_user_at, last_user = users[-1]
+    assert last_user.split(":")[0] not in ("root", "0")
+    workdirs = [arg for w, arg in steps if w == "WORKDIR"]
+    assert workdirs[-1] == "/app"
+    for i, (word, arg) in enumerate(steps):
+        if word in ("ENV", "ARG"):
+            names = re.findall(r"([A-Za-z_][A-Za-z0-9_]*)=", arg) or [arg.split()[0]]
+            for name in names:
+                assert not re.search(r"SECRET|TOKEN|PASSW|API_?KEY|CREDENTIAL", name, re.I), name
+        if word in ("CMD", "ENTRYPOINT"):
+            assert i > last_user_at
+    entry = [arg for w, arg in steps if w == "ENTRYPOINT"]
+    assert not entry or json.loads(entry[-1]) == [], "ENTRYPOINT must stay neutral (compose sets command)"
+    assert "HEALTHCHECK" not in {w for w, _ in steps}, "the clients share the image: probe in compose"
+
+
+def test_dockerignore_keeps_the_context_small_and_private() -> None:
+    lines = [ln.strip() for ln in DOCKERIGNORE.read_text().splitlines()
+             if ln.strip() and not ln.startswith("#")]
+    assert lines[0] == "*", "whitelist: everything is excluded first"
+    included = {ln[1:].rstrip("/") for ln in lines if ln.startswith("!")}
+    for private in (".venv", "runs", "build", ".git", "data", ".env"):
+        assert not any(inc == private or inc.startswith(private + "/") for inc in included)
+    steps = dockerfile_instructions(DOCKERFILE.read_text())
+    for word, arg in steps:
+        if word == "COPY":
+            for src in arg.split()[:-1]:
+                src = src.rstrip("/")
+                assert src == "." or any(src == inc or src.startswith(inc + "/") for inc in included), \
+                    f"COPY {src}: excluded from the build context by .dockerignore"
+
+
+# --- the health probe, against a real fml-server ----------------------------------------------
+
+def test_health_probe_against_a_live_server(tmp_path: Path) -> None:
+    fml_server = Path(sys.executable).parent / "fml-server"
+    if not fml_server.exists():
+        pytest.skip(f"{fml_server} is not installed")
+    run_dir = tmp_path / "run"
+    env = {k: v for k, v in _clean_env().items() if not k.startswith("FMLIRL_")}
+    env.update(FMLIRL_PORT="0", FMLIRL_MIN_CLIENTS="3", FMLIRL_RUN_DIR=str(run_dir))
+    server = subprocess.Popen([str(fml_server)], env=env, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 60
+        while not (run_dir / "port").exists():
+            assert server.poll() is None, server.stderr.read() if server.stderr else ""
+            assert time.monotonic() < deadline, "fml-server did not start"
+            time.sleep(0.1)
+        target = f"127.0.0.1:{int((run_dir / 'port').read_text())}"
+        ok = subprocess.run([sys.executable, str(PROBE), target], capture_output=True, text=True,
+                            timeout=30)
+        assert ok.returncode == 0 and "SERVING" in ok.stdout, ok.stderr
+    finally:
+        server.send_signal(signal.SIGTERM)
+        server.wait(30)
+    down = subprocess.run([sys.executable, str(PROBE), target, "--timeout", "1"],
+                          capture_output=True, text=True, timeout=30)
+    assert down.returncode == 1 and "UNAVAILABLE" in down.stderr
+
+
+# --- end to end, only with a Docker engine ----------------------------------------------------
+
+def _engine_answers() -> bool:
+    if shutil.which("docker") is None:
+        return False
+    try:
+        return subprocess.run(["docker", "info"], capture_output=True, timeout=30).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+
+
+def _compose_cli() -> list[str] | None:
+    for cli in (["docker", "compose"], ["docker-compose"]):
+        if shutil.which(cli[0]) and subprocess.run([*cli, "version"], capture_output=True,
+                                                   timeout=30).returncode == 0:
+            return cli
+    return None
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not _engine_answers(), reason="no Docker engine")
+def test_compose_up_end_to_end() -> None:
+    cli = _compose_cli()
+    if cli is None:
+        pytest.skip("a Docker engine but neither `docker compose` nor `docker-compose`")
+    project = f"fmlirl-e2e-{uuid.uuid4().hex[:8]}"
+    base = [*cli, "-p", project, "-f", str(COMPOSE)]
+    env = {**_clean_env(), "FML_ROUNDS": "3"}
+
+    def compose(*args: str, timeout: float = 600) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([*base, *args], cwd=ROOT, env=env, capture_output=True, text=True,
+                              timeout=timeout)
+
+    try:
+        build = compose("build", timeout=3600)  # the first build downloads torch
+        assert build.returncode == 0, build.stdout[-3000:] + build.stderr[-3000:]
+        up = compose("up", "--no-build", timeout=900)  # returns when every container has exited
+        logs = up.stdout[-4000:] + up.stderr[-4000:]
+        assert up.returncode == 0, logs
+        ids = compose("ps", "-a", "-q").stdout.split()
+        assert len(ids) == 4, logs
+        for cid in ids:
+            state = subprocess.run(["docker", "inspect", "-f", "{{.Name}} {{.State.ExitCode}}", cid],
+                                   capture_output=True, text=True, timeout=30).stdout.split()
+            assert state[1] == "0", f"{state[0]} exited with {state[1]}\n{logs}"
+        run_dir = "/runs/fmlirl_Gridworld-v0-r3-t5"
+        cat = compose("run", "--rm", "--no-deps", "server", "cat", f"{run_dir}/summary.json")
+        assert cat.returncode == 0, cat.stderr
+        summary = json.loads(cat.stdout[cat.stdout.index("{"):])
+        assert summary["rounds"] == 3 and len(summary["true_return_per_client"]) == 3
+        ls = compose("run", "--rm", "--no-deps", "server", "ls", run_dir)
+        assert {"metrics.jsonl", "summary.json", "reward.safetensors"} <= set(ls.stdout.split())
+    finally:
+        compose("down", "-v", "--remove-orphans", timeout=300)
