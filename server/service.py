@@ -10,10 +10,12 @@ import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
 from fmlirl.common.grpc_options import channel_options
+from fmlirl.common.logs import get_logger
 from fmlirl.proto.v1 import federation_pb2 as pb
 from fmlirl.proto.v1 import federation_pb2_grpc as pb_grpc
 from fmlirl.server.coordinator import Coordinator, RefusedError
 
+log = get_logger("fmlirl.server")
 MAX_WAIT_S = 10.0
 """Longest a WaitRound call is held."""
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Federation"].full_name
@@ -21,6 +23,8 @@ R = TypeVar("R")
 
 
 def _abort(context: grpc.ServicerContext, e: RefusedError) -> NoReturn:
+    # Every refusal is logged with its peer: a malformed or replayed update must leave a trace.
+    log.warning("refused", code=e.code.value, reason=str(e), peer=context.peer())
     context.abort(getattr(grpc.StatusCode, e.code.value), str(e))
     raise AssertionError("unreachable")
 

@@ -73,9 +73,11 @@ class Cluster:
                             f"127.0.0.1:{port}", "--index", str(index), "--client-id",
                             f"client{index}", "--give-up-s", "60", *extra], name or f"client{index}")
 
-    def log(self, name: str) -> str:
+    def log(self, name: str, tail: int | None = 3000) -> str:
+        """A process's stderr: its last ``tail`` characters (for failure messages), or all."""
         path = self.tmp / f"{name}.err"
-        return path.read_text()[-3000:] if path.is_file() else ""
+        text = path.read_text() if path.is_file() else ""
+        return text if tail is None else text[-tail:]
 
     def wait_all(self, procs: Sequence[subprocess.Popen[bytes]], timeout_s: float) -> list[int]:
         end = time.monotonic() + timeout_s

@@ -96,7 +96,7 @@ def test_server_killed_and_resumed(tmp_path: Path) -> None:
         assert port2 == port
         codes = c.wait_all([*clients, server2], 60)
         assert codes == [0, 0, 0, 0], c.log("server") + c.log("client0")
-    assert '"resumed_after": ' + str(killed_after) in c.log("server")
+    assert '"resumed_after": ' + str(killed_after) in c.log("server", tail=None)
     history = rows(run_dir)
     assert [r["round"] for r in history] == [1, 2, 3, 4, 5]
     assert all(r["updates"] == 3 and "true_return_mean" in r for r in history)
