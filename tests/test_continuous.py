@@ -102,3 +102,15 @@ def test_federation_clients_share_their_initialisation() -> None:
             torch.testing.assert_close(v, b.get_groups()[name][k], rtol=0, atol=0)
     # ... but not their noise: the first local steps differ.
     assert a.local_step() != b.local_step()
+
+
+def test_a_mujoco_task_runs_a_local_step() -> None:
+    """Any Box-space gymnasium env works, MuJoCo v5 included (terminations end the sums)."""
+    rng = np.random.default_rng(0)
+    shard = Shard(rng.normal(size=(1, 30, 11)).astype(np.float32),
+                  rng.uniform(-1, 1, size=(1, 30, 3)).astype(np.float32),
+                  np.array([30]), {"env_id": "Hopper-v5"})
+    lr = ContinuousLearner("Hopper-v5", [shard], TINY, seed=0)
+    m = lr.local_step()
+    assert np.isfinite(m["irl/reward_gap"]) and 1 <= m["irl/agent_length"] <= 30
+    assert set(lr.get_groups()) == {"reward", "critic", "actor"}
