@@ -20,6 +20,7 @@ from fmlirl.common.aggregation import (
     AggregateMode,
     Weighting,
     aggregate,
+    aggregation_weights,
     client_weights,
     groups_for_mode,
 )
@@ -67,7 +68,7 @@ def run_round(learners: Sequence[Learner], spec: RunSpec) -> list[dict[str, floa
                 sums[i][k] = sums[i].get(k, 0.0) + v / spec.local_steps
     names = groups_for_mode(spec.aggregate, learners[0].group_names)
     if names and len(learners) > 1:
-        weights = client_weights(spec.weighting, [lr.num_demos for lr in learners])
+        weights = aggregation_weights(spec.weighting, [lr.num_demos for lr in learners])
         merged = aggregate([lr.get_groups(names) for lr in learners], weights, names)
         for learner in learners:
             learner.set_groups(merged)

@@ -19,7 +19,13 @@ from typing import Any
 
 import numpy as np
 
-from fmlirl.common.aggregation import AggregateMode, Groups, RunningMean, client_weights, groups_for_mode
+from fmlirl.common.aggregation import (
+    AggregateMode,
+    Groups,
+    RunningMean,
+    aggregation_weights,
+    groups_for_mode,
+)
 from fmlirl.common.logs import get_logger
 from fmlirl.common.shards import SpaceSpec
 from fmlirl.common.wire import (
@@ -195,7 +201,8 @@ class Coordinator:
                 rng = np.random.default_rng([self.settings.seed, r])
                 active = sorted(int(i) for i in rng.choice(active, size=k, replace=False))
             sizes = {e.index: e.shard_size for e in self.state.roster.values()}
-            w = client_weights(self.settings.weighting, [sizes[i] for i in active]) if active else []
+            w = (aggregation_weights(self.settings.weighting, [sizes[i] for i in active])
+                 if active else [])
             payload = serialize_groups(self.global_groups)
             gset = pb.GroupSet.FromString(payload)
             now = self.clock()

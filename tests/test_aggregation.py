@@ -69,3 +69,21 @@ def test_modes_select_groups() -> None:
     merged = aggregate([{"reward": {"t": torch.ones(1)}}, {"reward": {"t": torch.zeros(1)}}],
                        [0.5, 0.5], ["reward"])
     assert float(merged["reward"]["t"]) == 0.5
+
+
+@pytest.mark.parametrize("weighting", ["uniform", "demos"])
+def test_mean_does_not_depend_on_arrival_order(weighting: str) -> None:
+    """The server folds updates in as they arrive: any order must give the same float32 bits."""
+    import itertools
+
+    from fmlirl.common.aggregation import aggregation_weights
+
+    gen = torch.Generator().manual_seed(0)
+    groups = [{"w": torch.randn(200_000, generator=gen) * 10 ** (i - 1)} for i in range(3)]
+    w = aggregation_weights(weighting, [3, 1, 7])
+    ref = weighted_mean(groups, w)["w"]
+    for perm in itertools.permutations(range(3)):
+        out = weighted_mean([groups[i] for i in perm], [w[i] for i in perm])["w"]
+        assert torch.equal(out, ref), perm
+    expected = sum(wi * g["w"].double() for wi, g in zip(w, groups, strict=True)) / sum(w)
+    torch.testing.assert_close(ref.double(), expected, rtol=1e-7, atol=1e-7)
