@@ -15,6 +15,7 @@ from torch import Tensor, nn
 from fmlirl.irl.bench_sac import main as bench_main
 from fmlirl.irl.bench_sac import sac_speed
 from fmlirl.irl.sac import (
+    LOG_STD_MAX,
     SAC,
     Actor,
     Batch,
@@ -122,60 +123,138 @@ def test_fused_adam_equals_torch_adam() -> None:
         assert torch.equal(p, q.detach())
 
 
-def reference_update(sac: SAC, batch: Batch, noise: Tensor) -> tuple[nn.Module, list[nn.Sequential]]:
-    """A plain SAC update (Spinning Up order: critic, actor on the updated critic, polyak) with
-    nn.Linear critics, torch.optim.Adam and plain autograd, from copies of `sac`'s networks."""
-    cfg = sac.config
-    actor, q_nets = copy.deepcopy(sac.actor), plain_mlps(sac.critic)
-    q_targ = plain_mlps(sac.critic_target)
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr)
-    q_opt = torch.optim.Adam([p for n in q_nets for p in n.parameters()], lr=cfg.critic_lr)
-    obs, act, r, obs2, d = batch
-    with torch.no_grad():
-        a2, logp2 = actor(obs2, noise[1])
-        x2 = torch.cat([obs2, a2], 1)
-        q_pi_targ = torch.minimum(q_targ[0](x2), q_targ[1](x2)).squeeze(-1)
-        backup = r + cfg.gamma * (1 - d) * (q_pi_targ - cfg.alpha * logp2)
-    x = torch.cat([obs, act], 1)
-    loss_q = sum(F.mse_loss(n(x).squeeze(-1), backup) for n in q_nets)
-    q_opt.zero_grad()
-    loss_q.backward()  # type: ignore[union-attr]
-    q_opt.step()
-    for p in (p for n in q_nets for p in n.parameters()):
-        p.requires_grad_(False)
-    pi, logp = actor(obs, noise[0])
-    xp = torch.cat([obs, pi], 1)
-    loss_pi = (cfg.alpha * logp - torch.minimum(q_nets[0](xp), q_nets[1](xp)).squeeze(-1)).mean()
-    actor_opt.zero_grad()
-    loss_pi.backward()
-    actor_opt.step()
-    with torch.no_grad():
-        for n, t in zip(q_nets, q_targ, strict=True):
-            for p, pt in zip(n.parameters(), t.parameters(), strict=True):
-                pt.mul_(1 - cfg.tau).add_(cfg.tau * p)
-    return actor, q_nets + q_targ
+class PlainSAC:
+    """Plain SAC (Spinning Up order: critic, actor on the updated critic, polyak) with nn.Linear
+    critics, torch.optim.Adam and plain autograd, starting from copies of `sac`'s networks."""
 
+    def __init__(self, sac: SAC) -> None:
+        self.cfg = sac.config
+        self.actor, self.q_nets = copy.deepcopy(sac.actor), plain_mlps(sac.critic)
+        self.q_targ = plain_mlps(sac.critic_target)
+        self.q_params = [p for n in self.q_nets for p in n.parameters()]
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=self.cfg.actor_lr)
+        self.q_opt = torch.optim.Adam(self.q_params, lr=self.cfg.critic_lr)
+        self.losses = (0.0, 0.0)
 
-def test_update_equals_plain_autograd_sac() -> None:
-    sac = SAC(OBS, ACT, -np.ones(ACT), np.ones(ACT), TINY, seed=3)
-    batch = random_batch(32, seed=0)
-    # The update draws its (2, B, act) noise first from sac.generator: replay the same draw.
-    noise = torch.randn((2, 32, ACT), generator=torch.Generator().set_state(sac.generator.get_state()))
-    ref_actor, ref_q = reference_update(sac, batch, noise)
-    sac.update(batch)
-    for p, q in zip(sac.actor.parameters(), ref_actor.parameters(), strict=True):
-        torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-6)
-    ours_q = plain_mlps(sac.critic) + plain_mlps(sac.critic_target)
-    for net, ref in zip(ours_q, ref_q, strict=True):
-        for p, q in zip(net.parameters(), ref.parameters(), strict=True):
+    def update(self, batch: Batch, noise: Tensor) -> None:
+        cfg, actor, q_nets, q_targ = self.cfg, self.actor, self.q_nets, self.q_targ
+        obs, act, r, obs2, d = batch
+        with torch.no_grad():
+            a2, logp2 = actor(obs2, noise[1])
+            x2 = torch.cat([obs2, a2], 1)
+            q_pi_targ = torch.minimum(q_targ[0](x2), q_targ[1](x2)).squeeze(-1)
+            backup = r + cfg.gamma * (1 - d) * (q_pi_targ - cfg.alpha * logp2)
+        x = torch.cat([obs, act], 1)
+        loss_q = sum(F.mse_loss(n(x).squeeze(-1), backup) for n in q_nets)
+        self.q_opt.zero_grad()
+        loss_q.backward()  # type: ignore[union-attr]
+        self.q_opt.step()
+        for p in self.q_params:
+            p.requires_grad_(False)
+        pi, logp = actor(obs, noise[0])
+        xp = torch.cat([obs, pi], 1)
+        loss_pi = (cfg.alpha * logp - torch.minimum(q_nets[0](xp), q_nets[1](xp)).squeeze(-1)).mean()
+        self.actor_opt.zero_grad()
+        loss_pi.backward()
+        self.actor_opt.step()
+        for p in self.q_params:
+            p.requires_grad_(True)
+        with torch.no_grad():
+            for n, t in zip(q_nets, q_targ, strict=True):
+                for p, pt in zip(n.parameters(), t.parameters(), strict=True):
+                    pt.mul_(1 - cfg.tau).add_(cfg.tau * p)
+        self.losses = (float(loss_q.detach()), float(loss_pi.detach()))  # type: ignore[union-attr]
+
+    def assert_close_to(self, sac: SAC) -> None:
+        for p, q in zip(sac.actor.parameters(), self.actor.parameters(), strict=True):
             torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-6)
-    m = sac.metrics()
-    assert set(m) == {"sac/critic_loss", "sac/actor_loss", "sac/q_mean", "sac/entropy"}
-    assert all(np.isfinite(v) for v in m.values())
+        ours_q = plain_mlps(sac.critic) + plain_mlps(sac.critic_target)
+        for net, ref in zip(ours_q, self.q_nets + self.q_targ, strict=True):
+            for p, q in zip(net.parameters(), ref.parameters(), strict=True):
+                torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-6)
+
+
+def tie_critic_members(sac: SAC) -> None:
+    """Make both critic members (and both target members) identical: every min is then a tie."""
+    with torch.no_grad():
+        for p in [*sac.critic.parameters(), *sac.critic_target.parameters()]:
+            p[1].copy_(p[0])
+
+
+@pytest.mark.parametrize(
+    ("hidden", "setup"),
+    [
+        ((16, 12), "plain"),
+        ((16, 12), "tied"),
+        ((16, 12), "dominated"),
+        ((16, 12), "clamped"),
+        ((32,), "plain"),
+        ((8, 9, 10), "plain"),
+    ],
+)
+def test_update_equals_plain_autograd_sac(hidden: tuple[int, ...], setup: str) -> None:
+    sac = SAC(OBS, ACT, -np.ones(ACT), np.ones(ACT), SACConfig(hidden=hidden, batch_size=32), seed=3)
+    if setup == "tied":  # the actor-loss gradient of min(Q1, Q2) is then split between the members
+        tie_critic_members(sac)
+    if setup == "dominated":  # Q2 >> Q1 everywhere: the actor loss back-propagates no row of Q2
+        with torch.no_grad():
+            sac.critic.biases[-1][1] += 100.0
+    if setup == "clamped":  # about half the rows' first log_std above LOG_STD_MAX: no gradient there
+        with torch.no_grad():
+            raw_log_std = sac.actor._mean_log_std(random_batch(32, seed=0).obs)[1][:, 0]
+            sac.actor.head.bias[ACT] += LOG_STD_MAX - raw_log_std.median()
+    ref = PlainSAC(sac)
+    for step, n in enumerate([32, 32, 17, 32]):  # a new batch size rebuilds the update's buffers
+        batch = random_batch(n, seed=step)
+        # The update draws its (2, B, act) noise first from sac.generator: replay the same draw.
+        noise = torch.randn((2, n, ACT), generator=torch.Generator().set_state(sac.generator.get_state()))
+        ref.update(batch, noise)
+        sac.update(batch)
+        ref.assert_close_to(sac)
+        m = sac.metrics()
+        assert set(m) == {"sac/critic_loss", "sac/actor_loss", "sac/q_mean", "sac/entropy"}
+        assert m["sac/critic_loss"] == pytest.approx(ref.losses[0], rel=1e-5)
+        assert m["sac/actor_loss"] == pytest.approx(ref.losses[1], rel=1e-5)
+        assert all(np.isfinite(v) for v in m.values())
 
 
 def all_params(sac: SAC) -> list[Tensor]:
     return [*sac.actor.parameters(), *sac.critic.parameters(), *sac.critic_target.parameters()]
+
+
+def copy_sac_state(src: SAC, dst: SAC) -> None:
+    """dst takes src's networks (through the public load methods), Adam moments and RNG state."""
+    dst.load_critic(src.critic_state())
+    with torch.no_grad():  # load_critic restarts the target from the critic: set it as src's
+        for p, q in zip(dst.critic_target.parameters(), src.critic_target.parameters(), strict=True):
+            p.copy_(q)
+    dst.load_actor(src.actor_state())
+    for opt, src_opt in ((dst.actor_opt, src.actor_opt), (dst.critic_opt, src.critic_opt)):
+        for m, n in zip(opt.exp_avg + opt.exp_avg_sq, src_opt.exp_avg + src_opt.exp_avg_sq, strict=True):
+            m.copy_(n)
+        opt.step_count.copy_(src_opt.step_count)
+    dst.generator.set_state(src.generator.get_state())
+
+
+def test_update_after_load_and_deepcopy_uses_the_current_parameters() -> None:
+    # The update reads the parameters through views made on its first call: loading new values
+    # (in place) must be seen, and a deepcopy must update its own parameters, not the original's.
+    a = SAC(OBS, ACT, -np.ones(ACT), np.ones(ACT), TINY, seed=0)
+    b = SAC(OBS, ACT, -np.ones(ACT), np.ones(ACT), TINY, seed=1)
+    for i in range(2):
+        a.update(random_batch(32, seed=i))
+        b.update(random_batch(32, seed=10 + i))
+    copy_sac_state(a, b)
+    c = copy.deepcopy(a)
+    before = [p.clone() for p in all_params(a)]
+    batch = random_batch(32, seed=5)
+    c.update(batch)
+    assert all(torch.equal(p, q) for p, q in zip(all_params(a), before, strict=True))  # a untouched
+    a.update(batch)
+    b.update(batch)
+    assert all(torch.equal(p, q) for p, q in zip(all_params(a), all_params(b), strict=True))
+    assert all(torch.equal(p, q) for p, q in zip(all_params(a), all_params(c), strict=True))
+    assert a.metrics() == b.metrics() == c.metrics()
 
 
 def test_same_seed_same_batches_bitwise_identical() -> None:
@@ -266,10 +345,12 @@ def test_train_sac_history_and_callback() -> None:
 @pytest.mark.slow
 def test_sac_learns_pendulum() -> None:
     # Small nets and batches (64x64, batch 64) learn Pendulum as well as 256x256 do, at a fraction
-    # of the CPU time; 7,000 steps leave a margin over the ~5,000 most seeds need (checked by hand
-    # with seeds 0-4). -200 is a solved swing-up; a random policy scores about -1,200.
+    # of the CPU time; most seeds need ~5,000 steps. -200 is a solved swing-up; a random policy
+    # scores about -1,200. Which seed is slow is chaotic in float rounding: with the hand-written
+    # update (same maths, other rounding) seeds 1-9 score -129 to -145 after 7,000 steps but seed
+    # 0 fails one of its ten evaluation episodes (mean -272); after 8,000 steps it scores -137.
     cfg = SACConfig(hidden=(64, 64), batch_size=64, start_steps=1000)
-    sac, _ = train_sac("Pendulum-v1", 7000, cfg, seed=0, progress=False)
+    sac, _ = train_sac("Pendulum-v1", 8000, cfg, seed=0, progress=False)
     returns = evaluate("Pendulum-v1", sac, episodes=10, seed=12345)
     assert np.mean(returns) >= -200, returns
 
