@@ -76,9 +76,9 @@ def aggregation_weights(weighting: Weighting | str, demo_counts: Sequence[int]) 
     tensors are exact in float64, so the mean does not depend on the order in which updates
     arrive; normalised weights such as 1/3 are not exact and changed about 0.5% of the float32
     results with the order (measured)."""
-    normalised = client_weights(weighting, demo_counts)
+    client_weights(weighting, demo_counts)  # the same checks: clients present, counts positive
     if Weighting(weighting) is Weighting.UNIFORM:
-        return [1.0] * len(normalised)
+        return [1.0] * len(demo_counts)
     return [float(c) for c in demo_counts]
 
 

@@ -27,6 +27,7 @@ from fmlirl.common.aggregation import (
 from fmlirl.common.shards import Shard
 from fmlirl.common.tensors import save_tensors
 from fmlirl.irl.config import LearnerConfig
+from fmlirl.irl.finite import FiniteLearner
 from fmlirl.irl.learner import Learner, make_learner
 
 
@@ -81,15 +82,11 @@ class _FiniteDiagnostics:
     log-policy distance to the soft-optimal policy of theta."""
 
     def __init__(self, spec: RunSpec) -> None:
-        from fmlirl.irl.finite import FiniteLearner
-
         self.judges = [FiniteLearner(spec.env_id, [s], spec.learner.finite, 0)
                        for s in spec.shards]
         self.weights = client_weights(spec.weighting, [j.num_demos for j in self.judges])
 
     def __call__(self, learners: Sequence[Learner]) -> dict[str, float]:
-        from fmlirl.irl.finite import FiniteLearner
-
         fl = [lr for lr in learners if isinstance(lr, FiniteLearner)]
         w, judges = self.weights, self.judges
         norms = []
@@ -109,9 +106,7 @@ def simulate(spec: RunSpec, out: Path | None = None, progress: bool = True,
     t0 = time.perf_counter()
     learners = build_learners(spec)
     random_return = learners[0].random_return()
-    from fmlirl.irl.learner import is_finite
-
-    diagnostics = _FiniteDiagnostics(spec) if is_finite(spec.env_id) else None
+    diagnostics = _FiniteDiagnostics(spec) if isinstance(learners[0], FiniteLearner) else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "metrics.jsonl").write_text("")
