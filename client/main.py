@@ -35,6 +35,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--give-up-s", type=float, default=120.0,
                    help="stop retrying an unreachable server after this long")
     p.add_argument("--log-level", default="info", choices=LOG_LEVELS)
+    p.add_argument("--insecure", action="store_true",
+                   help="plaintext gRPC (no TLS); only for loopback tests and demos")
     return p
 
 

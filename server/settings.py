@@ -44,6 +44,8 @@ class ServerSettings(LearnerConfig):
     grpc_workers: int = Field(64, ge=4, description="gRPC handler threads; every waiting client "
                               "holds one during its long poll (at most 10 s)")
     log_level: str = Field("info", description="structlog level")
+    insecure: bool = Field(False, description="plaintext gRPC (no TLS); only for loopback tests "
+                           "and demos, logged as a warning")
 
 
 def learner_groups(env_id: str) -> tuple[str, ...]:
