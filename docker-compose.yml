@@ -5,6 +5,17 @@
 version: "3.8"
 
 services:
+  credentials:
+    build:
+      context: .
+      dockerfile: deploy/Dockerfile
+    image: "fmlirl:latest"
+    init: true
+    command: ["fml", "credentials", "init", "--out", "/secrets", "--clients", "client0,client1,client2", "--server-names", "server,localhost,127.0.0.1", "--owner", "10001:10001"]
+    user: "0:0"
+    volumes:
+      - "./deploy/secrets:/secrets"
+    restart: "no"
   server:
     build:
       context: .
@@ -19,11 +30,16 @@ services:
       FMLIRL_ROUNDS: "${FML_ROUNDS:-30}"
       FMLIRL_LOCAL_STEPS: "${FML_LOCAL_STEPS:-5}"
       FMLIRL_MIN_CLIENTS: "3"
+      FMLIRL_CREDENTIALS_DIR: "/secrets"
       FMLIRL_RUN_DIR: "/runs/fmlirl_Gridworld-v0-r${FML_ROUNDS:-30}-t${FML_LOCAL_STEPS:-5}"
     volumes:
       - "runs:/runs"
+      - "./deploy/secrets/server:/secrets:ro"
+    depends_on:
+      credentials:
+        condition: service_completed_successfully
     healthcheck:
-      test: ["CMD", "fml-healthcheck", "127.0.0.1:50051"]
+      test: ["CMD", "fml-healthcheck", "127.0.0.1:50051", "--credentials", "/secrets"]
       interval: 5s
       timeout: 5s
       retries: 12
@@ -35,9 +51,10 @@ services:
       dockerfile: deploy/Dockerfile
     image: "fmlirl:latest"
     init: true
-    command: ["fml-client", "--data", "/data/shard.npz", "--server", "server:50051", "--client-id", "client0", "--index", "0"]
+    command: ["fml-client", "--data", "/data/shard.npz", "--server", "server:50051", "--client-id", "client0", "--index", "0", "--credentials", "/secrets"]
     volumes:
       - "./data/fmlirl/Gridworld-v0/0_expert.npz:/data/shard.npz:ro"
+      - "./deploy/secrets/client0:/secrets:ro"
     depends_on:
       server:
         condition: service_healthy
@@ -48,9 +65,10 @@ services:
       dockerfile: deploy/Dockerfile
     image: "fmlirl:latest"
     init: true
-    command: ["fml-client", "--data", "/data/shard.npz", "--server", "server:50051", "--client-id", "client1", "--index", "1"]
+    command: ["fml-client", "--data", "/data/shard.npz", "--server", "server:50051", "--client-id", "client1", "--index", "1", "--credentials", "/secrets"]
     volumes:
       - "./data/fmlirl/Gridworld-v0/1_medium.npz:/data/shard.npz:ro"
+      - "./deploy/secrets/client1:/secrets:ro"
     depends_on:
       server:
         condition: service_healthy
@@ -61,9 +79,10 @@ services:
       dockerfile: deploy/Dockerfile
     image: "fmlirl:latest"
     init: true
-    command: ["fml-client", "--data", "/data/shard.npz", "--server", "server:50051", "--client-id", "client2", "--index", "2"]
+    command: ["fml-client", "--data", "/data/shard.npz", "--server", "server:50051", "--client-id", "client2", "--index", "2", "--credentials", "/secrets"]
     volumes:
       - "./data/fmlirl/Gridworld-v0/2_novice.npz:/data/shard.npz:ro"
+      - "./deploy/secrets/client2:/secrets:ro"
     depends_on:
       server:
         condition: service_healthy

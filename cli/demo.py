@@ -1,9 +1,11 @@
 """``fml demo``: a real federation on localhost, one server and one client process per shard.
 
 The server and the clients are separate processes talking gRPC on loopback, exactly as
-deployed; only the shards come from ``data/<env>/``. Progress is read from the server's
-checkpoint as rounds complete; the run ends with a table of each client's expert return against
-the return of the policy the federation recovered, and a learning-curve PNG.
+deployed: mutual TLS with certificates and tokens made for the demo by ``fml credentials init``
+(in RUN_DIR/credentials), every call checked. Only the shards come from ``data/<env>/``.
+Progress is read from the server's checkpoint as rounds complete; the run ends with a table of
+each client's expert return against the return of the policy the federation recovered, and a
+learning-curve PNG.
 """
 
 from __future__ import annotations
@@ -76,11 +78,16 @@ def run_demo(env_id: str, run_dir: Path, rounds: int | None, local_steps: int | 
     if run_dir.exists():  # a demo starts afresh (a real server would resume from it)
         shutil.rmtree(run_dir)
     run_dir.mkdir(parents=True)
+    from fmlirl.common.credentials import init_deployment
+
+    creds = run_dir / "credentials"
+    init_deployment(creds, [f"client{i}" for i in range(len(shards))], ["127.0.0.1", "localhost"])
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     py = sys.executable
     server_cmd = [py, "-m", "fmlirl.server.main", "--env", env_id, "--rounds", str(rounds),
                   "--local-steps", str(local_steps), "--min-clients", str(len(shards)),
                   "--run-dir", str(run_dir), "--port", "0", "--round-deadline-s", "600",
+                  "--credentials-dir", str(creds / "server"),
                   *task["flags"]]
     procs: list[subprocess.Popen[bytes]] = []
     t0 = time.perf_counter()
@@ -90,12 +97,13 @@ def run_demo(env_id: str, run_dir: Path, rounds: int | None, local_steps: int | 
         procs.append(server)
         port = _wait_for_port(run_dir, server, 60)
         print(f"fml demo: server on 127.0.0.1:{port}, {len(shards)} clients, {env_id}, "
-              f"M={rounds}, T={local_steps}; logs in {run_dir}/")
+              f"M={rounds}, T={local_steps}, mutual TLS; logs in {run_dir}/")
         for i, shard in enumerate(shards):
             with (run_dir / f"client{i}.log").open("wb") as log:
                 procs.append(subprocess.Popen(
                     [py, "-m", "fmlirl.client.main", "--data", str(shard), "--server",
-                     f"127.0.0.1:{port}", "--client-id", f"client{i}", "--index", str(i)],
+                     f"127.0.0.1:{port}", "--client-id", f"client{i}", "--index", str(i),
+                     "--credentials", str(creds / f"client{i}")],
                     stdout=log, stderr=subprocess.STDOUT, env=env))
         with tqdm(total=rounds, desc="rounds", unit="round") as bar:
             while server.poll() is None:

@@ -164,6 +164,12 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_arguments(d)
     d.set_defaults(func=demo.run)
 
+    from fmlirl.cli import credentials
+
+    c = sub.add_parser("credentials", help="certificates, tokens and the client registry of a "
+                       "deployment (TLS, mutual TLS)")
+    credentials.add_arguments(c)
+
     b = sub.add_parser("bench", help="benchmarks")
     b.add_argument("what", choices=["sac-speed", "finite", "pendulum"])
     b.add_argument("rest", nargs=argparse.REMAINDER)

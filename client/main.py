@@ -1,7 +1,13 @@
 """``fml-client``: take part in a federated run with one private shard.
 
-    fml-client --data shard.npz --server HOST:PORT [--env ENV] [--client-id ID] [--index I]
-               [--seed S]
+    fml-client --data shard.npz --server HOST:PORT --credentials DIR [--env ENV]
+               [--client-id ID] [--index I] [--seed S]
+
+``--credentials DIR`` is this client's directory from ``fml credentials init`` (CA, its
+certificate and key for mutual TLS, its token, its id, which is the default ``--client-id``);
+``--ca``/``--cert``/``--key``/``--token-file`` name the files one by one. Plaintext only with
+``--insecure``. A server that refuses our credentials (UNAUTHENTICATED, PERMISSION_DENIED)
+ends the client with status 1 and the server's reason.
 
 The shard is loaded and checked against the environment before anything is sent; a bad shard
 exits with status 2 and one line naming the file and the field. ``--env`` defaults to the
@@ -28,7 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="this client's demonstration shard (.npz)")
     p.add_argument("--server", required=True, help="HOST:PORT of fml-server")
     p.add_argument("--env", help="environment id (default: the shard's meta.env_id)")
-    p.add_argument("--client-id", help="stable id of this client (default: HOST-PID)")
+    p.add_argument("--client-id", help="stable id of this client (default: the credentials' "
+                   "client_id, else HOST-PID)")
     p.add_argument("--index", type=int, help="ask for client index I (seed slot seed*1000+I)")
     p.add_argument("--seed", type=int, help="expected run seed (checked against the server's)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
@@ -37,6 +44,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-level", default="info", choices=LOG_LEVELS)
     p.add_argument("--insecure", action="store_true",
                    help="plaintext gRPC (no TLS); only for loopback tests and demos")
+    p.add_argument("--credentials", metavar="DIR",
+                   help="this client's directory from `fml credentials init`")
+    p.add_argument("--ca", help="CA certificate (PEM) the server's certificate must chain to")
+    p.add_argument("--cert", help="client certificate (PEM), for mutual TLS")
+    p.add_argument("--key", help="client private key (PEM), for mutual TLS")
+    p.add_argument("--token-file", help="file holding this client's bearer token")
+    p.add_argument("--tls-server-name", help="name the server's certificate must carry, when it "
+                   "differs from the host in --server")
     return p
 
 
@@ -62,14 +77,25 @@ def main(argv: list[str] | None = None) -> int:
     if args.index is not None and args.index < 0:
         print("fml-client: error: --index must be >= 0", file=sys.stderr)
         return 2
+    from fmlirl.client.security import SecurityError, resolve_client_security
+
+    try:
+        security = resolve_client_security(args.insecure, args.credentials, args.ca, args.cert,
+                                           args.key, args.token_file, args.tls_server_name)
+    except SecurityError as e:
+        print(f"fml-client: error: {e}", file=sys.stderr)
+        return 2
+    if security.insecure:
+        print("fml-client: warning: plaintext gRPC (--insecure): the models and the token travel "
+              "unencrypted", file=sys.stderr)
     import grpc
 
     from fmlirl.client.session import Backoff, ClientError, Session, run_client
     from fmlirl.common.wire import WireError
 
-    client_id = args.client_id or f"{socket.gethostname()}-{os.getpid()}"
+    client_id = args.client_id or security.client_id or f"{socket.gethostname()}-{os.getpid()}"
     session = Session(args.server, client_id, shard, space, args.index,
-                      Backoff(give_up_s=args.give_up_s))
+                      Backoff(give_up_s=args.give_up_s), security=security)
     try:
         return run_client(session, env_id, args.seed)
     except (ClientError, WireError, grpc.RpcError) as e:

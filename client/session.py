@@ -20,6 +20,7 @@ from typing import TypeVar
 
 import grpc
 
+from fmlirl.client.security import ClientSecurity
 from fmlirl.common.aggregation import Groups
 from fmlirl.common.grpc_options import channel_options
 from fmlirl.common.logs import get_logger
@@ -72,14 +73,22 @@ class Session:
 
     def __init__(self, target: str, client_id: str, shard: Shard, space: SpaceSpec,
                  index: int | None = None, backoff: Backoff | None = None,
-                 limits: WireLimits | None = None, rpc_timeout_s: float = 30.0) -> None:
+                 limits: WireLimits | None = None, rpc_timeout_s: float = 30.0,
+                 security: ClientSecurity | None = None) -> None:
         self.target, self.client_id, self.shard, self.space = target, client_id, shard, space
         self.requested_index = index
         self.backoff = backoff or Backoff()
         self.limits = limits or WireLimits()
         self.rpc_timeout_s = rpc_timeout_s
         self.rng = random.Random()
-        self.channel = grpc.insecure_channel(target, options=channel_options())
+        self.security = security or ClientSecurity(insecure=True)
+        self.md = self.security.metadata()
+        creds = self.security.channel_credentials()
+        options = channel_options()
+        if self.security.server_name:
+            options = [*options, ("grpc.ssl_target_name_override", self.security.server_name)]
+        self.channel = (grpc.insecure_channel(target, options=options) if creds is None
+                        else grpc.secure_channel(target, creds, options=options))
         self.stub = pb_grpc.FederationStub(self.channel)
         self.session_id = ""
         self.join_reply = pb.JoinReply()
@@ -116,7 +125,7 @@ class Session:
         mean_return = self.shard.meta.get("mean_return")
         if isinstance(mean_return, int | float):
             req.expert_return = float(mean_return)
-        reply = self.call(lambda: self.stub.Join(req, timeout=self.rpc_timeout_s))
+        reply = self.call(lambda: self.stub.Join(req, timeout=self.rpc_timeout_s, metadata=self.md))
         self.session_id = reply.session_id
         self.requested_index = reply.client_index  # a rejoin keeps the same seed slot
         self.join_reply = reply
@@ -134,7 +143,7 @@ class Session:
             while True:
                 req = pb.WaitRoundRequest(session_id=self.session_id, round=want, chunk_index=index,
                                           wait_timeout_ms=wait_ms)
-                rc: pb.RoundChunk = self.call(partial(self.stub.WaitRound, req,
+                rc: pb.RoundChunk = self.call(partial(self.stub.WaitRound, req, metadata=self.md,
                                                       timeout=wait_ms / 1000 + 30))
                 if not rc.ready:
                     break
@@ -159,7 +168,7 @@ class Session:
                                  chunk=chunks[i], metrics=metrics if last else {},
                                  num_local_steps=steps if last else 0)
             try:
-                reply: pb.PushReply = self.call(partial(self.stub.PushUpdate, msg,
+                reply: pb.PushReply = self.call(partial(self.stub.PushUpdate, msg, metadata=self.md,
                                                         timeout=self.rpc_timeout_s))
             except grpc.RpcError as e:
                 if e.code() in (grpc.StatusCode.FAILED_PRECONDITION,
@@ -178,11 +187,13 @@ class Session:
         req = pb.HeartbeatRequest(session_id=self.session_id, round=round_, local_step=k,
                                   local_steps=steps, env_steps=env_steps, metrics=metrics or {},
                                   eval_round=eval_round)
-        return self.call(lambda: self.stub.Heartbeat(req, timeout=self.rpc_timeout_s), give_up_s)
+        return self.call(lambda: self.stub.Heartbeat(req, timeout=self.rpc_timeout_s, metadata=self.md),
+                         give_up_s)
 
     def leave(self) -> None:
         try:
-            self.stub.Leave(pb.LeaveRequest(session_id=self.session_id, reason="done"), timeout=5)
+            self.stub.Leave(pb.LeaveRequest(session_id=self.session_id, reason="done"), timeout=5,
+                           metadata=self.md)
         except grpc.RpcError as e:
             log.info("leave failed", code=e.code().name)
 

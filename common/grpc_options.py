@@ -25,7 +25,7 @@ MIN_PING_INTERVAL_MS = 10_000
 
 _MAX_GRPC_INT = (1 << 31) - 1
 
-GrpcOptions = list[tuple[str, int]]
+GrpcOptions = list[tuple[str, int | str]]
 
 
 def max_message_bytes_for(chunk_size: int) -> int:

@@ -1,6 +1,11 @@
 #!/usr/bin/env python3
 """Write a compose file for one fml-server and N fml-client containers, to stdout.
 
+The deployment is the secure one (docs/security.md): a one-shot ``credentials`` service runs
+``fml credentials init`` into ./deploy/secrets on the host (only what is missing: restarts keep
+the certificates and tokens), the server talks mutual TLS and checks every call against the
+client registry, and each container mounts only its own credentials directory, read-only.
+
     python deploy/make_compose.py N SHARD_GLOB [--env ENV] [--rounds M] [--local-steps T]
                                   [--min-clients K] [--set KEY=VALUE ...] > docker-compose.N.yml
 
@@ -32,6 +37,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 PORT = 50051
 IMAGE = "fmlirl:latest"
+SECRETS = "./deploy/secrets"
+"""Host directory of the deployment's credentials (git-ignored; outside the build context)."""
+APP_UID = 10001
+"""The image's non-root user (deploy/Dockerfile), owner of the credentials files."""
 
 # Rounds, local steps and learner settings per task, sized like `fml demo` (cli/demo.py).
 # task -> (rounds, local steps, server settings)
@@ -93,6 +102,7 @@ def render(n: int, shards: list[Path], env_id: str, rounds: int, local_steps: in
         "FMLIRL_ROUNDS": f"${{FML_ROUNDS:-{rounds}}}",
         "FMLIRL_LOCAL_STEPS": f"${{FML_LOCAL_STEPS:-{local_steps}}}",
         "FMLIRL_MIN_CLIENTS": str(min_clients),
+        "FMLIRL_CREDENTIALS_DIR": "/secrets",
         # One directory per task, rounds and local steps: a restart with the same settings
         # resumes from its checkpoint, other settings start a fresh run beside it.
         "FMLIRL_RUN_DIR": f"/runs/{run_name(env_id)}-r${{FML_ROUNDS:-{rounds}}}"
@@ -107,6 +117,16 @@ def render(n: int, shards: list[Path], env_id: str, rounds: int, local_steps: in
         'version: "3.8"',
         "",
         "services:",
+        "  credentials:",
+        *build,
+        "    command: [" + ", ".join(q(c) for c in [
+            "fml", "credentials", "init", "--out", "/secrets", "--clients",
+            ",".join(f"client{i}" for i in range(n)), "--server-names", "server,localhost,127.0.0.1",
+            "--owner", f"{APP_UID}:{APP_UID}"]) + "]",
+        '    user: "0:0"',
+        "    volumes:",
+        f"      - {q(SECRETS + ':/secrets')}",
+        '    restart: "no"',
         "  server:",
         *build,
         '    command: ["fml-server"]',
@@ -114,8 +134,12 @@ def render(n: int, shards: list[Path], env_id: str, rounds: int, local_steps: in
         *(f"      {k}: {q(v)}" for k, v in env.items()),
         "    volumes:",
         f"      - {q('runs:/runs')}",
+        f"      - {q(SECRETS + '/server:/secrets:ro')}",
+        "    depends_on:",
+        "      credentials:",
+        "        condition: service_completed_successfully",
         "    healthcheck:",
-        f'      test: ["CMD", "fml-healthcheck", {q(f"127.0.0.1:{PORT}")}]',
+        f'      test: ["CMD", "fml-healthcheck", {q(f"127.0.0.1:{PORT}")}, "--credentials", "/secrets"]',
         "      interval: 5s",
         "      timeout: 5s",
         "      retries: 12",
@@ -125,13 +149,14 @@ def render(n: int, shards: list[Path], env_id: str, rounds: int, local_steps: in
     for i in range(n):
         name = f"client{i}"
         command = ["fml-client", "--data", "/data/shard.npz", "--server", f"server:{PORT}",
-                   "--client-id", name, "--index", str(i)]
+                   "--client-id", name, "--index", str(i), "--credentials", "/secrets"]
         lines += [
             f"  {name}:",
             *build,
             "    command: [" + ", ".join(q(c) for c in command) + "]",
             "    volumes:",
             f"      - {q(shown(shards[i % len(shards)]) + ':/data/shard.npz:ro')}",
+            f"      - {q(f'{SECRETS}/{name}:/secrets:ro')}",
             "    depends_on:",
             "      server:",
             "        condition: service_healthy",

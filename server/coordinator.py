@@ -143,6 +143,12 @@ class Coordinator:
             nxt = self.round.number if self.round is not None else self.state.round_done + 1
             return JoinResult(session.session_id, entry.index, nxt)
 
+    def session_owner(self, session_id: str) -> str | None:
+        """The client id a live session belongs to (None: unknown or left)."""
+        with self.cond:
+            s = self.sessions.get(session_id)
+            return None if s is None or s.left else s.client_id
+
     def _session(self, session_id: str) -> Session:
         s = self.sessions.get(session_id)
         if s is None or s.left:

@@ -1,8 +1,16 @@
 """``fml-server``: serve one federated run until it is finished, resuming from RUN_DIR if present.
 
-    fml-server [--config run.toml] [--port 0] [--env ENV] [--rounds M] [--local-steps T]
-               [--aggregate dual|q_only|reward_only|none] [--min-clients N] [--run-dir DIR]
+    fml-server --credentials-dir DIR/server [--config run.toml] [--port 0] [--env ENV]
+               [--rounds M] [--local-steps T] [--aggregate dual|q_only|reward_only|none]
+               [--min-clients N] [--run-dir DIR]
                [--sac.* / --irl.* / --finite.* learner settings, as in fml simulate]
+
+Transport and admission (docs/security.md): TLS with the certificate in ``--credentials-dir``
+(or ``--tls-cert``/``--tls-key``), mutual TLS when a client CA is there (``ca.pem`` or
+``--tls-client-ca``), and every call checked against the client registry (``clients.toml`` or
+``--clients-file``). ``fml credentials init --out DIR --clients a,b,c`` makes all of it.
+Plaintext only with ``--insecure`` (a warning is logged; with ``--clients-file`` the tokens are
+still checked, but travel in the clear).
 """
 
 from __future__ import annotations
@@ -34,6 +42,7 @@ def serve(settings: ServerSettings) -> int:
 
     from fmlirl.common.aggregation import AggregateMode
     from fmlirl.irl.learner import space_spec
+    from fmlirl.server.auth import resolve_security
     from fmlirl.server.checkpoint import write_atomic
     from fmlirl.server.coordinator import Coordinator
     from fmlirl.server.service import start_server
@@ -44,6 +53,11 @@ def serve(settings: ServerSettings) -> int:
         raise ConfigError("aggregate=centralized is not a federation (one learner on all shards "
                           "pooled); use `fml simulate --aggregate centralized`")
     log = get_logger("fmlirl.server")
+    security = resolve_security(settings)
+    if security.insecure:
+        log.warning("plaintext gRPC: anyone on the network can read and alter the models"
+                    + ("" if security.registry_path else ", and no client is authenticated"),
+                    insecure=True)
     try:
         coordinator = Coordinator(settings, space_spec(settings.env))
     except ValueError as e:
@@ -52,13 +66,14 @@ def serve(settings: ServerSettings) -> int:
         print(f"fml-server: the run in {settings.run_dir} is already finished")
         return 0
     server, port, _ = start_server(coordinator, learner_json(settings), settings.host, settings.port,
-                                   settings.grpc_workers)
+                                   settings.grpc_workers, security)
     try:
         run_dir = Path(settings.run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
         write_atomic(run_dir / "port", f"{port}\n")
-        print(f"fml-server: listening on {settings.host}:{port}", flush=True)
-        log.info("listening", host=settings.host, port=port, resumed_after=coordinator.state.round_done)
+        print(f"fml-server: listening on {settings.host}:{port} ({security.describe()})", flush=True)
+        log.info("listening", host=settings.host, port=port, security=security.describe(),
+                 resumed_after=coordinator.state.round_done)
         summary = coordinator.run()
         time.sleep(LINGER_S)
         print(json.dumps({k: summary[k] for k in ("true_return_mean", "true_return_per_client",

@@ -46,6 +46,18 @@ class ServerSettings(LearnerConfig):
     log_level: str = Field("info", description="structlog level")
     insecure: bool = Field(False, description="plaintext gRPC (no TLS); only for loopback tests "
                            "and demos, logged as a warning")
+    credentials_dir: str = Field("", description="the server directory made by `fml credentials "
+                                 "init` (server.pem, server.key, ca.pem, clients.toml): TLS, mutual "
+                                 "TLS and per-client tokens")
+    tls_cert: str = Field("", description="server certificate chain, PEM (default: "
+                          "CREDENTIALS_DIR/server.pem)")
+    tls_key: str = Field("", description="server private key, PEM (default: CREDENTIALS_DIR/server.key)")
+    tls_client_ca: str = Field("", description="CA of client certificates; set = mutual TLS, "
+                               "clients without a certificate it signed are refused at the "
+                               "handshake (default: CREDENTIALS_DIR/ca.pem)")
+    clients_file: str = Field("", description="client registry (TOML): the ids admitted, their "
+                              "token digests, revocations; re-read when it changes (default: "
+                              "CREDENTIALS_DIR/clients.toml)")
 
 
 def learner_groups(env_id: str) -> tuple[str, ...]:

@@ -25,3 +25,4 @@ def test_demo_on_the_gridworld(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
     assert all(r is not None for r in summary["true_return_per_client"])
     for f in ("convergence.png", "demo.md", "metrics.jsonl", "reward.safetensors"):
         assert (run_dir / f).is_file(), f
+    assert "(mutual TLS + tokens)" in (run_dir / "server.log").read_text()

@@ -94,13 +94,31 @@ def generate(*args: str) -> subprocess.CompletedProcess[str]:
 
 
 def clients_of(cfg: dict[str, Any]) -> dict[str, Any]:
-    return {name: svc for name, svc in cfg["services"].items() if name != "server"}
+    return {name: svc for name, svc in cfg["services"].items() if name not in ("server", "credentials")}
+
+
+def mounts_of(svc: dict[str, Any]) -> dict[str, tuple[str, str]]:
+    """container path -> (host source, mode)."""
+    out = {}
+    for v in svc["volumes"]:
+        parts = v.split(":")
+        out[parts[1]] = (parts[0], parts[2] if len(parts) > 2 else "rw")
+    return out
 
 
 def check_federation(cfg: dict[str, Any], n: int, env_id: str) -> list[Path]:
     """A server and ``n`` clients wired as deploy/README.md says; returns the mounted shards."""
     services = cfg["services"]
-    assert set(services) == {"server", *(f"client{i}" for i in range(n))}
+    assert set(services) == {"credentials", "server", *(f"client{i}" for i in range(n))}
+
+    # The secure setup is the normal one: credentials made once on the host, mutual TLS.
+    creds = services["credentials"]
+    cmd = creds["command"]
+    assert cmd[:4] == ["fml", "credentials", "init", "--out"]
+    assert cmd[cmd.index("--clients") + 1] == ",".join(f"client{i}" for i in range(n))
+    secrets_dir = mounts_of(creds)["/secrets"][0]
+    assert Path(secrets_dir) == ROOT / "deploy" / "secrets"
+    assert "deploy/secrets/" in (ROOT / ".gitignore").read_text().split()
 
     server = services["server"]
     settings = load_settings(ServerSettings, environ=server["environment"])  # unknown keys raise
@@ -108,7 +126,11 @@ def check_federation(cfg: dict[str, Any], n: int, env_id: str) -> list[Path]:
     assert settings.env == env_id
     assert settings.min_clients == n
     assert server["command"] == ["fml-server"]
+    assert not settings.insecure and settings.credentials_dir == "/secrets"
+    assert mounts_of(server)["/secrets"] == (f"{secrets_dir}/server", "ro")
+    assert server["depends_on"]["credentials"]["condition"] == "service_completed_successfully"
     assert server["healthcheck"]["test"][:2] == ["CMD", "fml-healthcheck"]
+    assert server["healthcheck"]["test"][-2:] == ["--credentials", "/secrets"]
     mounts = {v.split(":")[1]: v.split(":")[0] for v in server["volumes"]}
     assert "/runs" in mounts and mounts["/runs"] in cfg["volumes"], "the run dir needs a named volume"
     assert settings.run_dir.startswith("/runs/")
@@ -122,10 +144,13 @@ def check_federation(cfg: dict[str, Any], n: int, env_id: str) -> list[Path]:
         flag = {cmd[k]: cmd[k + 1] for k in range(1, len(cmd) - 1) if cmd[k].startswith("--")}
         assert cmd[0] == "fml-client"
         assert flag == {"--data": SHARD_TARGET, "--server": SERVER_ADDRESS, "--client-id": name,
-                        "--index": str(i)}
-        assert len(svc["volumes"]) == 1, f"{name} must mount its own shard and nothing else"
-        source, target, mode = svc["volumes"][0].split(":")
-        assert target == SHARD_TARGET and mode == "ro"
+                        "--index": str(i), "--credentials": "/secrets"}
+        assert "--insecure" not in cmd
+        m = mounts_of(svc)
+        assert set(m) == {SHARD_TARGET, "/secrets"}, f"{name} must mount its own shard and secrets only"
+        assert m["/secrets"] == (f"{secrets_dir}/{name}", "ro")
+        source, mode = m[SHARD_TARGET]
+        assert mode == "ro"
         path = Path(source)
         assert path.is_file(), f"{name} mounts {source}, which does not exist"
         assert path.is_relative_to(ROOT / "data")
@@ -154,7 +179,7 @@ def test_compose_services_and_volumes_listing() -> None:
         assert proc.returncode == 0, proc.stderr
         return set(proc.stdout.split())
 
-    assert listing("--services") == {"server", "client0", "client1", "client2"}
+    assert listing("--services") == {"credentials", "server", "client0", "client1", "client2"}
     assert listing("--volumes") == {"runs"}
 
 
@@ -326,12 +351,18 @@ def test_dockerignore_keeps_the_context_small_and_private() -> None:
 # --- the health probe, against a real fml-server ----------------------------------------------
 
 def test_health_probe_against_a_live_server(tmp_path: Path) -> None:
+    """The compose healthcheck as configured: the server's own directory, mutual TLS."""
+    from fmlirl.common.credentials import init_deployment
+
     fml_server = Path(sys.executable).parent / "fml-server"
     if not fml_server.exists():
         pytest.skip(f"{fml_server} is not installed")
     run_dir = tmp_path / "run"
+    creds = tmp_path / "secrets"
+    init_deployment(creds, ["client0"], ["server", "localhost", "127.0.0.1"])
     env = {k: v for k, v in _clean_env().items() if not k.startswith("FMLIRL_")}
-    env.update(FMLIRL_PORT="0", FMLIRL_MIN_CLIENTS="3", FMLIRL_RUN_DIR=str(run_dir))
+    env.update(FMLIRL_PORT="0", FMLIRL_MIN_CLIENTS="3", FMLIRL_RUN_DIR=str(run_dir),
+               FMLIRL_CREDENTIALS_DIR=str(creds / "server"))
     server = subprocess.Popen([str(fml_server)], env=env, stdout=subprocess.DEVNULL,
                               stderr=subprocess.PIPE)
     try:
@@ -341,8 +372,8 @@ def test_health_probe_against_a_live_server(tmp_path: Path) -> None:
             assert time.monotonic() < deadline, "fml-server did not start"
             time.sleep(0.1)
         target = f"127.0.0.1:{int((run_dir / 'port').read_text())}"
-        ok = subprocess.run([sys.executable, str(PROBE), target], capture_output=True, text=True,
-                            timeout=30)
+        ok = subprocess.run([sys.executable, str(PROBE), target, "--credentials", str(creds / "server")],
+                            capture_output=True, text=True, timeout=30)
         assert ok.returncode == 0 and "SERVING" in ok.stdout, ok.stderr
     finally:
         server.send_signal(signal.SIGTERM)
@@ -392,7 +423,7 @@ def test_compose_up_end_to_end() -> None:
         logs = up.stdout[-4000:] + up.stderr[-4000:]
         assert up.returncode == 0, logs
         ids = compose("ps", "-a", "-q").stdout.split()
-        assert len(ids) == 4, logs
+        assert len(ids) == 5, logs  # credentials, server, 3 clients
         for cid in ids:
             state = subprocess.run(["docker", "inspect", "-f", "{{.Name}} {{.State.ExitCode}}", cid],
                                    capture_output=True, text=True, timeout=30).stdout.split()

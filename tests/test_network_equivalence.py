@@ -1,4 +1,8 @@
-"""fml-server + 3 fml-client processes over real gRPC reproduce ``simulate`` to 1e-6."""
+"""fml-server + 3 fml-client processes over real gRPC reproduce ``simulate`` to 1e-6.
+
+The processes talk the secure setup, as deployed: mutual TLS with certificates from
+``fml credentials init`` and a token per client, checked on every call.
+"""
 
 from __future__ import annotations
 
@@ -17,6 +21,7 @@ import pytest
 import torch
 
 from fmlirl.common.aggregation import AggregateMode
+from fmlirl.common.credentials import init_deployment
 from fmlirl.common.shards import load_shard
 from fmlirl.common.tensors import load_tensors
 from fmlirl.irl.config import LearnerConfig
@@ -46,6 +51,8 @@ class Cluster:
         self.procs: list[subprocess.Popen[bytes]] = []
         self.env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
         self.env = {k: v for k, v in self.env.items() if not k.startswith("FMLIRL_")}
+        self.creds = tmp / "credentials"
+        init_deployment(self.creds, [f"client{i}" for i in range(3)], ["127.0.0.1"])
 
     def _spawn(self, args: Sequence[str], name: str) -> subprocess.Popen[bytes]:
         with (self.tmp / f"{name}.out").open("ab") as out, (self.tmp / f"{name}.err").open("ab") as err:
@@ -58,7 +65,7 @@ class Cluster:
                timeout_s: float = 30) -> tuple[subprocess.Popen[bytes], int]:
         (run_dir / "port").unlink(missing_ok=True)
         p = self._spawn(["fmlirl.server.main", "--run-dir", str(run_dir), "--port", str(port),
-                         *flags], "server")
+                         "--credentials-dir", str(self.creds / "server"), *flags], "server")
         end = time.monotonic() + timeout_s
         while not (run_dir / "port").is_file():
             assert p.poll() is None, self.log("server")
@@ -71,7 +78,8 @@ class Cluster:
         extra = [] if seed is None else ["--seed", str(seed)]
         return self._spawn(["fmlirl.client.main", "--data", str(shard), "--server",
                             f"127.0.0.1:{port}", "--index", str(index), "--client-id",
-                            f"client{index}", "--give-up-s", "60", *extra], name or f"client{index}")
+                            f"client{index}", "--credentials", str(self.creds / f"client{index}"),
+                            "--give-up-s", "60", *extra], name or f"client{index}")
 
     def log(self, name: str, tail: int | None = 3000) -> str:
         """A process's stderr: its last ``tail`` characters (for failure messages), or all."""

@@ -1,0 +1,334 @@
+"""Credentials of a deployment: a CA, the server's certificate, one certificate and token per client,
+and the client registry the server checks every call against. No gRPC here.
+
+``fml credentials init --out DIR --clients a,b,c`` lays out::
+
+    DIR/ca.pem  DIR/ca.key                  the deployment's CA (keep ca.key off the hosts)
+    DIR/server/server.pem  server.key       the server's certificate (SANs: --server-names)
+    DIR/server/ca.pem                       trust root for client certificates (mutual TLS)
+    DIR/server/clients.toml                 the registry: client ids, SHA-256 of their tokens
+    DIR/server/health.pem  health.key       a certificate for the container's health probe
+    DIR/<client>/client.pem  client.key     the client's certificate, CN = its client id
+    DIR/<client>/ca.pem  token  client_id   trust root for the server, bearer token, its id
+
+Each host (container) gets only its own directory. Running ``init`` again creates only what is
+missing (new clients are issued by the existing CA and added to the registry); ``revoke`` marks a
+client revoked in the registry, which a running server re-reads on its next call.
+
+The registry is TOML::
+
+    [clients.client0]
+    token_sha256 = "<64 hex digits>"
+    revoked = false
+
+Only token digests are stored on the server; a token is 32 random bytes (URL-safe base64).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+import ipaddress
+import os
+import re
+import secrets
+import tomllib
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+CLIENT_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+"""What a client id may be: it names a directory, a certificate CN and a registry key."""
+HEALTH_CN = "fml-healthcheck"
+SERVER_FILES = ("server.pem", "server.key", "ca.pem", "clients.toml")
+CLIENT_FILES = ("client.pem", "client.key", "ca.pem", "token", "client_id")
+_HEX64 = re.compile(r"^[0-9a-f]{64}$")
+_MAX_REGISTRY_BYTES = 4 << 20
+
+
+class CredentialsError(ValueError):
+    """A credentials file or registry that cannot be used; the message names the file and field."""
+
+
+def hash_token(token: str) -> str:
+    """The hex SHA-256 digest of a bearer token, as the registry stores it."""
+    return hashlib.sha256(token.encode()).hexdigest()
+
+
+def check_client_id(client_id: str) -> str:
+    if not CLIENT_ID_RE.match(client_id):
+        raise CredentialsError(f"client id {client_id[:40]!r}: use 1-128 letters, digits, '.', "
+                               "'_' or '-', starting with a letter or digit")
+    return client_id
+
+
+# -- the registry ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ClientRecord:
+    client_id: str
+    token_sha256: str | None = None
+    revoked: bool = False
+
+
+@dataclass(frozen=True)
+class Registry:
+    """The clients admitted to a run, by id and by token digest."""
+
+    clients: dict[str, ClientRecord] = field(default_factory=dict)
+
+    def by_token(self, token: str) -> ClientRecord | None:
+        digest = hash_token(token)
+        return next((c for c in self.clients.values()
+                     if c.token_sha256 is not None and secrets.compare_digest(c.token_sha256, digest)),
+                    None)
+
+
+def parse_registry(text: str, source: str) -> Registry:
+    """Parse a registry; every problem raises :class:`CredentialsError` naming ``source`` and the key."""
+    if len(text) > _MAX_REGISTRY_BYTES:
+        raise CredentialsError(f"{source}: registry larger than {_MAX_REGISTRY_BYTES} bytes")
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise CredentialsError(f"{source}: not TOML: {e}") from None
+    unknown = sorted(set(doc) - {"clients"})
+    if unknown:
+        raise CredentialsError(f"{source}: unknown top-level key {unknown[0]!r} (only [clients.ID])")
+    table = doc.get("clients", {})
+    if not isinstance(table, dict):
+        raise CredentialsError(f"{source}: 'clients' must be a table of [clients.ID] entries")
+    out: dict[str, ClientRecord] = {}
+    digests: dict[str, str] = {}
+    for cid, entry in table.items():
+        where = f"{source}: clients.{cid[:40]}"
+        try:
+            check_client_id(cid)
+        except CredentialsError as e:
+            raise CredentialsError(f"{where}: {e}") from None
+        if not isinstance(entry, dict):
+            raise CredentialsError(f"{where}: must be a table")
+        extra = sorted(set(entry) - {"token_sha256", "revoked"})
+        if extra:
+            raise CredentialsError(f"{where}: unknown key {extra[0]!r}")
+        digest = entry.get("token_sha256")
+        if digest is not None and (not isinstance(digest, str) or not _HEX64.match(digest)):
+            raise CredentialsError(f"{where}.token_sha256: must be 64 lowercase hex digits")
+        revoked = entry.get("revoked", False)
+        if not isinstance(revoked, bool):
+            raise CredentialsError(f"{where}.revoked: must be true or false")
+        if digest is not None:
+            if digest in digests:
+                raise CredentialsError(f"{where}.token_sha256: same token as clients."
+                                       f"{digests[digest]}")
+            digests[digest] = cid
+        out[cid] = ClientRecord(cid, digest, revoked)
+    return Registry(out)
+
+
+def load_registry(path: str | Path) -> Registry:
+    p = Path(path)
+    try:
+        data = p.read_bytes()[:_MAX_REGISTRY_BYTES + 1]
+        text = data.decode()
+    except OSError as e:
+        raise CredentialsError(f"{p}: cannot read the client registry: {e.strerror or e}") from None
+    except UnicodeDecodeError:
+        raise CredentialsError(f"{p}: the client registry is not UTF-8 text") from None
+    return parse_registry(text, str(p))
+
+
+def render_registry(reg: Registry) -> str:
+    lines = ["# fmlirl client registry: the clients admitted to this federation.",
+             "# Written by `fml credentials`; revoke with `fml credentials revoke --out DIR ID`.", ""]
+    for cid in sorted(reg.clients):
+        c = reg.clients[cid]
+        lines.append(f'[clients."{cid}"]')
+        if c.token_sha256 is not None:
+            lines.append(f'token_sha256 = "{c.token_sha256}"')
+        lines += [f"revoked = {'true' if c.revoked else 'false'}", ""]
+    return "\n".join(lines)
+
+
+# -- certificates ---------------------------------------------------------------------------
+def _write(path: Path, data: bytes, private: bool) -> None:
+    """Write through a temporary file; private files are created 0600."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600 if private else 0o644)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+    os.replace(tmp, path)
+
+
+def _new_key() -> object:
+    from cryptography.hazmat.primitives.asymmetric import ec
+
+    return ec.generate_private_key(ec.SECP256R1())
+
+
+def _key_pem(key: object) -> bytes:
+    from cryptography.hazmat.primitives import serialization
+
+    return key.private_bytes(serialization.Encoding.PEM,  # type: ignore[attr-defined]
+                             serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
+
+
+def _sans(names: Iterable[str]) -> list[object]:
+    from cryptography import x509
+
+    out: list[object] = []
+    for n in names:
+        try:
+            out.append(x509.IPAddress(ipaddress.ip_address(n)))
+        except ValueError:
+            out.append(x509.DNSName(n))
+    return out
+
+
+def _cert(subject_cn: str, key: object, issuer_cert: object | None, issuer_key: object,
+          days: int, *, ca: bool = False, server_names: Sequence[str] = (),
+          client: bool = False) -> object:
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    name = x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, "fmlirl"),
+                      x509.NameAttribute(NameOID.COMMON_NAME, subject_cn)])
+    now = dt.datetime.now(dt.UTC)
+    pub = key.public_key()  # type: ignore[attr-defined]
+    b = (x509.CertificateBuilder().subject_name(name)
+         .issuer_name(name if issuer_cert is None else issuer_cert.subject)  # type: ignore[attr-defined]
+         .public_key(pub).serial_number(x509.random_serial_number())
+         .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=days))
+         .add_extension(x509.BasicConstraints(ca=ca, path_length=0 if ca else None), critical=True)
+         .add_extension(x509.SubjectKeyIdentifier.from_public_key(pub), critical=False))
+    if ca:
+        b = b.add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
+                                          content_commitment=False, key_encipherment=False,
+                                          data_encipherment=False, key_agreement=False,
+                                          encipher_only=False, decipher_only=False), critical=True)
+    else:
+        usages = [ExtendedKeyUsageOID.SERVER_AUTH] if server_names else []
+        if client:
+            usages.append(ExtendedKeyUsageOID.CLIENT_AUTH)
+        b = b.add_extension(x509.ExtendedKeyUsage(usages), critical=False)
+        if server_names:
+            b = b.add_extension(x509.SubjectAlternativeName(_sans(server_names)),  # type: ignore[arg-type]
+                                critical=False)
+    return b.sign(issuer_key, hashes.SHA256())  # type: ignore[arg-type]
+
+
+def _cert_pem(cert: object) -> bytes:
+    from cryptography.hazmat.primitives import serialization
+
+    return cert.public_bytes(serialization.Encoding.PEM)  # type: ignore[attr-defined]
+
+
+def _load_ca(out: Path) -> tuple[object, object]:
+    from cryptography import x509
+    from cryptography.hazmat.primitives import serialization
+
+    try:
+        cert = x509.load_pem_x509_certificate((out / "ca.pem").read_bytes())
+        key = serialization.load_pem_private_key((out / "ca.key").read_bytes(), password=None)
+    except (OSError, ValueError) as e:
+        raise CredentialsError(f"{out}/ca.pem, ca.key: cannot load the CA: {e}") from None
+    return cert, key
+
+
+@dataclass
+class InitReport:
+    created: list[str] = field(default_factory=list)
+    kept: list[str] = field(default_factory=list)
+
+
+def init_deployment(out: str | Path, clients: Sequence[str], server_names: Sequence[str],
+                    days: int = 365, owner: tuple[int, int] | None = None) -> InitReport:
+    """Create whatever of the layout above is missing under ``out``; returns what was made."""
+    out = Path(out)
+    for c in clients:
+        check_client_id(c)
+    if len(set(clients)) != len(clients):
+        raise CredentialsError(f"client ids repeat: {list(clients)}")
+    reserved = {"server", HEALTH_CN}
+    bad = sorted(reserved & set(clients))
+    if bad:
+        raise CredentialsError(f"client id {bad[0]!r} is reserved")
+    if days < 1:
+        raise CredentialsError(f"days must be >= 1, got {days}")
+    rep = InitReport()
+    out.mkdir(parents=True, exist_ok=True)
+    if (out / "ca.pem").exists():
+        ca_cert, ca_key = _load_ca(out)
+        rep.kept.append("ca")
+    else:
+        ca_key = _new_key()
+        ca_cert = _cert("fmlirl deployment CA", ca_key, None, ca_key, days * 10, ca=True)
+        _write(out / "ca.key", _key_pem(ca_key), private=True)
+        _write(out / "ca.pem", _cert_pem(ca_cert), private=False)
+        rep.created.append("ca")
+    ca_pem = _cert_pem(ca_cert)
+    sdir = out / "server"
+    reg_path = sdir / "clients.toml"
+    if (sdir / "server.pem").exists():
+        rep.kept.append("server")
+    else:
+        sdir.mkdir(mode=0o700, exist_ok=True)
+        names = list(server_names) or ["localhost", "127.0.0.1", "server"]
+        key = _new_key()
+        _write(sdir / "server.key", _key_pem(key), private=True)
+        _write(sdir / "server.pem", _cert_pem(_cert(names[0], key, ca_cert, ca_key, days,
+                                                    server_names=names)), private=False)
+        hkey = _new_key()
+        _write(sdir / "health.key", _key_pem(hkey), private=True)
+        _write(sdir / "health.pem", _cert_pem(_cert(HEALTH_CN, hkey, ca_cert, ca_key, days,
+                                                    client=True)), private=False)
+        _write(sdir / "ca.pem", ca_pem, private=False)
+        rep.created.append("server")
+    reg = load_registry(reg_path) if reg_path.exists() else Registry()
+    records = dict(reg.clients)
+    for cid in clients:
+        cdir = out / cid
+        if (cdir / "client.pem").exists() and cid in records:
+            rep.kept.append(cid)
+            continue
+        cdir.mkdir(mode=0o700, exist_ok=True)
+        key = _new_key()
+        token = secrets.token_urlsafe(32)
+        _write(cdir / "client.key", _key_pem(key), private=True)
+        _write(cdir / "client.pem", _cert_pem(_cert(cid, key, ca_cert, ca_key, days, client=True)),
+               private=False)
+        _write(cdir / "ca.pem", ca_pem, private=False)
+        _write(cdir / "token", (token + "\n").encode(), private=True)
+        _write(cdir / "client_id", (cid + "\n").encode(), private=False)
+        records[cid] = ClientRecord(cid, hash_token(token), False)
+        rep.created.append(cid)
+    _write(reg_path, render_registry(Registry(records)).encode(), private=True)
+    if owner is not None:
+        for p in [out, *out.rglob("*")]:
+            os.chown(p, *owner)
+    return rep
+
+
+def revoke_client(out: str | Path, client_id: str, revoked: bool = True) -> None:
+    """Mark ``client_id`` (un)revoked in ``out/server/clients.toml``, atomically."""
+    reg_path = Path(out) / "server" / "clients.toml"
+    reg = load_registry(reg_path)
+    if client_id not in reg.clients:
+        raise CredentialsError(f"{reg_path}: no client {client_id!r} (clients: "
+                               f"{', '.join(sorted(reg.clients)) or 'none'})")
+    records = dict(reg.clients)
+    old = records[client_id]
+    records[client_id] = ClientRecord(old.client_id, old.token_sha256, revoked)
+    st = reg_path.stat()
+    _write(reg_path, render_registry(Registry(records)).encode(), private=True)
+    os.chown(reg_path, st.st_uid, st.st_gid)
+
+
+def certificate_cn(pem: bytes) -> str:
+    """The common name of a PEM certificate (the identity mutual TLS proves)."""
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
+    cert = x509.load_pem_x509_certificate(pem)
+    attrs = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+    return str(attrs[0].value) if attrs else ""
