@@ -58,6 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     import torch
+    from gymnasium import error as gym_error
 
     from fmlirl.common.logs import configure_logging
     from fmlirl.common.shards import ShardError, load_shard
@@ -69,7 +70,12 @@ def main(argv: list[str] | None = None) -> int:
 
         shard = load_shard(args.data)
         env_id = args.env or shard.meta["env_id"]
-        space = space_spec(env_id)
+        try:
+            space = space_spec(env_id)
+        except (gym_error.Error, ValueError) as e:
+            raise ShardError(args.data, None if args.env else "meta",
+                             f"env_id {env_id!r}{' (--env)' if args.env else ''} is not a known "
+                             f"environment ({e})") from None
         shard = load_shard(args.data, space)
     except ShardError as e:
         print(f"fml-client: error: {e}", file=sys.stderr)

@@ -46,7 +46,7 @@ def _parse_text(text: str) -> Any:
     a comma list becomes a list (for tuple fields such as ``--sac.hidden 64,64``)."""
     try:
         return json.loads(text)
-    except json.JSONDecodeError:
+    except (ValueError, RecursionError):  # JSONDecodeError, overlong ints, deep nesting
         if "," in text:
             return [_parse_text(t) for t in text.split(",")]
         return text
@@ -97,11 +97,14 @@ def load_settings(model: type[M], flags: argparse.Namespace | None = None,
     tree: dict[str, Any] = {}
     if toml_path is not None:
         try:
-            tree = tomllib.loads(Path(toml_path).read_text())
-        except (OSError, tomllib.TOMLDecodeError) as e:
+            tree = tomllib.loads(Path(toml_path).read_bytes().decode("utf-8"))
+        except (OSError, ValueError) as e:  # TOMLDecodeError and UnicodeDecodeError are ValueErrors
             raise ConfigError(f"{toml_path}: {e}") from None
+        except RecursionError:
+            raise ConfigError(f"{toml_path}: arrays or tables nested too deeply") from None
     leaves = {".".join(p): p for p, _ in _leaf_fields(model)}
     env_tree: dict[str, Any] = {}
+    env_names: dict[tuple[str, ...], str] = {}
     for key, value in (os.environ if environ is None else environ).items():
         if not key.startswith(ENV_PREFIX):
             continue
@@ -109,19 +112,36 @@ def load_settings(model: type[M], flags: argparse.Namespace | None = None,
         if dotted not in leaves:
             raise ConfigError(f"environment variable {key}: unknown setting {dotted!r}")
         _set(env_tree, leaves[dotted], _parse_text(value))
+        env_names[leaves[dotted]] = f"environment variable {key}"
     tree = _merge(tree, env_tree)
     flag_tree: dict[str, Any] = {}
+    flag_names: dict[tuple[str, ...], str] = {}
     for dotted, value in vars(flags or argparse.Namespace()).items():
         if dotted in leaves and value is not None:
             _set(flag_tree, leaves[dotted], _parse_text(value) if isinstance(value, str) else value)
+            flag_names[leaves[dotted]] = "flag --" + dotted.replace("_", "-")
     tree = _merge(tree, flag_tree)
     try:
         return model.model_validate(tree)
     except ValidationError as e:
-        problems = "; ".join(f"{'.'.join(str(x) for x in err['loc'])}: {err['msg']}"
+        problems = "; ".join(f"{'.'.join(str(x) for x in err['loc'])}"
+                             f"{_source(err['loc'], flag_names, env_names, toml_path)}: {err['msg']}"
                              for err in e.errors())
+        raise ConfigError(f"invalid settings: {problems}") from None
+    except RecursionError:
         source = f" (from {toml_path})" if toml_path else ""
-        raise ConfigError(f"invalid settings{source}: {problems}") from None
+        raise ConfigError(f"invalid settings{source}: values nested too deeply") from None
+
+
+def _source(loc: tuple[Any, ...], flag_names: Mapping[tuple[str, ...], str],
+            env_names: Mapping[tuple[str, ...], str], toml_path: str | Path | None) -> str:
+    """Where the value at ``loc`` came from, for an error message (flags win over env over TOML)."""
+    keys = tuple(str(x) for x in loc)
+    for names in (flag_names, env_names):
+        for n in range(len(keys), 0, -1):  # the leaf, for a loc inside a value (list item, union)
+            if keys[:n] in names:
+                return f" ({names[keys[:n]]})"
+    return f" (from {toml_path})" if toml_path else ""
 
 
 __all__ = ["ConfigError", "add_flags", "load_settings"]

@@ -15,18 +15,23 @@ Fields (K trajectories, padded to length L):
 ``meta``
     a JSON object as a 0-d string: ``env_id`` (required), ``expertise``, ``mean_return``, ``source``.
 
-Files are read with ``allow_pickle=False``: an object array is refused, never unpickled.
+Files are read member by member with ``allow_pickle=False``: an object array is refused, never
+unpickled, and every declared size is checked against a limit before anything is allocated.
 """
 
 from __future__ import annotations
 
 import json
+import math
+import struct
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+from numpy.lib import format as npformat
 
 REQUIRED = ("observations", "actions", "lengths", "meta")
 OPTIONAL = ("terminals", "rewards")
@@ -98,28 +103,28 @@ def save_shard(path: str | Path, shard: Shard) -> None:
     np.savez_compressed(path, **arrays)  # type: ignore[arg-type]
 
 
-def load_shard(path: str | Path, spec: SpaceSpec | None = None) -> Shard:
-    """Read and validate a shard; raise :class:`ShardError` naming the file and field."""
+MAX_SHARD_BYTES = 1 << 30
+"""Default limit on the uncompressed size a shard's zip directory may declare (all members)."""
+
+_READ_ERRORS: tuple[type[BaseException], ...] = (
+    OSError, EOFError, ValueError, zipfile.BadZipFile, zlib.error, NotImplementedError, RuntimeError,
+    struct.error, OverflowError, KeyError)
+"""What zipfile, zlib and numpy raise on corrupt, truncated, encrypted or exotic files."""
+
+
+def load_shard(path: str | Path, spec: SpaceSpec | None = None, *,
+               max_bytes: int = MAX_SHARD_BYTES) -> Shard:
+    """Read and validate a shard; raise :class:`ShardError` naming the file and field.
+
+    The file is read member by member as a zip of ``.npy`` arrays: every declared size (the zip's
+    uncompressed sizes, each array's shape and dtype) is checked against ``max_bytes`` and
+    against the bytes the member holds before anything is allocated, and no member is ever
+    unpickled.
+    """
     path = Path(path)
     if not path.is_file():
         raise ShardError(path, None, "no such file")
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            names = set(npz.files)
-            raw: dict[str, np.ndarray] = {}
-            for name in (*REQUIRED, *OPTIONAL):
-                if name not in names:
-                    continue
-                try:
-                    raw[name] = npz[name]
-                except ValueError as e:  # object arrays need pickle, which we refuse
-                    raise ShardError(path, name, f"cannot be read without pickle ({e})") from None
-                except (OSError, EOFError, zipfile.BadZipFile) as e:
-                    raise ShardError(path, name, f"corrupt or truncated data ({e})") from None
-    except ShardError:
-        raise
-    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as e:
-        raise ShardError(path, None, f"not a readable .npz file ({e})") from None
+    names, raw = _read_npz(path, max_bytes)
     for name in REQUIRED:
         if name not in raw:
             raise ShardError(path, name, f"missing (the file has {sorted(names)})")
@@ -127,6 +132,61 @@ def load_shard(path: str | Path, spec: SpaceSpec | None = None) -> Shard:
     if unknown:
         raise ShardError(path, sorted(unknown)[0], "unknown field")
     return _validate(path, raw, spec)
+
+
+def _read_npz(path: Path, max_bytes: int) -> tuple[set[str], dict[str, np.ndarray]]:
+    """The field names of the .npz at ``path`` and its known fields, read within ``max_bytes``."""
+    try:
+        zf = zipfile.ZipFile(path)
+    except _READ_ERRORS as e:
+        raise ShardError(path, None, f"not a readable .npz file ({e})") from None
+    with zf:
+        members: dict[str, zipfile.ZipInfo] = {}
+        for info in zf.infolist():
+            name = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+            if name in members:
+                raise ShardError(path, name, "appears twice in the archive")
+            members[name] = info
+        declared = sum(info.file_size for info in members.values())
+        if declared > max_bytes:
+            raise ShardError(path, None, f"declares {declared} uncompressed bytes, "
+                                         f"limit {max_bytes}")
+        raw: dict[str, np.ndarray] = {}
+        for name in (*REQUIRED, *OPTIONAL):
+            if name in members:
+                try:
+                    raw[name] = _read_member(zf, members[name], path, name)
+                except ShardError:
+                    raise
+                except _READ_ERRORS as e:
+                    raise ShardError(path, name, f"corrupt or truncated data ({e})") from None
+    return set(members), raw
+
+
+def _read_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, path: Path, name: str) -> np.ndarray:
+    """One ``.npy`` member: its header is checked against the member's size before reading."""
+    with zf.open(info) as f:
+        if f.read(len(npformat.MAGIC_PREFIX)) != npformat.MAGIC_PREFIX:
+            raise ShardError(path, name, "is not a .npy array")
+    with zf.open(info) as f:
+        version = npformat.read_magic(f)
+        if version == (1, 0):
+            shape, _, dtype = npformat.read_array_header_1_0(f)
+        elif version == (2, 0):
+            shape, _, dtype = npformat.read_array_header_2_0(f)
+        else:
+            raise ShardError(path, name, f"unsupported .npy format version {version}")
+    if dtype.hasobject:
+        raise ShardError(path, name, f"holds Python objects (dtype {dtype}): it cannot be read "
+                                     "without pickle, which is refused")
+    if any(d < 0 for d in shape):
+        raise ShardError(path, name, f"declares a negative dimension in shape {shape}")
+    nbytes = math.prod(shape) * dtype.itemsize
+    if nbytes > info.file_size:
+        raise ShardError(path, name, f"declares shape {shape} of {dtype} ({nbytes} bytes), but the "
+                                     f"archive member holds {info.file_size} bytes")
+    with zf.open(info) as f:
+        return np.asarray(npformat.read_array(f, allow_pickle=False))
 
 
 def _validate(path: Path, raw: dict[str, np.ndarray], spec: SpaceSpec | None) -> Shard:
@@ -150,6 +210,11 @@ def _validate(path: Path, raw: dict[str, np.ndarray], spec: SpaceSpec | None) ->
     K, L = obs.shape[:2]
     if K == 0 or L == 0:
         raise ShardError(path, "observations", f"holds no steps (shape {obs.shape})")
+    if not finite and (obs.shape[2] == 0 or act.shape[2] == 0):
+        # A zero-width array holds no bytes whatever K and L declare: refuse it before the
+        # (K, L) masks derived from it are allocated.
+        raise ShardError(path, "observations" if obs.shape[2] == 0 else "actions",
+                         f"has no features (shape {(obs if obs.shape[2] == 0 else act).shape})")
     if lengths.dtype.kind not in "iu" or lengths.shape != (K,):
         raise ShardError(path, "lengths", f"must be integers of shape ({K},), "
                                           f"got {lengths.dtype}{lengths.shape}")
@@ -183,8 +248,9 @@ def _parse_meta(path: Path, meta: np.ndarray) -> dict[str, Any]:
         raise ShardError(path, "meta", f"must be a 0-d JSON string, got {meta.dtype}{meta.shape}")
     try:
         parsed = json.loads(str(meta))
-    except json.JSONDecodeError as e:
-        raise ShardError(path, "meta", f"is not valid JSON ({e})") from None
+    except (ValueError, RecursionError) as e:  # JSONDecodeError, overlong ints, deep nesting
+        raise ShardError(path, "meta", f"is not valid JSON ({type(e).__name__}: "
+                                       f"{str(e)[:200]})") from None
     if not isinstance(parsed, dict) or not isinstance(parsed.get("env_id"), str):
         raise ShardError(path, "meta", "must be a JSON object with a string 'env_id'")
     return parsed

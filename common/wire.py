@@ -226,8 +226,8 @@ def decode_groups(msgs: Iterable[pb.Group], limits: WireLimits, expected: Groups
 
     Always rejects empty, overlong or duplicate names and anything over ``limits``. With
     ``expected``, also rejects unknown or missing groups, missing or extra tensors, and wrong
-    dtypes or shapes, all before allocating. With ``require_finite`` (the default), rejects NaN
-    and Inf in floating tensors.
+    dtypes or shapes, all before allocating, and returns each group's tensors in the order of
+    ``expected``. With ``require_finite`` (the default), rejects NaN and Inf in floating tensors.
     """
     out: dict[str, dict[str, torch.Tensor]] = {}
     n_tensors = 0
@@ -275,6 +275,9 @@ def decode_groups(msgs: Iterable[pb.Group], limits: WireLimits, expected: Groups
             missing = sorted(set(want) - set(decoded))
             if missing:
                 raise WireError(f"{glabel} lacks tensors: {', '.join(missing)}")
+            # In the spec's order, whatever order the peer sent: consumers (RunningMean) may
+            # rely on it.
+            out[gname] = {n: decoded[n] for n in want}
     if expected is not None:
         missing_groups = sorted(set(expected) - set(out))
         if missing_groups:
