@@ -5,7 +5,7 @@
     fml experts --env ENV [--out DIR]
     fml inspect FILE
     fml demo [--env Pendulum-v1]
-    fml bench sac-speed | finite | pendulum
+    fml bench sac-speed | finite | pendulum | poison
 """
 
 from __future__ import annotations
@@ -17,9 +17,10 @@ from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from fmlirl.common.aggregation import AggregateMode, Weighting
+from fmlirl.common.aggregation import AggregateMode, RobustConfig, Weighting
 from fmlirl.common.config import ConfigError, add_flags, load_settings
 from fmlirl.common.shards import ShardError, load_shard, summary
+from fmlirl.irl.attacks import AttackConfig
 from fmlirl.irl.config import LearnerConfig
 from fmlirl.irl.sac import SACConfig
 
@@ -37,6 +38,10 @@ class SimulateSettings(LearnerConfig):
     aggregate: AggregateMode = Field(AggregateMode.DUAL, description="which groups are averaged")
     weighting: Weighting = Field(Weighting.UNIFORM, description="client weights: uniform (1/N) "
                                  "or by demonstration count")
+    robust: RobustConfig = Field(RobustConfig(), description="robust aggregation per group "
+                                 "(median, trimmed mean, update clipping); default: the mean")
+    attack: AttackConfig = Field(AttackConfig(), description="experiment only: clients that send "
+                                 "poisoned updates (scale, sign_flip, random)")
     seed: int = Field(0, description="run seed; client i uses seed*1000+i")
     eval_every: int = Field(1, ge=1, description="evaluate the true return every this many "
                             "rounds")
@@ -77,7 +82,8 @@ def _simulate(args: argparse.Namespace) -> int:
     spec = RunSpec(settings.env, shards, settings.rounds, settings.local_steps,
                    settings.aggregate, settings.weighting, settings.seed, settings.eval_every,
                    LearnerConfig.model_validate(settings.model_dump(
-                       include=set(LearnerConfig.model_fields))))
+                       include=set(LearnerConfig.model_fields))),
+                   robust=settings.robust, attack=settings.attack)
     result = simulate(spec, out)
     print(json.dumps({k: result[k] for k in ("true_return_mean", "true_return_per_client",
                                              "expert_return_per_client", "random_return",
@@ -127,6 +133,10 @@ def _bench(args: argparse.Namespace) -> int:
         from fmlirl.irl.bench_federation import main as federation_main
 
         return federation_main(args.rest, which=args.what)
+    if args.what == "poison":
+        from fmlirl.irl.bench_poison import main as poison_main
+
+        return poison_main(args.rest)
     raise ConfigError(f"unknown benchmark {args.what!r}")
 
 
@@ -171,7 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
     credentials.add_arguments(c)
 
     b = sub.add_parser("bench", help="benchmarks")
-    b.add_argument("what", choices=["sac-speed", "finite", "pendulum"])
+    b.add_argument("what", choices=["sac-speed", "finite", "pendulum", "poison"])
     b.add_argument("rest", nargs=argparse.REMAINDER)
     b.set_defaults(func=_bench)
     return parser

@@ -2,6 +2,8 @@
 
 The same learner and aggregation code as the networked server and client; only the transport
 differs. ``centralized`` runs a single learner on all shards pooled (the paper's upper bound).
+``robust`` selects robust aggregation rules per group; ``attack`` poisons chosen clients' updates
+(an experiment option, :mod:`fmlirl.irl.attacks`).
 """
 
 from __future__ import annotations
@@ -14,18 +16,23 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
 from fmlirl.common.aggregation import (
     AggregateMode,
+    Groups,
+    RobustConfig,
     Weighting,
     aggregate,
     aggregation_weights,
     client_weights,
     groups_for_mode,
 )
+from fmlirl.common.config import ConfigError
 from fmlirl.common.shards import Shard
 from fmlirl.common.tensors import save_tensors
+from fmlirl.irl.attacks import AttackConfig, poison
 from fmlirl.irl.config import LearnerConfig
 from fmlirl.irl.finite import FiniteLearner
 from fmlirl.irl.learner import Learner, make_learner
@@ -42,6 +49,8 @@ class RunSpec:
     seed: int = 0
     eval_every: int = 1
     learner: LearnerConfig = field(default_factory=LearnerConfig)
+    robust: RobustConfig = field(default_factory=RobustConfig)
+    attack: AttackConfig = field(default_factory=AttackConfig)
 
 
 def client_seed(seed: int, client: int) -> int:
@@ -60,17 +69,31 @@ def build_learners(spec: RunSpec) -> list[Learner]:
             for i, s in enumerate(spec.shards)]
 
 
-def run_round(learners: Sequence[Learner], spec: RunSpec) -> list[dict[str, float]]:
-    """T local steps on every client, then the mode's aggregation; per-client mean metrics."""
+def run_round(learners: Sequence[Learner], spec: RunSpec, reference: Groups | None = None,
+              round_: int = 1) -> list[dict[str, float]]:
+    """T local steps on every client, then the mode's aggregation; per-client mean metrics.
+
+    ``reference`` is the previous round's global model (None in round 1), against which robust
+    aggregation clips updates. Clients in ``spec.attack.clients`` send poisoned groups, built
+    from their honest update relative to the model they started the round from.
+    """
+    names = groups_for_mode(spec.aggregate, learners[0].group_names)
+    federated = bool(names) and len(learners) > 1
+    attacked = [i for i in range(len(learners)) if federated and spec.attack.active()
+                and i in spec.attack.clients]
+    start = {i: learners[i].get_groups(names) for i in attacked}
     sums: list[dict[str, float]] = [{} for _ in learners]
     for _ in range(spec.local_steps):
         for i, learner in enumerate(learners):
             for k, v in learner.local_step().items():
                 sums[i][k] = sums[i].get(k, 0.0) + v / spec.local_steps
-    names = groups_for_mode(spec.aggregate, learners[0].group_names)
-    if names and len(learners) > 1:
+    if federated:
         weights = aggregation_weights(spec.weighting, [lr.num_demos for lr in learners])
-        merged = aggregate([lr.get_groups(names) for lr in learners], weights, names)
+        updates = [lr.get_groups(names) for lr in learners]
+        for i in attacked:
+            gen = torch.Generator().manual_seed(client_seed(spec.seed, i) * 100_003 + round_)
+            updates[i] = poison(updates[i], start[i], spec.attack, gen)
+        merged = aggregate(updates, weights, names, spec.robust, reference)
         for learner in learners:
             learner.set_groups(merged)
     return sums
@@ -105,6 +128,13 @@ def simulate(spec: RunSpec, out: Path | None = None, progress: bool = True,
     """Run the federation; write metrics.jsonl, summary.json, reward and plot under ``out``."""
     t0 = time.perf_counter()
     learners = build_learners(spec)
+    if spec.attack.active():
+        if not groups_for_mode(spec.aggregate, learners[0].group_names) or len(learners) < 2:
+            raise ConfigError(f"an attack poisons aggregated updates; aggregate={spec.aggregate.value} "
+                             f"with {len(learners)} learner(s) aggregates none")
+        if max(spec.attack.clients) >= len(learners) or min(spec.attack.clients) < 0:
+            raise ConfigError(f"attack.clients {list(spec.attack.clients)}: the run has clients "
+                             f"0..{len(learners) - 1}")
     random_return = learners[0].random_return()
     diagnostics = _FiniteDiagnostics(spec) if isinstance(learners[0], FiniteLearner) else None
     if out is not None:
@@ -114,8 +144,12 @@ def simulate(spec: RunSpec, out: Path | None = None, progress: bool = True,
     last_eval: list[float] = []
     bar = tqdm(range(spec.rounds), desc=f"{spec.aggregate.value} {spec.env_id}",
                disable=not progress, unit="round")
+    names = groups_for_mode(spec.aggregate, learners[0].group_names)
+    reference: Groups | None = None
     for m in bar:
-        train = run_round(learners, spec)
+        train = run_round(learners, spec, reference, m + 1)
+        if names and len(learners) > 1:
+            reference = learners[0].get_groups(names)  # the global model every client now holds
         row: dict[str, Any] = {"round": m + 1, "local_steps_done": (m + 1) * spec.local_steps}
         evaluate = (m + 1) % spec.eval_every == 0 or m + 1 == spec.rounds
         clients = []
@@ -156,6 +190,11 @@ def simulate(spec: RunSpec, out: Path | None = None, progress: bool = True,
         "env_steps": int(sum(getattr(lr, "env_steps", 0) for lr in learners)),
         "wall_seconds": time.perf_counter() - t0,
     }
+    # Recorded only when set, so that a default run has exactly the server's summary keys.
+    if spec.robust != RobustConfig():
+        summary["robust"] = spec.robust.model_dump(mode="json")
+    if spec.attack.active():
+        summary["attack"] = spec.attack.model_dump(mode="json")
     if out is not None:
         save_tensors(out / "reward.safetensors", learners[0].reward_state(),
                      {"env_id": spec.env_id, "aggregate": spec.aggregate.value})

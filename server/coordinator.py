@@ -21,8 +21,8 @@ import numpy as np
 
 from fmlirl.common.aggregation import (
     AggregateMode,
+    GroupAggregator,
     Groups,
-    RunningMean,
     aggregation_weights,
     groups_for_mode,
 )
@@ -216,7 +216,9 @@ class Coordinator:
                                 chunk_payload(payload, self.settings.chunk_size),
                                 {g.name: g.ByteSize() for g in gset.groups}, now,
                                 now + self.settings.round_deadline_s,
-                                sums={g: RunningMean() for g in self.names})
+                                sums={g: GroupAggregator(g, self.settings.robust,
+                                                         self.global_groups.get(g))
+                                      for g in self.names})
             log.info("round open", round=r, selected=active)
             self.cond.notify_all()
             return r
@@ -228,7 +230,11 @@ class Coordinator:
                                     or self.clock() >= rnd.deadline)
 
     def close_round(self) -> dict[str, Any]:
-        """Set the new global state from the arrived updates, checkpoint; returns the round's row."""
+        """Set the new global state from the arrived updates, checkpoint; returns the round's row.
+
+        The aggregate is computed here from the validated updates (robust rules buffer them;
+        their reference for clipping is the global model the round opened with). Refused
+        updates never reached the aggregators, and a round without updates keeps the model."""
         with self.cond:
             rnd = self.round
             if rnd is None:

@@ -12,7 +12,7 @@ from enum import StrEnum
 import torch
 from google.protobuf.message import DecodeError
 
-from fmlirl.common.aggregation import Groups, RunningMean
+from fmlirl.common.aggregation import GroupAggregator, Groups
 from fmlirl.common.wire import GroupsSpec, Reassembler, WireError, WireLimits, decode_groups
 from fmlirl.proto.v1 import federation_pb2 as pb
 
@@ -58,7 +58,12 @@ class PushResult:
 
 @dataclass
 class OpenRound:
-    """The state of the open round: its selection, payload and the running aggregates."""
+    """The state of the open round: its selection, payload and the running aggregates.
+
+    ``sums`` holds one :class:`GroupAggregator` per group: the streaming weighted mean by
+    default, or a buffer of the round's validated updates for a robust rule, combined when the
+    round closes.
+    """
 
     number: int
     selected: list[int]
@@ -67,7 +72,7 @@ class OpenRound:
     group_bytes: dict[str, int]
     opened: float
     deadline: float
-    sums: dict[str, RunningMean] = field(default_factory=dict)
+    sums: dict[str, GroupAggregator] = field(default_factory=dict)
     arrived: dict[int, dict[str, float]] = field(default_factory=dict)
     bytes_in: dict[str, int] = field(default_factory=dict)
     fetches: int = 0

@@ -6,7 +6,7 @@ from typing import Any
 
 from pydantic import Field
 
-from fmlirl.common.aggregation import AggregateMode, Weighting
+from fmlirl.common.aggregation import AggregateMode, RobustConfig, Weighting
 from fmlirl.common.wire import DEFAULT_CHUNK_SIZE
 from fmlirl.irl.config import LearnerConfig
 
@@ -25,6 +25,8 @@ class ServerSettings(LearnerConfig):
                                      "(centralized is not a federation and is refused)")
     weighting: Weighting = Field(Weighting.UNIFORM, description="client weights: uniform (1/N) "
                                  "or by demonstration count, re-normalised over the arrived updates")
+    robust: RobustConfig = Field(RobustConfig(), description="robust aggregation per group "
+                                 "(median, trimmed mean, update clipping); default: the mean")
     min_clients: int = Field(1, ge=1, description="joined clients needed before a round opens")
     clients_per_round: int = Field(0, ge=0, description="clients sampled per round; 0 = all joined")
     round_deadline_s: float = Field(600.0, gt=0, description="a round closes this long after it "
@@ -76,7 +78,8 @@ def learner_groups(env_id: str) -> tuple[str, ...]:
 def run_identity(s: ServerSettings) -> dict[str, Any]:
     """What must not change when a run is resumed."""
     return {"env": s.env, "rounds": s.rounds, "local_steps": s.local_steps,
-            "aggregate": s.aggregate.value, "weighting": s.weighting.value, "seed": s.seed,
+            "aggregate": s.aggregate.value, "weighting": s.weighting.value,
+            "robust": s.robust.model_dump_json(), "seed": s.seed,
             "learner": learner_json(s)}
 
 
