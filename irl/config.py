@@ -6,9 +6,9 @@ flags and TOML sections, so the same name means the same thing everywhere.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from fmlirl.irl.sac import SACConfig
 
@@ -40,9 +40,22 @@ class FiniteConfig(_Frozen):
         0.0, ge=0, lt=1, description="sigma of alpha_0 / (mT + k + 1)^sigma; 0 = constant")
 
 
-class ContinuousConfig(_Frozen):
-    """Continuous-control F-ML-IRL: SAC lower level, reward MLP upper level (ML-IRL's recipe)."""
+Method = Literal["mlirl", "gail", "fkl", "rkl", "js", "bc"]
+FIRL_METHODS: tuple[str, ...] = ("fkl", "rkl", "js")
 
+
+class ContinuousConfig(_Frozen):
+    """Continuous-control F-ML-IRL: SAC lower level, reward MLP upper level (ML-IRL's recipe).
+
+    ``method`` swaps the upper level for a baseline of the paper's Section V, on the same SAC,
+    reward net and env-step budget (:mod:`fmlirl.irl.baselines`); the ``disc_``, ``gail_``,
+    ``firl_`` and ``bc_`` fields only matter to those methods.
+    """
+
+    method: Method = Field(
+        "mlirl", description="mlirl (F-ML-IRL's upper level); gail (state-only discriminator, "
+        "SAC generator); fkl, rkl, js (f-IRL with that divergence; reward r(s) unless "
+        "reward_input is given); bc (behaviour cloning of the SAC actor, no env steps)")
     env_steps: int = Field(
         5000, ge=1, description="environment steps (each with SAC updates) per local step")
     agent_trajectories: int = Field(
@@ -59,6 +72,40 @@ class ContinuousConfig(_Frozen):
         False, description="weight reward sums by gamma^t as in eq. (10)-(11); off = the "
         "reference code's undiscounted sums")
     eval_episodes: int = Field(5, ge=1, description="true-reward episodes per evaluation")
+    disc_steps: int | None = Field(
+        None, ge=1, description="discriminator updates per local step (gail, f-IRL); default: "
+        "1200 for f-IRL, env_steps // 10 for gail (the references' 100 per 1000 env steps)")
+    disc_batch: int | None = Field(
+        None, ge=1, description="expert and agent states per discriminator update, each; "
+        "default: 800 for f-IRL, 256 for gail (the references)")
+    disc_hidden: int = Field(128, ge=1, description="discriminator width (tanh; 2 hidden layers)")
+    disc_lr: float = Field(3e-4, gt=0, description="discriminator Adam learning rate")
+    gail_grad_penalty: float = Field(
+        4.0, ge=0, description="weight of the gradient penalty E(||grad D(x)|| - 1)^2 on "
+        "expert-agent interpolates")
+    gail_reward_scale: float = Field(
+        0.2, gt=0, description="GAIL's SAC reward: this times log D(s)")
+    gail_agent_states: Literal["buffer", "trajectories"] = Field(
+        "buffer", description="agent states the GAIL discriminator sees: the replay buffer (the "
+        "reference, off-policy) or the local step's fresh agent trajectories")
+    firl_expert_resample: int = Field(
+        0, ge=0, description="f-IRL: expert trajectories resampled (with replacement) and pooled "
+        "with the agent trajectories in the covariance, as the reference code does (10 there); "
+        "0 = the paper's covariance over agent trajectories only")
+    bc_steps: int = Field(100, ge=1, description="bc: actor gradient steps per local step")
+    bc_batch: int = Field(1000, ge=1, description="bc: expert (s, a) pairs per gradient step "
+                          "(all of them if fewer)")
+    bc_lr: float = Field(1e-3, gt=0, description="bc: actor Adam learning rate")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _firl_reward_is_state_only(cls, data: Any) -> Any:
+        """f-IRL matches state marginals with a state-only reward r(s) (the reference): that is
+        its default reward_input; an explicit reward_input is kept."""
+        if isinstance(data, dict) and data.get("method") in FIRL_METHODS \
+                and "reward_input" not in data:
+            return {**data, "reward_input": "s"}
+        return data
 
 
 class LearnerConfig(_Frozen):

@@ -123,8 +123,13 @@ class ContinuousLearner:
                 for _ in range(cfg.updates_per_step):
                     batch = self.buffer.sample(cfg.batch_size, self.sac.generator)
                     with torch.no_grad():  # relabel with the current reward at sampling time
-                        r = self.reward_net(self._reward_input(batch.obs, batch.act))
+                        r = self._relabel(batch.obs, batch.act)
                     self.sac.update(batch._replace(reward=r))
+
+    def _relabel(self, obs: Tensor, act: Tensor) -> Tensor:
+        """The reward SAC learns from, (B,), for a batch of (s, normalised a): the reward net.
+        A hook: GAIL (:mod:`fmlirl.irl.baselines`) relabels with its discriminator instead."""
+        return self.reward_net(self._reward_input(obs, act))
 
     def _agent_trajectories(self) -> tuple[Tensor, Tensor, Tensor]:
         """K trajectories from the stochastic policy, the K envs stepped in lockstep."""
@@ -153,7 +158,13 @@ class ContinuousLearner:
     def local_step(self) -> dict[str, float]:
         """One ML-IRL iteration: SAC steps, agent samples, one reward gradient step."""
         self._sac_steps(self.config.irl.env_steps)
-        a_obs, a_act, a_mask = self._agent_trajectories()
+        metrics = self._reward_update(*self._agent_trajectories())
+        self.steps += 1
+        return {**metrics, **self.sac.metrics()}
+
+    def _reward_update(self, a_obs: Tensor, a_act: Tensor, a_mask: Tensor) -> dict[str, float]:
+        """The upper level on K agent trajectories (K, H, .), mask (K, H): one ML-IRL reward
+        step. A hook: GAIL and f-IRL (:mod:`fmlirl.irl.baselines`) replace it."""
         r_expert = (self.reward_net(self._reward_input(self.expert_obs, self.expert_act))
                     * self._weights(self.expert_mask)).sum(1).mean()
         r_agent = (self.reward_net(self._reward_input(a_obs, a_act))
@@ -164,11 +175,9 @@ class ContinuousLearner:
         grad_norm = torch.sqrt(sum((p.grad.square().sum() for p in self.reward_net.parameters()
                                     if p.grad is not None), torch.zeros(())))
         self.reward_opt.step()
-        self.steps += 1
         return {"irl/reward_loss": loss.item(), "irl/reward_gap": -loss.item(),
                 "irl/grad_norm": float(grad_norm),
-                "irl/agent_length": float(a_mask.sum(1).mean()),
-                **self.sac.metrics()}
+                "irl/agent_length": float(a_mask.sum(1).mean())}
 
     def get_groups(self, names: Sequence[str] | None = None) -> Groups:
         out: Groups = {}

@@ -13,6 +13,9 @@ What a synchronisation does (``set_groups``), in one place:
   Boltzmann policy; it is averaged together with the critic, and its Adam moments stay local.
 - The replay buffer, the environment and its RNG state, and the demonstrations never leave the
   client and are never touched by a sync.
+- Baselines (:mod:`fmlirl.irl.baselines`, run with ``aggregate=none`` as in the paper): GAIL's
+  ``reward`` group is its discriminator (SAC's reward is 0.2 log D(s)); f-IRL's discriminator
+  is local and not a group; BC has only the ``actor`` group and an empty ``reward_state``.
 """
 
 from __future__ import annotations
@@ -92,12 +95,28 @@ def make_learner(env_id: str, shards: Sequence[Shard], config: LearnerConfig,
     its initial parameters. A federation gives every client the same ``init_seed``: averaging
     networks only makes sense from a common initialisation (as in FedAvg), while every client
     keeps its own environment seed.
+
+    ``config.irl.method`` picks the continuous upper level: ``mlirl`` (F-ML-IRL's) or a
+    baseline of :mod:`fmlirl.irl.baselines` (``gail``; ``fkl``, ``rkl``, ``js`` for f-IRL;
+    ``bc``). Finite MDPs have no baselines.
     """
+    method = config.irl.method
     if is_finite(env_id):
+        if method != "mlirl":
+            raise ValueError(f"irl.method {method!r} needs a continuous task; {env_id} is a "
+                             "finite MDP (only mlirl)")
         from fmlirl.irl.finite import FiniteLearner
 
         return FiniteLearner(env_id, shards, config.finite, seed)  # starts at theta = 0, Q = 0
-    from fmlirl.irl.continuous import ContinuousLearner
+    init_seed = seed if init_seed is None else init_seed
+    if method == "mlirl":
+        from fmlirl.irl.continuous import ContinuousLearner
 
-    return ContinuousLearner(env_id, shards, config, seed,
-                             init_seed=seed if init_seed is None else init_seed)
+        return ContinuousLearner(env_id, shards, config, seed, init_seed=init_seed)
+    from fmlirl.irl.baselines import BCLearner, FIRLLearner, GAILLearner
+
+    if method == "gail":
+        return GAILLearner(env_id, shards, config, seed, init_seed=init_seed)
+    if method == "bc":
+        return BCLearner(env_id, shards, config, seed, init_seed=init_seed)
+    return FIRLLearner(env_id, shards, config, seed, init_seed=init_seed)
