@@ -45,7 +45,7 @@ class SimulateSettings(LearnerConfig):
     seed: int = Field(0, description="run seed; client i uses seed*1000+i")
     eval_every: int = Field(1, ge=1, description="evaluate the true return every this many "
                             "rounds")
-    out: str = Field("", description="run directory; default runs/<env>-<aggregate>-s<seed>")
+    out: str = Field("", description="run directory; default runs/<env>-<aggregate>[-<method>]-s<seed>")
     threads: int = Field(1, ge=1, description="torch intra-op threads (small nets run fastest "
                          "on one; the clients of a simulation share the cores anyway)")
 
@@ -77,8 +77,9 @@ def _simulate(args: argparse.Namespace) -> int:
                               f"(make them with: fml experts --env {settings.env})")
     spec_env = space_spec(settings.env)
     shards = [load_shard(p, spec_env) for p in shard_paths]
-    out = Path(settings.out or
-               f"runs/{settings.env.replace('/', '_')}-{settings.aggregate.value}-s{settings.seed}")
+    method = "" if settings.irl.method == "mlirl" else f"-{settings.irl.method}"
+    out = Path(settings.out or f"runs/{settings.env.replace('/', '_')}-{settings.aggregate.value}"
+                               f"{method}-s{settings.seed}")
     spec = RunSpec(settings.env, shards, settings.rounds, settings.local_steps,
                    settings.aggregate, settings.weighting, settings.seed, settings.eval_every,
                    LearnerConfig.model_validate(settings.model_dump(

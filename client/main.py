@@ -105,7 +105,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return run_client(session, env_id, args.seed)
     except (ClientError, WireError, grpc.RpcError) as e:
-        detail = e.details() if isinstance(e, grpc.RpcError) else str(e)
+        if isinstance(e, grpc.RpcError):
+            code = e.code()
+            detail = f"server {args.server}: {code.name}: {e.details()}"
+            if code in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED):
+                detail += f" (gave up after --give-up-s {args.give_up_s:g})"
+        else:
+            detail = str(e)
         print(f"fml-client: error: {detail}", file=sys.stderr)
         return 1
     finally:

@@ -10,7 +10,9 @@ that (with ``final/*`` metrics) and leaves.
 
 from __future__ import annotations
 
+import math
 import random
+import threading
 import time
 import uuid
 from collections.abc import Callable
@@ -22,7 +24,7 @@ import grpc
 
 from fmlirl.client.security import ClientSecurity
 from fmlirl.common.aggregation import Groups
-from fmlirl.common.grpc_options import channel_options
+from fmlirl.common.grpc_options import client_channel_options
 from fmlirl.common.logs import get_logger
 from fmlirl.common.shards import Shard, SpaceSpec
 from fmlirl.common.wire import (
@@ -45,7 +47,20 @@ RETRY = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED,
          grpc.StatusCode.RESOURCE_EXHAUSTED, grpc.StatusCode.ABORTED)
 FINAL_REPORT_GIVE_UP_S = 10.0
 """How long the final evaluation report is retried (the finished server lingers only briefly)."""
+WAIT_MARGIN_S = 5.0
+"""A WaitRound attempt may take its long-poll time plus this much before it is retried."""
+HEARTBEAT_TIMEOUT_S = 10.0
+"""Deadline of one Heartbeat attempt (a small message: a slow one means a broken path)."""
 log = get_logger("fmlirl.client")
+
+
+def finite_metrics(metrics: dict[str, float]) -> dict[str, float]:
+    """The metrics without NaN/Inf values, which the server refuses (a learner may report NaN
+    for a quantity it cannot compute; the update itself must not be lost for it)."""
+    bad = sorted(k for k, v in metrics.items() if not math.isfinite(v))
+    if bad:
+        log.warning("non-finite metrics not sent", keys=bad[:10])
+    return {k: float(v) for k, v in metrics.items() if k not in bad}
 
 
 class RejoinError(Exception):
@@ -84,7 +99,7 @@ class Session:
         self.security = security or ClientSecurity(insecure=True)
         self.md = self.security.metadata()
         creds = self.security.channel_credentials()
-        options = channel_options()
+        options = client_channel_options()
         if self.security.server_name:
             options = [*options, ("grpc.ssl_target_name_override", self.security.server_name)]
         self.channel = (grpc.insecure_channel(target, options=options) if creds is None
@@ -99,7 +114,7 @@ class Session:
     def call(self, fn: Callable[[], T], give_up_s: float | None = None) -> T:
         """``fn()`` retried with backoff while the server is unreachable; NOT_FOUND -> RejoinError."""
         give_up = self.backoff.give_up_s if give_up_s is None else give_up_s
-        start = time.monotonic()
+        start: float | None = None  # the give-up clock runs from the first failure
         attempt = 0
         while True:
             try:
@@ -108,7 +123,9 @@ class Session:
                 code = e.code()
                 if code == grpc.StatusCode.NOT_FOUND:
                     raise RejoinError(e.details()) from None
-                if code not in RETRY or time.monotonic() - start > give_up:
+                now = time.monotonic()
+                start = now if start is None else start
+                if code not in RETRY or now - start > give_up:
                     raise
                 delay = self.backoff.delay(attempt, self.rng)
                 log.info("retry", code=code.name, delay_s=round(delay, 3))
@@ -144,7 +161,7 @@ class Session:
                 req = pb.WaitRoundRequest(session_id=self.session_id, round=want, chunk_index=index,
                                           wait_timeout_ms=wait_ms)
                 rc: pb.RoundChunk = self.call(partial(self.stub.WaitRound, req, metadata=self.md,
-                                                      timeout=wait_ms / 1000 + 30))
+                                                      timeout=wait_ms / 1000 + WAIT_MARGIN_S))
                 if not rc.ready:
                     break
                 head = head or rc
@@ -159,6 +176,7 @@ class Session:
 
     def push(self, round_: int, groups: Groups, metrics: dict[str, float], steps: int) -> bool:
         """Upload one update, retrying with the same nonce; False if the server refused it."""
+        metrics = finite_metrics(metrics)
         chunks = chunk_groups(groups, self.join_reply.chunk_size or (1 << 20))
         nonce = uuid.uuid4().hex
         i = 0
@@ -185,9 +203,10 @@ class Session:
                   metrics: dict[str, float] | None = None, eval_round: int = 0,
                   give_up_s: float | None = None) -> pb.HeartbeatReply:
         req = pb.HeartbeatRequest(session_id=self.session_id, round=round_, local_step=k,
-                                  local_steps=steps, env_steps=env_steps, metrics=metrics or {},
+                                  local_steps=steps, env_steps=env_steps,
+                                  metrics=finite_metrics(metrics or {}),
                                   eval_round=eval_round)
-        return self.call(lambda: self.stub.Heartbeat(req, timeout=self.rpc_timeout_s, metadata=self.md),
+        return self.call(lambda: self.stub.Heartbeat(req, timeout=HEARTBEAT_TIMEOUT_S, metadata=self.md),
                          give_up_s)
 
     def leave(self) -> None:
@@ -196,6 +215,36 @@ class Session:
                            metadata=self.md)
         except grpc.RpcError as e:
             log.info("leave failed", code=e.code().name)
+
+
+class Pacemaker:
+    """Heartbeats on the server's interval (``JoinReply.heartbeat_interval_s``) from a background
+    thread while local steps run, so one step longer than the server's liveness timeout does not
+    make a healthy client look dead; the training loop still reports after every step. A failed
+    beat is only logged: the next one, or the push, finds out what is wrong."""
+
+    def __init__(self, session: Session, round_: int, steps: int, interval_s: float) -> None:
+        self.session, self.round, self.steps = session, round_, steps
+        self.interval_s = interval_s if interval_s > 0 else 10.0
+        self.progress = (0, 0)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="fml-heartbeat", daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.interval_s):
+            k, env_steps = self.progress
+            try:
+                self.session.heartbeat(self.round, k, self.steps, env_steps, give_up_s=0.0)
+            except (grpc.RpcError, RejoinError) as e:
+                log.info("timed heartbeat failed", error=str(e)[:200])
+
+    def __enter__(self) -> Pacemaker:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
 
 
 def run_client(session: Session, env_id: str, seed: int | None = None) -> int:
@@ -260,10 +309,13 @@ def _one_round(session: Session, learner: Learner, names: list[str],
     steps = head.local_steps
     blog.info("training", local_steps=steps)
     sums: dict[str, float] = {}
-    for k in range(steps):
-        for key, v in learner.local_step().items():
-            sums[key] = sums.get(key, 0.0) + v / steps
-        session.heartbeat(r, k + 1, steps, int(getattr(learner, "env_steps", 0)))
+    with Pacemaker(session, r, steps, session.join_reply.heartbeat_interval_s) as pace:
+        for k in range(steps):
+            for key, v in learner.local_step().items():
+                sums[key] = sums.get(key, 0.0) + v / steps
+            env_steps = int(getattr(learner, "env_steps", 0))
+            pace.progress = (k + 1, env_steps)
+            session.heartbeat(r, k + 1, steps, env_steps)
     ok = session.push(r, learner.get_groups(names) if names else {}, sums, steps)
     blog.info("pushed", counted=ok)
     return r + 1

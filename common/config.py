@@ -126,6 +126,7 @@ def load_settings(model: type[M], flags: argparse.Namespace | None = None,
     except ValidationError as e:
         problems = "; ".join(f"{'.'.join(str(x) for x in err['loc'])}"
                              f"{_source(err['loc'], flag_names, env_names, toml_path)}: {err['msg']}"
+                             if err["loc"] else str(err["msg"]).removeprefix("Value error, ")
                              for err in e.errors())
         raise ConfigError(f"invalid settings: {problems}") from None
     except RecursionError:

@@ -20,8 +20,16 @@ KEEPALIVE_TIME_MS = 30_000
 """Ping the peer after this long without traffic (Flower's heartbeat interval)."""
 KEEPALIVE_TIMEOUT_MS = 10_000
 """Drop the connection when a ping is not answered within this long."""
-MIN_PING_INTERVAL_MS = 10_000
-"""The server accepts client pings this often (its default, 5 minutes, would GOAWAY our 30 s pings)."""
+MIN_PING_INTERVAL_MS = 5_000
+"""The server accepts client pings this often (its default, 5 minutes, would GOAWAY our pings)."""
+CLIENT_KEEPALIVE_TIME_MS = 10_000
+"""Clients ping sooner: a client cut off while its long poll waits has nothing unacknowledged,
+so only a ping tells it that the server dropped the connection (measured in netns: with 30 s it
+came back 13-18 s after the network did)."""
+CLIENT_KEEPALIVE_TIMEOUT_MS = 5_000
+RECONNECT_BACKOFF_MS = (500, 5_000)
+"""A client's channel re-dials after 0.5 s, backing off to at most 5 s (gRPC's default cap of
+120 s would keep a client away long after a cut network is back)."""
 
 _MAX_GRPC_INT = (1 << 31) - 1
 
@@ -50,3 +58,14 @@ def channel_options(max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> GrpcO
         # Server: tolerate the client's keepalive pings even between calls.
         ("grpc.http2.min_recv_ping_interval_without_data_ms", MIN_PING_INTERVAL_MS),
     ]
+
+
+def client_channel_options(max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> GrpcOptions:
+    """:func:`channel_options` with the client's faster keepalive and bounded reconnect backoff."""
+    opts = dict(channel_options(max_message_bytes))
+    opts.update({"grpc.keepalive_time_ms": CLIENT_KEEPALIVE_TIME_MS,
+                 "grpc.keepalive_timeout_ms": CLIENT_KEEPALIVE_TIMEOUT_MS,
+                 "grpc.initial_reconnect_backoff_ms": RECONNECT_BACKOFF_MS[0],
+                 "grpc.min_reconnect_backoff_ms": RECONNECT_BACKOFF_MS[0],
+                 "grpc.max_reconnect_backoff_ms": RECONNECT_BACKOFF_MS[1]})
+    return list(opts.items())

@@ -160,7 +160,9 @@ def simulate(spec: RunSpec, out: Path | None = None, progress: bool = True,
             clients.append(entry)
         row["clients"] = clients
         for key in ("irl/reward_gap", "irl/reward_loss", "irl/grad_norm"):
-            row[f"{key}_mean"] = float(np.mean([c[key] for c in clients if key in c]))
+            values = [c[key] for c in clients if key in c]
+            if values:  # a baseline may not have the quantity (BC has no reward)
+                row[f"{key}_mean"] = float(np.mean(values))
         if evaluate:
             last_eval = [c["eval/true_return"] for c in clients]
             row["true_return_mean"] = float(np.mean(last_eval))
@@ -175,10 +177,12 @@ def simulate(spec: RunSpec, out: Path | None = None, progress: bool = True,
             on_round(row)
         if "true_return_mean" in row:
             bar.set_postfix(true_return=f"{row['true_return_mean']:.4g}")
-    summary = {
+    summary: dict[str, Any] = {
         "env": spec.env_id,
         "aggregate": spec.aggregate.value,
         "weighting": spec.weighting.value,
+        "method": spec.learner.irl.method,
+        "robust": spec.robust.model_dump(mode="json"),
         "rounds": spec.rounds,
         "local_steps": spec.local_steps,
         "seed": spec.seed,
@@ -190,10 +194,7 @@ def simulate(spec: RunSpec, out: Path | None = None, progress: bool = True,
         "env_steps": int(sum(getattr(lr, "env_steps", 0) for lr in learners)),
         "wall_seconds": time.perf_counter() - t0,
     }
-    # Recorded only when set, so that a default run has exactly the server's summary keys.
-    if spec.robust != RobustConfig():
-        summary["robust"] = spec.robust.model_dump(mode="json")
-    if spec.attack.active():
+    if spec.attack.active():  # an experiment only (the server has no attacks)
         summary["attack"] = spec.attack.model_dump(mode="json")
     if out is not None:
         save_tensors(out / "reward.safetensors", learners[0].reward_state(),

@@ -21,7 +21,7 @@ What a synchronisation does (``set_groups``), in one place:
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 import torch
@@ -29,6 +29,9 @@ import torch
 from fmlirl.common.aggregation import Groups
 from fmlirl.common.shards import Shard, SpaceSpec
 from fmlirl.irl.config import LearnerConfig
+
+if TYPE_CHECKING:
+    from fmlirl.common.wire import GroupsSpec
 
 
 class Learner(Protocol):
@@ -120,3 +123,23 @@ def make_learner(env_id: str, shards: Sequence[Shard], config: LearnerConfig,
     if method == "bc":
         return BCLearner(env_id, shards, config, seed, init_seed=init_seed)
     return FIRLLearner(env_id, shards, config, seed, init_seed=init_seed)
+
+
+def learner_spec(env_id: str, config: LearnerConfig) -> GroupsSpec:
+    """What every client's groups look like for ``env_id`` and ``config``: group -> tensor name ->
+    (dtype, shape), from a learner built on a one-trajectory placeholder shard (shapes depend on
+    the spaces and the settings, never on the demonstrations). The server checks every update
+    against it, so no client, the first one included, can impose other shapes on a run."""
+    from fmlirl.common.wire import group_spec
+
+    space = space_spec(env_id)
+    if space.kind == "finite":
+        obs = np.zeros((1, 2), dtype=np.int64)
+        act = np.zeros((1, 2), dtype=np.int64)
+    else:
+        obs = np.zeros((1, 2, space.obs_dim), dtype=np.float32)
+        act = np.zeros((1, 2, space.act_dim), dtype=np.float32)
+    placeholder = Shard(obs, act, np.array([2], dtype=np.int64), {"env_id": env_id},
+                        path="<placeholder>")
+    learner = make_learner(env_id, [placeholder], config, seed=0)
+    return group_spec(learner.get_groups(getattr(learner, "group_names", None)))

@@ -35,14 +35,21 @@ from fmlirl.common.wire import (
     WireError,
     WireLimits,
     chunk_payload,
-    group_spec,
     serialize_groups,
 )
+from fmlirl.irl.learner import learner_spec
 from fmlirl.proto.v1 import federation_pb2 as pb
 from fmlirl.server.checkpoint import ClientEntry, RunState, load_checkpoint, save_checkpoint
 from fmlirl.server.report import finalize_row, round_row, summary_of
-from fmlirl.server.rounds import MAX_METRICS, Code, OpenRound, PushResult, RefusedError, RoundView
-from fmlirl.server.settings import ServerSettings, learner_groups, run_identity
+from fmlirl.server.rounds import (
+    Code,
+    OpenRound,
+    PushResult,
+    RefusedError,
+    RoundView,
+    check_metrics,
+)
+from fmlirl.server.settings import ServerSettings, learner_config, run_identity
 
 __all__ = ["Code", "Coordinator", "JoinResult", "RefusedError"]
 log = get_logger("fmlirl.server")
@@ -76,7 +83,10 @@ class Coordinator:
                              "federation; run it with `fml simulate --aggregate centralized`")
         self.settings, self.space, self.clock = settings, space, clock
         self.limits = limits or WireLimits()
-        self.names = groups_for_mode(settings.aggregate, learner_groups(settings.env))
+        # What every update must look like comes from the learner the settings describe, not
+        # from the first update that arrives (which could otherwise impose its shapes on a run).
+        self.spec = learner_spec(settings.env, learner_config(settings))
+        self.names = groups_for_mode(settings.aggregate, tuple(self.spec))
         self.run_dir = Path(settings.run_dir)
         self.cond = threading.Condition()
         self.epoch = uuid.uuid4().hex[:8]
@@ -96,6 +106,9 @@ class Coordinator:
                 diff = sorted(k for k in identity if self.state.identity.get(k) != identity[k])
                 raise ValueError(f"{self.run_dir} holds a different run: its {', '.join(diff)} "
                                  f"differ from these settings; use another --run-dir")
+        if self.state.spec is None:
+            self.state.spec = {g: [[n, str(d), list(sh)] for n, (d, sh) in self.spec[g].items()]
+                               for g in self.names}
         self.training_done = self.state.round_done >= settings.rounds
 
     # -- joins and liveness ---------------------------------------------------------------
@@ -159,8 +172,7 @@ class Coordinator:
     def heartbeat(self, session_id: str, round_: int, eval_round: int,
                   metrics: Mapping[str, float]) -> tuple[int, bool]:
         """Liveness, progress and evaluation reports; returns (current round, finished)."""
-        if len(metrics) > MAX_METRICS:
-            raise RefusedError(Code.INVALID_ARGUMENT, f"{len(metrics)} metrics, limit {MAX_METRICS}")
+        check_metrics(metrics)
         with self.cond:
             s = self._session(session_id)
             log.debug("heartbeat", round=round_, client_id=s.client_id, eval_round=eval_round)
@@ -278,18 +290,22 @@ class Coordinator:
         save_checkpoint(self.run_dir, self.state, self.global_groups)
 
     def finish(self) -> dict[str, Any]:
-        """Write the last row with its evaluations, summary.json and reward.safetensors."""
+        """Write the last row with its evaluations, summary.json and reward.safetensors.
+
+        The outputs are written before the checkpoint that marks the run finished: a server that
+        dies in between resumes with training done and finishes again, instead of reporting a
+        finished run that has no summary."""
         from fmlirl.server.checkpoint import write_outputs
 
         with self.cond:
             if self.state.pending is not None:
                 self._finalize_pending()
             self.state.finished = True
-            self._checkpoint()
             summary = summary_of(self.settings, self.state)
             reward = self.global_groups.get("reward")
             write_outputs(self.run_dir, summary, reward,
                           {"env_id": self.settings.env, "aggregate": self.settings.aggregate.value})
+            self._checkpoint()
             log.info("run finished", true_return_mean=summary["true_return_mean"])
             self.cond.notify_all()
             return summary
@@ -388,17 +404,12 @@ class Coordinator:
             if not done:
                 return PushResult(asm.next_index, False)
             del rnd.uploads[nonce]
-            groups = rnd.fold(s.index, asm.result(), metrics, num_local_steps, self.names,
+            rnd.fold(s.index, asm.result(), metrics, num_local_steps, self.names,
                               self.settings.local_steps, self._expected(), self.limits)
-            if self.state.spec is None:
-                self.state.spec = {g: [[n, d, list(sh)] for n, (d, sh) in ts.items()]
-                                   for g, ts in group_spec(groups).items()}
             log.info("update counted", round=rnd.number, client_id=s.client_id, index=s.index)
             self.state.nonces.append(nonce)
             self.cond.notify_all()
             return PushResult(asm.next_index, True)
 
-    def _expected(self) -> GroupsSpec | None:
-        if self.state.spec is None:
-            return None
-        return {g: {n: (d, tuple(sh)) for n, d, sh in ts} for g, ts in self.state.spec.items()}
+    def _expected(self) -> GroupsSpec:
+        return {g: self.spec[g] for g in self.names}

@@ -57,6 +57,8 @@ def summary_of(settings: ServerSettings, state: RunState) -> dict[str, Any]:
         "env": settings.env,
         "aggregate": settings.aggregate.value,
         "weighting": settings.weighting.value,
+        "method": settings.irl.method,
+        "robust": settings.robust.model_dump(mode="json"),
         "rounds": settings.rounds,
         "local_steps": settings.local_steps,
         "seed": settings.seed,

@@ -5,6 +5,7 @@ Refusals carry a :class:`Code`, the name of the gRPC status the servicer answers
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -18,6 +19,8 @@ from fmlirl.proto.v1 import federation_pb2 as pb
 
 MAX_METRICS = 128
 """Metrics one update or heartbeat may carry."""
+MAX_METRIC_KEY = 128
+"""Characters of one metric's name."""
 
 
 class Code(StrEnum):
@@ -26,6 +29,19 @@ class Code(StrEnum):
     INVALID_ARGUMENT = "INVALID_ARGUMENT"
     FAILED_PRECONDITION = "FAILED_PRECONDITION"
     NOT_FOUND = "NOT_FOUND"
+
+
+def check_metrics(metrics: Mapping[str, float]) -> None:
+    """Metrics are few, short-named and finite (they go into metrics.jsonl, which must stay strict
+    JSON); anything else is refused with INVALID_ARGUMENT."""
+    if len(metrics) > MAX_METRICS:
+        raise RefusedError(Code.INVALID_ARGUMENT, f"{len(metrics)} metrics, limit {MAX_METRICS}")
+    for k, v in metrics.items():
+        if not k or len(k) > MAX_METRIC_KEY:
+            raise RefusedError(Code.INVALID_ARGUMENT, f"metric name of {len(k)} characters "
+                               f"(1..{MAX_METRIC_KEY})")
+        if not math.isfinite(v):
+            raise RefusedError(Code.INVALID_ARGUMENT, f"metric {k[:40]!r} is {v}")
 
 
 class RefusedError(Exception):
@@ -93,8 +109,7 @@ class OpenRound:
         if num_local_steps != local_steps:
             raise RefusedError(bad, f"update after {num_local_steps} local steps; the run does "
                                f"{local_steps}")
-        if len(metrics) > MAX_METRICS:
-            raise RefusedError(bad, f"{len(metrics)} metrics, limit {MAX_METRICS}")
+        check_metrics(metrics)
         try:
             gset = pb.GroupSet.FromString(payload)
         except DecodeError as e:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from fmlirl.common.aggregation import AggregateMode, RobustConfig, Weighting
 from fmlirl.common.wire import DEFAULT_CHUNK_SIZE
@@ -46,6 +46,17 @@ class ServerSettings(LearnerConfig):
     grpc_workers: int = Field(64, ge=4, description="gRPC handler threads; every waiting client "
                               "holds one during its long poll (at most 10 s)")
     log_level: str = Field("info", description="structlog level")
+    @model_validator(mode="after")
+    def _liveness_above_heartbeats(self) -> ServerSettings:
+        # A waiting client calls every long poll, a training one every heartbeat interval: a
+        # shorter liveness timeout would drop healthy clients from selection.
+        need = max(CLIENT_LONG_POLL_S, self.heartbeat_interval_s)
+        if self.liveness_timeout_s <= need:
+            raise ValueError(f"liveness_timeout_s ({self.liveness_timeout_s:g}) must exceed the "
+                             f"client's long poll ({CLIENT_LONG_POLL_S:g} s) and heartbeat_interval_s "
+                             f"({self.heartbeat_interval_s:g})")
+        return self
+
     insecure: bool = Field(False, description="plaintext gRPC (no TLS); only for loopback tests "
                            "and demos, logged as a warning")
     credentials_dir: str = Field("", description="the server directory made by `fml credentials "
@@ -62,17 +73,8 @@ class ServerSettings(LearnerConfig):
                               "CREDENTIALS_DIR/clients.toml)")
 
 
-def learner_groups(env_id: str) -> tuple[str, ...]:
-    """The groups a learner for ``env_id`` has."""
-    from fmlirl.irl.learner import is_finite
-
-    if is_finite(env_id):
-        from fmlirl.irl.finite import FiniteLearner
-
-        return FiniteLearner.group_names
-    from fmlirl.irl.continuous import ContinuousLearner
-
-    return ContinuousLearner.group_names
+CLIENT_LONG_POLL_S = 5.0
+"""How long a waiting client's WaitRound is held (client/session.py asks for 5 s)."""
 
 
 def run_identity(s: ServerSettings) -> dict[str, Any]:
@@ -83,9 +85,11 @@ def run_identity(s: ServerSettings) -> dict[str, Any]:
             "learner": learner_json(s)}
 
 
+def learner_config(s: ServerSettings) -> LearnerConfig:
+    """The LearnerConfig sections of ``s``: what every client's learner is built from."""
+    return LearnerConfig.model_validate(s.model_dump(include=set(LearnerConfig.model_fields)))
+
+
 def learner_json(s: ServerSettings) -> str:
     """The LearnerConfig sections of ``s`` as JSON, sent to every client."""
-    from fmlirl.irl.config import LearnerConfig
-
-    return LearnerConfig.model_validate(s.model_dump(include=set(LearnerConfig.model_fields))
-                                        ).model_dump_json()
+    return learner_config(s).model_dump_json()

@@ -26,6 +26,7 @@ from fmlirl.server.settings import ServerSettings, learner_json
 from tests.test_network_equivalence import GRID, cluster, rows, shards_of
 
 SPACE = space_spec(GRID)
+ROOT_DATA = Path(__file__).resolve().parents[1] / "data"
 SP = (SPACE.kind, SPACE.obs_dim, SPACE.act_dim)
 
 
@@ -144,9 +145,11 @@ def test_malformed_updates_rejected_and_global_unchanged(coord: tuple[Coordinato
     good = grid_groups()
     nan = shifted(good, 0.0)
     nan["critic"]["q"][0, 0] = float("nan")
+    spec = json.dumps(c.state.spec)  # the learner's shapes, fixed before any update arrived
+    assert c.state.spec == {"reward": [["theta", "float64", [4]]], "critic": [["q", "float64", [64, 5]]]}
     with pytest.raises(RefusedError, match="1 NaN") as e:
         push_all(c, a, 1, "n-nan", nan)
-    assert e.value.code is Code.INVALID_ARGUMENT and c.state.spec is None  # nothing learned from it
+    assert e.value.code is Code.INVALID_ARGUMENT and json.dumps(c.state.spec) == spec
     assert push_all(c, a, 1, "n1", good).complete
     wrong = {"reward": good["reward"], "critic": {"q": torch.zeros(3, 3, dtype=torch.float64)}}
     bad_cases: list[tuple[Any, str, int, str, Code, str]] = [
@@ -248,18 +251,26 @@ def test_refusals_over_grpc(served: tuple[Coordinator, grpc.Channel, int]) -> No
     assert c.round is not None and not c.round.arrived
 
 
-def test_big_group_round_trips_through_server_and_client(
-        served: tuple[Coordinator, grpc.Channel, int]) -> None:
+def test_big_group_round_trips_through_server_and_client(tmp_path: Path) -> None:
+    """A >4 MB reward group (Pendulum, 1024x1024 reward MLP) through the chunked push and fetch."""
     from fmlirl.client.session import Session
+    from fmlirl.irl.learner import learner_spec
 
-    c, _, port = served
-    shard = load_shard(shards_of(GRID)[0], SPACE)
-    session = Session(f"127.0.0.1:{port}", "big", shard, SPACE, 0)
+    pend = "Pendulum-v1"
+    space = space_spec(pend)
+    s = ServerSettings.model_validate({"run_dir": str(tmp_path / "run"), "env": pend, "rounds": 3,
+                                       "local_steps": 1, "min_clients": 1,
+                                       "irl": {"reward_hidden": [1024, 1024]}})
+    c = Coordinator(s, space)
+    server, port, _ = start_server(c, learner_json(s), "127.0.0.1", 0, max_workers=4)
+    shard = load_shard(sorted((ROOT_DATA / pend).glob("*.npz"))[0], space)
+    session = Session(f"127.0.0.1:{port}", "big", shard, space, 0)
     try:
         session.join()
         g = torch.Generator().manual_seed(0)
-        big = {"reward": {"theta": torch.randn(1_200_000, generator=g, dtype=torch.float64)},
-               "critic": {"q": torch.randn(64, 5, generator=g, dtype=torch.float64)}}
+        spec = learner_spec(pend, LearnerConfig.model_validate_json(learner_json(s)))
+        big = {grp: {n: torch.randn(sh, generator=g).to(getattr(torch, d)) for n, (d, sh) in ts.items()}
+               for grp, ts in spec.items()}
         c.open_round()
         fetched: list[Any] = []
         t = threading.Thread(target=lambda: fetched.append(session.fetch(2, group_spec(big))))
@@ -277,7 +288,7 @@ def test_big_group_round_trips_through_server_and_client(
         assert len(c.round.chunks) > 4  # type: ignore[union-attr]
     finally:
         session.close()
-
+        server.stop(grace=None).wait(10)
 
 
 # ---------------------------------------------------------------------------------------------

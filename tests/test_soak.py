@@ -334,9 +334,8 @@ def test_death_after_final_state_leaves_metrics_complete(tmp_path: Path,
     assert [r["round"] for r in rows] == [1]
 
 
-@pytest.mark.xfail(strict=True, reason="Coordinator.finish persists finished=True before it writes "
-                   "summary.json, and a restarted server then only says 'already finished'")
-def test_death_between_final_checkpoint_and_summary(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_death_while_writing_the_outputs_is_finished_by_a_restart(tmp_path: Path,
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
     import fmlirl.server.checkpoint as ck
     from fmlirl.server.main import main as server_main
 
@@ -350,8 +349,10 @@ def test_death_between_final_checkpoint_and_summary(tmp_path: Path, monkeypatch:
     with pytest.raises(_Died):
         c.finish()
     monkeypatch.undo()
+    # The outputs come before the checkpoint that marks the run finished: the run on disk is
+    # still "training done, not finished", so a restarted server finishes it again.
     loaded = load_checkpoint(run_dir)
-    assert loaded is not None and loaded[0].finished
+    assert loaded is not None and not loaded[0].finished and loaded[0].round_done == 1
     argv = [f"--{k.replace('_', '-')}={v}" for k, v in flags.items()]
     assert server_main([*argv, "--insecure"]) == 0
     assert (run_dir / "summary.json").is_file()
