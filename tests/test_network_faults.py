@@ -364,3 +364,51 @@ def test_server_settings_from_flags_toml_and_env(tmp_path: Path) -> None:
     sent = LearnerConfig.model_validate_json(learner_json(s))
     assert sent.sac.batch_size == 32 and sent.irl.env_steps == 7
     assert Coordinator(settings(tmp_path, aggregate="q_only"), SPACE).names == ("critic",)
+
+
+# ---------------------------------------------------------------------------------------------
+# Metrics and timed heartbeats.
+
+def test_non_finite_or_long_metrics_refused(coord: tuple[Coordinator, str, str]) -> None:
+    c, a, _ = coord
+    good = grid_groups()
+    for metrics, match in [({"irl/reward_gap": float("nan")}, "is nan"),
+                           ({"x" * 129: 1.0}, "metric name of 129"),
+                           ({"": 1.0}, "metric name of 0")]:
+        with pytest.raises(RefusedError, match=match) as e:
+            for chunk in chunk_groups(good, 4096):
+                c.push(a, 1, f"m-{match}", chunk, metrics, 1)
+        assert e.value.code is Code.INVALID_ARGUMENT
+        with pytest.raises(RefusedError, match=match):
+            c.heartbeat(a, 1, 0, metrics)
+    assert c.round is not None and not c.round.arrived
+
+
+def test_client_drops_non_finite_metrics_before_sending() -> None:
+    from fmlirl.client.session import finite_metrics
+
+    assert finite_metrics({"a": 1.0, "b": float("inf"), "c": float("nan")}) == {"a": 1.0}
+
+
+def test_pacemaker_heartbeats_during_a_long_local_step() -> None:
+    from fmlirl.client.session import Pacemaker, RejoinError
+
+    class FakeSession:
+        def __init__(self) -> None:
+            self.beats: list[tuple[int, int, int, int]] = []
+
+        def heartbeat(self, round_: int, k: int, steps: int, env_steps: int,
+                      give_up_s: float | None = None) -> None:
+            self.beats.append((round_, k, steps, env_steps))
+            if len(self.beats) == 2:
+                raise RejoinError("a failed beat is only logged")
+
+    fake = FakeSession()
+    with Pacemaker(fake, 7, 3, 0.05) as pace:  # type: ignore[arg-type]
+        pace.progress = (1, 500)
+        time.sleep(0.4)  # one "local step" much longer than the interval
+    n = len(fake.beats)
+    assert n >= 4 and all(b[0] == 7 and b[2] == 3 for b in fake.beats)
+    assert fake.beats[-1][1:] == (1, 3, 500)
+    time.sleep(0.2)
+    assert len(fake.beats) == n  # stopped with the block
