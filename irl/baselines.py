@@ -34,8 +34,8 @@ from torch import Tensor, nn
 from fmlirl.common.aggregation import Groups
 from fmlirl.common.shards import Shard
 from fmlirl.irl.config import FIRL_METHODS, LearnerConfig
-from fmlirl.irl.continuous import EVAL_SEED, ContinuousLearner, random_policy_return
-from fmlirl.irl.sac import LOG_STD_MAX, LOG_STD_MIN, SAC, Actor, evaluate
+from fmlirl.irl.continuous import EVAL_SEED, ContinuousLearner, random_policy_return, true_return_metrics
+from fmlirl.irl.sac import LOG_STD_MAX, LOG_STD_MIN, SAC, Actor
 
 Divergence = Literal["fkl", "rkl", "js"]
 DISC_CLAMP = 10.0  # logits clamped to [-10, 10], as in the reference discriminators
@@ -392,9 +392,7 @@ class BCLearner:
             self.sac.load_actor(g)
 
     def evaluate(self) -> dict[str, float]:
-        returns = evaluate(self.env_id, self.sac, self.config.irl.eval_episodes, EVAL_SEED)
-        return {"eval/true_return": float(np.mean(returns)),
-                "eval/true_return_std": float(np.std(returns))}
+        return true_return_metrics(self.env_id, self.sac, self.config.irl.eval_episodes)
 
     def random_return(self, episodes: int = 30) -> float:
         return random_policy_return(self.env_id, episodes, EVAL_SEED)

@@ -204,15 +204,20 @@ class ContinuousLearner:
                 raise KeyError(f"unknown group {n!r}; this learner has {self.group_names}")
 
     def evaluate(self) -> dict[str, float]:
-        returns = evaluate(self.env_id, self.sac, self.config.irl.eval_episodes, EVAL_SEED)
-        return {"eval/true_return": float(np.mean(returns)),
-                "eval/true_return_std": float(np.std(returns))}
+        return true_return_metrics(self.env_id, self.sac, self.config.irl.eval_episodes)
 
     def random_return(self, episodes: int = 30) -> float:
         return random_policy_return(self.env_id, episodes, EVAL_SEED)
 
     def reward_state(self) -> dict[str, Tensor]:
         return self.get_groups(["reward"])["reward"]
+
+
+def true_return_metrics(env_id: str, sac: SAC, episodes: int) -> dict[str, float]:
+    """``eval/true_return`` (mean) and its std over ``episodes`` deterministic episodes on the
+    true reward, from the fixed evaluation seeds: what every continuous learner reports."""
+    returns = evaluate(env_id, sac, episodes, EVAL_SEED)
+    return {"eval/true_return": float(np.mean(returns)), "eval/true_return_std": float(np.std(returns))}
 
 
 def random_policy_return(env_id: str, episodes: int, seed: int) -> float:
