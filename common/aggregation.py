@@ -115,15 +115,17 @@ class RunningMean:
             }
         elif list(group.keys()) != list(self._ref.keys()):
             raise ValueError(f"update has tensors {sorted(group)}, expected {sorted(self._ref)}")
+        # Check every tensor before adding any: a refused update must leave the sums as they were.
         for name, ref in self._ref.items():
             t = group[name]
             if t.shape != ref.shape or t.dtype != ref.dtype:
                 raise ValueError(f"tensor {name!r}: got {t.dtype}{tuple(t.shape)}, "
                                  f"expected {ref.dtype}{tuple(ref.shape)}")
-            if ref.is_floating_point():
-                self._acc[name] += weight * t.detach().to(torch.float64)
-            elif not torch.equal(t, ref):
+            if not ref.is_floating_point() and not torch.equal(t, ref):
                 raise ValueError(f"non-float tensor {name!r} differs between clients")
+        for name, ref in self._ref.items():
+            if ref.is_floating_point():
+                self._acc[name] += weight * group[name].detach().to(torch.float64)
         self._total += weight
         self.count += 1
 

@@ -87,3 +87,15 @@ def test_mean_does_not_depend_on_arrival_order(weighting: str) -> None:
         assert torch.equal(out, ref), perm
     expected = sum(wi * g["w"].double() for wi, g in zip(w, groups, strict=True)) / sum(w)
     torch.testing.assert_close(ref.double(), expected, rtol=1e-7, atol=1e-7)
+
+
+def test_refused_update_leaves_the_running_sums_untouched() -> None:
+    from fmlirl.common.aggregation import RunningMean
+
+    acc = RunningMean()
+    acc.add({"a": torch.ones(2), "b": torch.zeros(3)}, 1.0)
+    before = acc.result()
+    with pytest.raises(ValueError, match="tensor 'b'"):  # 'a' fits, 'b' does not
+        acc.add({"a": torch.full((2,), 5.0), "b": torch.zeros(4)}, 1.0)
+    after = acc.result()
+    assert acc.count == 1 and all(torch.equal(before[k], after[k]) for k in before)
