@@ -2,10 +2,10 @@
 
     fml simulate [--env ENV] [--shards A.npz B.npz ...] [--rounds M] [--local-steps T]
                  [--aggregate dual|q_only|reward_only|none|centralized] [--seed S] [--out DIR]
-    fml experts --env ENV [--out DIR]
+    fml experts --env ENV [--out DIR] [--levels N --trajectories P --length T]
     fml inspect FILE
     fml demo [--env Pendulum-v1]
-    fml bench sac-speed | finite | pendulum | poison
+    fml bench sac-speed | finite | pendulum | poison | paper
 """
 
 from __future__ import annotations
@@ -102,6 +102,22 @@ def _experts(args: argparse.Namespace) -> int:
 
         paths = finite_expert_shards(args.env, out, trajectories=args.trajectories or 5,
                                      length=args.length, seed=args.seed)
+    elif args.levels is not None:
+        from fmlirl.irl.experts import paper_expert_shards
+
+        sac = load_settings(ExpertSettings, args).sac
+        out = Path(args.out) if args.out else Path("data") / "paper" / args.env
+        try:
+            paths = paper_expert_shards(args.env, out, levels=args.levels,
+                                        trajectories=args.trajectories or 8, length=args.length,
+                                        steps=args.steps, seed=args.seed,
+                                        eval_every=args.eval_every, sac_config=sac,
+                                        lowest=args.lowest_fraction, floor=args.floor,
+                                        score_episodes=args.score_episodes,
+                                        keep_checkpoints=not args.no_checkpoints)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+        print((out / "experts.md").read_text())
     else:
         from fmlirl.irl.experts import continuous_expert_shards
 
@@ -160,6 +176,20 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--seed", type=int, default=0)
     ex.add_argument("--eval-every", type=int, default=1000,
                     help="SAC steps between checkpoints (continuous)")
+    ex.add_argument("--levels", type=int,
+                    help="paper layout (continuous): this many SAC levels, target fractions of "
+                         "(best - floor) from 1.0 down to --lowest-fraction, written as "
+                         "data/paper/<env>/level{k}_{frac}.npz + experts.json + experts.md; "
+                         "--trajectories defaults to 8 and --length to the full episode")
+    ex.add_argument("--lowest-fraction", type=float, default=0.4,
+                    help="the lowest level's target fraction (with --levels)")
+    ex.add_argument("--floor", choices=["random", "worst"], default="random",
+                    help="with --levels: the fractions are of (best - floor), the floor being "
+                         "the random policy's return or the worst checkpoint's score")
+    ex.add_argument("--score-episodes", type=int, default=20,
+                    help="with --levels: episodes that score each checkpoint to choose the levels")
+    ex.add_argument("--no-checkpoints", action="store_true",
+                    help="with --levels: do not keep the chosen actors' weights")
     add_flags(ex, ExpertSettings)
     ex.set_defaults(func=_experts)
 
