@@ -97,6 +97,9 @@ def _experts(args: argparse.Namespace) -> int:
     from fmlirl.irl.learner import is_finite
 
     out = Path(args.out) if args.out else data_dir(args.env)
+    if is_finite(args.env) and args.levels is not None:
+        raise ConfigError("--levels (the paper layout) is for continuous tasks; finite MDPs "
+                          "take their levels from FINITE_LEVELS")
     if is_finite(args.env):
         from fmlirl.irl.experts import finite_expert_shards
 
@@ -150,6 +153,10 @@ def _bench(args: argparse.Namespace) -> int:
         from fmlirl.irl.bench_federation import main as federation_main
 
         return federation_main(args.rest, which=args.what)
+    if args.what == "paper":
+        from fmlirl.irl.bench_paper import main as paper_main
+
+        return paper_main(args.rest)
     if args.what == "poison":
         from fmlirl.irl.bench_poison import main as poison_main
 
@@ -212,7 +219,7 @@ def build_parser() -> argparse.ArgumentParser:
     credentials.add_arguments(c)
 
     b = sub.add_parser("bench", help="benchmarks")
-    b.add_argument("what", choices=["sac-speed", "finite", "pendulum", "poison"])
+    b.add_argument("what", choices=["sac-speed", "finite", "pendulum", "poison", "paper"])
     b.add_argument("rest", nargs=argparse.REMAINDER)
     b.set_defaults(func=_bench)
     return parser

@@ -22,7 +22,7 @@ from torch import Tensor, nn
 from fmlirl.common.aggregation import Groups
 from fmlirl.common.shards import Shard
 from fmlirl.irl.config import LearnerConfig
-from fmlirl.irl.sac import SAC, ReplayBuffer, evaluate
+from fmlirl.irl.sac import SAC, ReplayBuffer, evaluate_episodes
 
 EVAL_SEED = 1_000_003  # evaluation episodes use fixed env seeds, disjoint from training seeds
 
@@ -215,9 +215,11 @@ class ContinuousLearner:
 
 def true_return_metrics(env_id: str, sac: SAC, episodes: int) -> dict[str, float]:
     """``eval/true_return`` (mean) and its std over ``episodes`` deterministic episodes on the
-    true reward, from the fixed evaluation seeds: what every continuous learner reports."""
-    returns = evaluate(env_id, sac, episodes, EVAL_SEED)
-    return {"eval/true_return": float(np.mean(returns)), "eval/true_return_std": float(np.std(returns))}
+    true reward, from the fixed evaluation seeds: what every continuous learner reports;
+    ``eval/env_steps`` is what the evaluation cost (never counted in a learner's ``env_steps``)."""
+    returns, lengths = evaluate_episodes(env_id, sac, episodes, EVAL_SEED)
+    return {"eval/true_return": float(np.mean(returns)), "eval/true_return_std": float(np.std(returns)),
+            "eval/env_steps": float(sum(lengths))}
 
 
 def random_policy_return(env_id: str, episodes: int, seed: int) -> float:

@@ -124,8 +124,10 @@ class _FiniteDiagnostics:
 
 
 def simulate(spec: RunSpec, out: Path | None = None, progress: bool = True,
-             on_round: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
-    """Run the federation; write metrics.jsonl, summary.json, reward and plot under ``out``."""
+             on_round: Callable[[dict[str, Any]], None] | None = None,
+             plot: bool = True) -> dict[str, Any]:
+    """Run the federation; write metrics.jsonl, summary.json, reward and (``plot``) the
+    convergence plot under ``out``."""
     t0 = time.perf_counter()
     learners = build_learners(spec)
     if spec.attack.active():
@@ -203,7 +205,8 @@ def simulate(spec: RunSpec, out: Path | None = None, progress: bool = True,
             if spec.aggregate not in (AggregateMode.DUAL, AggregateMode.REWARD_ONLY):
                 save_tensors(out / f"reward_client{i}.safetensors", learner.reward_state())
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        from fmlirl.irl.plots import convergence_plot
+        if plot:
+            from fmlirl.irl.plots import convergence_plot
 
-        convergence_plot(history, summary, out / "convergence.png")
+            convergence_plot(history, summary, out / "convergence.png")
     return summary

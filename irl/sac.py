@@ -555,21 +555,29 @@ def _box_dims(env: gym.Env) -> tuple[int, int, np.ndarray, np.ndarray]:
 def evaluate(env_id: str, sac: SAC, episodes: int, seed: int, deterministic: bool = True) -> list[float]:
     """True-reward returns of `episodes` episodes on a fresh env, reset with seed, seed+1, ...
     Deterministic uses the mean action; otherwise noise comes from `sac.generator`."""
+    return evaluate_episodes(env_id, sac, episodes, seed, deterministic)[0]
+
+
+def evaluate_episodes(env_id: str, sac: SAC, episodes: int, seed: int,
+                      deterministic: bool = True) -> tuple[list[float], list[int]]:
+    """`evaluate`'s returns and each episode's length in env steps (what evaluation costs)."""
     env = gym.make(env_id)
-    returns = []
+    returns, lengths = [], []
     try:
         for ep in range(episodes):
             obs, _ = env.reset(seed=seed + ep)
-            total, done = 0.0, False
+            total, done, steps = 0.0, False, 0
             while not done:
                 action = sac.to_env(sac.act(np.ravel(obs), deterministic=deterministic))
                 obs, reward, terminated, truncated, _ = env.step(action)
                 total += float(reward)
+                steps += 1
                 done = terminated or truncated
             returns.append(total)
+            lengths.append(steps)
     finally:
         env.close()
-    return returns
+    return returns, lengths
 
 
 def train_sac(
