@@ -533,14 +533,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--exp", nargs="+", default=["all"], choices=[*EXPERIMENTS, "all"])
     p.add_argument("--tasks", nargs="+", help="only these env ids")
     p.add_argument("--seeds", type=int, nargs="+", help="override the tier's seeds")
-    p.add_argument("--cells-dir", help="default runs/paper/<tier>")
+    p.add_argument("--cells-dir", help="default docs/results/<tier>/cells (committed with the "
+                   "reports, so that a tier run over several sessions resumes from them)")
     p.add_argument("--out", help="reports; default docs/results/<tier>")
     p.add_argument("--dry-run", action="store_true", help="list the cells and estimates only")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     tier = TIERS[args.tier]
     exps = list(EXPERIMENTS) if "all" in args.exp else list(args.exp)
-    cells_dir = Path(args.cells_dir or f"runs/paper/{tier.name}")
+    cells_dir = Path(args.cells_dir or f"docs/results/{tier.name}/cells")
     out = Path(args.out or f"docs/results/{tier.name}")
     for t in args.tasks or []:
         tier.task(t)

@@ -440,9 +440,10 @@ the ML-IRL family. Figure 3's T sweep keeps M T fixed. Every cell file records t
 whether the tree was dirty), the command, the seeds, its wall time, the learning env steps and,
 apart, the evaluation env steps (the random-policy reference of 30 episodes per run is not counted).
 
-Running a tier: `fml bench paper --tier cpu --exp all` (cells under `runs/paper/cpu/`, reports under
-`docs/results/cpu/`). It is resumable: a finished cell is kept and skipped, a cell cut short is redone.
-Cells are separate files, so processes on disjoint `--tasks` may run side by side, one per core.
+Running a tier: `fml bench paper --tier cpu --exp all` (cells under `docs/results/cpu/cells/`,
+reports under `docs/results/cpu/`). It is resumable: a finished cell is kept and skipped, a cell
+cut short is redone. Cells are separate files, so processes on disjoint `--tasks` may run side by
+side, one per core.
 The cpu and paper tiers read `data/paper/<env>/level{k}_*.npz` (`fml experts` makes them).
 """
 
