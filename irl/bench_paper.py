@@ -537,6 +537,8 @@ def main(argv: list[str] | None = None) -> int:
                    "reports, so that a tier run over several sessions resumes from them)")
     p.add_argument("--out", help="reports; default docs/results/<tier>")
     p.add_argument("--dry-run", action="store_true", help="list the cells and estimates only")
+    p.add_argument("--report-only", action="store_true",
+                   help="run nothing: write the reports from the cells already on disk")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     tier = TIERS[args.tier]
@@ -559,13 +561,13 @@ def main(argv: list[str] | None = None) -> int:
                if (status := data_status(tier, env_id, max(c.clients for c in every if c.task == env_id),
                                          max(c.length for c in every if c.task == env_id))
                    ).startswith("NOT READY")]
-    if missing:
+    if missing and not args.report_only:
         raise ConfigError("demonstrations missing (run the others with --tasks):\n  " + "\n  ".join(missing))
     torch.set_num_threads(1)
     command = "fml bench paper " + shlex.join(sys.argv[3:] if argv is None else argv)
     t0 = time.perf_counter()
     counts = {"ran": 0, "kept": 0}
-    for exp in exps:
+    for exp in [] if args.report_only else exps:
         c = run_cells(tier, exp_cells(tier, exp, args.tasks, args.seeds), cells_dir, command,
                       progress=not args.no_progress)
         counts = {k: counts[k] + c[k] for k in counts}

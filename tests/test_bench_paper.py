@@ -90,6 +90,10 @@ def test_rerun_does_no_work_and_redoes_a_partial_cell(quick_run: tuple[Path, Pat
         m.setattr(bench_paper, "run_cell", refuse)
         m.setattr(bench_paper, "run_transfer", refuse)
         assert main(args) == 0
+        assert "0 cells ran" in capsys.readouterr().out
+        assert {n: _body(out / n) for n in before} == before
+        (out / "table1.md").unlink()
+        assert main([*args, "--report-only"]) == 0  # runs nothing, rewrites the reports
     assert "0 cells ran" in capsys.readouterr().out
     assert {n: _body(out / n) for n in before} == before
     # A cell cut short (a crash mid-write of a non-atomic writer) is not a finished cell: redone.
