@@ -489,7 +489,13 @@ def write_readme(results: Path) -> Path:
         data = json.loads(f.read_text())
         lines += [f"{data['cells']} cells, {data['cell_wall_seconds']:.0f} s of runs on one core; the "
                   f"last invocation, `{data['last_command']}`, took {data['last_invocation_seconds']:.0f} s.",
-                  "",
+                  ""]
+        if data["cells"] < len(cells):
+            lines += [f"**Partial: {data['cells']} of the tier's {len(cells)} cells are present.** "
+                      "Each verdict below uses only the cells present (a setting with fewer seeds "
+                      "than the tier's, or a claim missing some of its settings, can still change).",
+                      ""]
+        lines += [
                   "| claim | paper | verdict here | evidence |", "|---|---|---|---|"]
         for c in data["claims"]:
             lines.append(f"| {c['claim']} | {c['paper']} | **{c['verdict']}** | {c['evidence'] or '-'} |")
