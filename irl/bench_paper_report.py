@@ -147,21 +147,29 @@ def fig2(tier: Tier, recs: dict[Cell, dict[str, Any]], path: Path) -> bool:
     ns = [n for n in tier.fig2_clients if _curve(recs, clients=n, method="fmlirl")]
     if not ns:
         return False
+    panels = [(f"{tier.fig2_task}, N = {n}", {"clients": n}) for n in ns]
+    _curve_panels(recs, panels, [(m, LABELS[m]) for m in ("fmlirl", "mlirl_alone")], path)
+    return True
+
+
+def _curve_panels(recs: dict[Cell, dict[str, Any]], panels: Sequence[tuple[str, dict[str, Any]]],
+                  series: Sequence[tuple[str, str]], path: Path) -> None:
+    """One panel per (title, cell match) with one mean +/- std band per (method, label) against
+    rounds: Figures 2 and 4."""
     plt = _plt()
-    fig, axes = plt.subplots(1, len(ns), figsize=(4.2 * len(ns), 3.6), squeeze=False)
-    for ax, n in zip(axes[0], ns, strict=True):
-        for m in ("fmlirl", "mlirl_alone"):
-            cv = _curve(recs, clients=n, method=m)
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), squeeze=False)
+    for ax, (title, match) in zip(axes[0], panels, strict=True):
+        for m, label in series:
+            cv = _curve(recs, method=m, **match)
             if cv is not None:
-                _band(ax, cv[0], cv[1], LABELS[m])
-        ax.set_title(f"{tier.fig2_task}, N = {n}")
+                _band(ax, cv[0], cv[1], label)
+        ax.set_title(title)
         ax.set_xlabel("round m")
         ax.legend(fontsize=7)
     axes[0][0].set_ylabel("true return (mean over clients)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
-    return True
 
 
 def _final_by(recs: dict[Cell, dict[str, Any]], attr: str, **match: Any) -> dict[int, list[float]]:
@@ -212,20 +220,8 @@ def fig4(tier: Tier, recs: dict[Cell, dict[str, Any]], path: Path) -> bool:
     tasks = [t for t in tier.fig4_tasks if _curve(recs, task=t)]
     if not tasks:
         return False
-    plt = _plt()
-    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.6), squeeze=False)
-    for ax, task in zip(axes[0], tasks, strict=True):
-        for m, label in (("fmlirl", "dual"), ("q_only", "q_only"), ("reward_only", "reward_only")):
-            cv = _curve(recs, task=task, method=m)
-            if cv is not None:
-                _band(ax, cv[0], cv[1], label)
-        ax.set_title(task)
-        ax.set_xlabel("round m")
-        ax.legend(fontsize=7)
-    axes[0][0].set_ylabel("true return (mean over clients)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _curve_panels(recs, [(t, {"task": t}) for t in tasks],
+                  [("fmlirl", "dual"), ("q_only", "q_only"), ("reward_only", "reward_only")], path)
     return True
 
 
