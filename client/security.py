@@ -13,6 +13,8 @@ from pathlib import Path
 
 import grpc
 
+from fmlirl.common.credentials import CredentialsError, credential_file, read_credential
+
 
 class SecurityError(ValueError):
     """Client credentials that cannot be used; the message names the file."""
@@ -41,16 +43,6 @@ class ClientSecurity:
         return (("authorization", f"Bearer {self.token}"),) if self.token else ()
 
 
-def _read(path: Path, what: str, pem: bool = True) -> bytes:
-    try:
-        data = path.read_bytes()
-    except OSError as e:
-        raise SecurityError(f"{path}: cannot read the {what}: {e.strerror or e}") from None
-    if pem and b"-----BEGIN " not in data:
-        raise SecurityError(f"{path}: the {what} is not PEM")
-    return data
-
-
 def resolve_client_security(insecure: bool, credentials: str | None = None, ca: str | None = None,
                             cert: str | None = None, key: str | None = None,
                             token_file: str | None = None,
@@ -61,26 +53,28 @@ def resolve_client_security(insecure: bool, credentials: str | None = None, ca: 
         raise SecurityError(f"--credentials {d}: not a directory (one client's directory made by "
                             "`fml credentials init`)")
 
-    def pick(explicit: str | None, name: str) -> Path | None:
-        if explicit:
-            return Path(explicit)
-        if d is not None and (d / name).exists():
-            return d / name
-        return None
+    try:
+        return _resolve(insecure, d, ca, cert, key, token_file, server_name)
+    except CredentialsError as e:
+        raise SecurityError(str(e)) from None
 
-    ca_p, cert_p, key_p = pick(ca, "ca.pem"), pick(cert, "client.pem"), pick(key, "client.key")
-    token_p, id_p = pick(token_file, "token"), pick(None, "client_id")
+
+def _resolve(insecure: bool, d: Path | None, ca: str | None, cert: str | None, key: str | None,
+             token_file: str | None, server_name: str | None) -> ClientSecurity:
+    ca_p, cert_p = credential_file(ca, d, "ca.pem"), credential_file(cert, d, "client.pem")
+    key_p, token_p = credential_file(key, d, "client.key"), credential_file(token_file, d, "token")
+    id_p = credential_file(None, d, "client_id")
     token = None
     if token_p is not None:
         try:
-            token = _read(token_p, "token", pem=False).decode().strip()
+            token = read_credential(token_p, "token", pem=False).decode().strip()
         except UnicodeDecodeError:
             raise SecurityError(f"{token_p}: the token is not text") from None
         if not token or any(c.isspace() for c in token):
             raise SecurityError(f"{token_p}: the token must be one word")
     client_id = None
     if id_p is not None:
-        client_id = _read(id_p, "client id", pem=False).decode(errors="replace").strip() or None
+        client_id = read_credential(id_p, "client id", pem=False).decode(errors="replace").strip() or None
     if insecure:
         if ca_p or cert_p:
             raise SecurityError("--insecure together with TLS files: choose one")
@@ -90,7 +84,7 @@ def resolve_client_security(insecure: bool, credentials: str | None = None, ca: 
                             "init`) or --ca CA.pem; plaintext only with --insecure")
     if (cert_p is None) != (key_p is None):
         raise SecurityError("--cert and --key go together (mutual TLS)")
-    return ClientSecurity(False, _read(ca_p, "CA certificate"),
-                          _read(cert_p, "client certificate") if cert_p else None,
-                          _read(key_p, "client private key") if key_p else None,
+    return ClientSecurity(False, read_credential(ca_p, "CA certificate"),
+                          read_credential(cert_p, "client certificate") if cert_p else None,
+                          read_credential(key_p, "client private key") if key_p else None,
                           token, client_id, server_name)

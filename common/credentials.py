@@ -62,6 +62,28 @@ def check_client_id(client_id: str) -> str:
     return client_id
 
 
+def credential_file(explicit: str | None, directory: Path | None, name: str) -> Path | None:
+    """The file a flag names explicitly, else ``directory/name`` when it exists, else None: how
+    both ``fml-server --credentials-dir`` and ``fml-client --credentials`` find their files."""
+    if explicit:
+        return Path(explicit)
+    if directory is not None and (directory / name).exists():
+        return directory / name
+    return None
+
+
+def read_credential(path: Path, what: str, pem: bool = True) -> bytes:
+    """A credentials file's bytes; :class:`CredentialsError` naming the file when it cannot be
+    read or (``pem``) is not PEM."""
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise CredentialsError(f"{path}: cannot read the {what}: {e.strerror or e}") from None
+    if pem and b"-----BEGIN " not in data:
+        raise CredentialsError(f"{path}: the {what} is not PEM")
+    return data
+
+
 # -- the registry ---------------------------------------------------------------------------
 @dataclass(frozen=True)
 class ClientRecord:

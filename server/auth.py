@@ -27,7 +27,13 @@ from pathlib import Path
 import grpc
 
 from fmlirl.common.config import ConfigError
-from fmlirl.common.credentials import CredentialsError, Registry, load_registry
+from fmlirl.common.credentials import (
+    CredentialsError,
+    Registry,
+    credential_file,
+    load_registry,
+    read_credential,
+)
 from fmlirl.common.logs import get_logger
 from fmlirl.server.settings import ServerSettings
 
@@ -74,16 +80,6 @@ class ServerSecurity:
             " + tokens" if self.registry_path else "")
 
 
-def _read_pem(path: str, what: str) -> bytes:
-    try:
-        data = Path(path).read_bytes()
-    except OSError as e:
-        raise ConfigError(f"{path}: cannot read the {what}: {e.strerror or e}") from None
-    if b"-----BEGIN " not in data:
-        raise ConfigError(f"{path}: the {what} is not PEM")
-    return data
-
-
 def resolve_security(s: ServerSettings) -> ServerSecurity:
     """The server's transport and admission from its settings; ConfigError names what is wrong."""
     d = Path(s.credentials_dir) if s.credentials_dir else None
@@ -91,36 +87,30 @@ def resolve_security(s: ServerSettings) -> ServerSecurity:
         raise ConfigError(f"credentials_dir {d}: not a directory (make one with `fml credentials "
                           "init --out DIR`; the server uses DIR/server)")
 
-    def pick(explicit: str, name: str) -> str:
-        if explicit:
-            return explicit
-        if d is not None and (d / name).exists():
-            return str(d / name)
-        return ""
-
-    cert, key = pick(s.tls_cert, "server.pem"), pick(s.tls_key, "server.key")
-    client_ca, registry = pick(s.tls_client_ca, "ca.pem"), pick(s.clients_file, "clients.toml")
-    if registry:
-        try:
-            load_registry(registry)
-        except CredentialsError as e:
-            raise ConfigError(str(e)) from None
-    reg_path = Path(registry) if registry else None
-    if s.insecure:
-        if cert or s.tls_client_ca:
-            raise ConfigError("insecure=true together with TLS certificates: choose one")
-        return ServerSecurity(True, registry_path=reg_path)
-    if not (cert and key):
-        raise ConfigError("fml-server needs TLS: --credentials-dir DIR/server (made by `fml "
-                          "credentials init --out DIR`) or --tls-cert and --tls-key; plaintext "
-                          "only with --insecure")
-    if reg_path is None:
-        raise ConfigError("fml-server needs a client registry to know whom to admit: "
-                          "--clients-file (or clients.toml in --credentials-dir)")
-    return ServerSecurity(False, _read_pem(cert, "server certificate"),
-                          _read_pem(key, "server private key"),
-                          _read_pem(client_ca, "client CA certificate") if client_ca else None,
-                          reg_path)
+    cert = credential_file(s.tls_cert, d, "server.pem")
+    key = credential_file(s.tls_key, d, "server.key")
+    client_ca = credential_file(s.tls_client_ca, d, "ca.pem")
+    reg_path = credential_file(s.clients_file, d, "clients.toml")
+    try:
+        if reg_path is not None:
+            load_registry(reg_path)
+        if s.insecure:
+            if cert is not None or s.tls_client_ca:
+                raise ConfigError("insecure=true together with TLS certificates: choose one")
+            return ServerSecurity(True, registry_path=reg_path)
+        if cert is None or key is None:
+            raise ConfigError("fml-server needs TLS: --credentials-dir DIR/server (made by `fml "
+                              "credentials init --out DIR`) or --tls-cert and --tls-key; plaintext "
+                              "only with --insecure")
+        if reg_path is None:
+            raise ConfigError("fml-server needs a client registry to know whom to admit: "
+                              "--clients-file (or clients.toml in --credentials-dir)")
+        return ServerSecurity(False, read_credential(cert, "server certificate"),
+                              read_credential(key, "server private key"),
+                              read_credential(client_ca, "client CA certificate") if client_ca else None,
+                              reg_path)
+    except CredentialsError as e:
+        raise ConfigError(str(e)) from None
 
 
 class Authenticator:
