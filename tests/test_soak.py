@@ -156,8 +156,9 @@ def check_checkpoint(run_dir: Path) -> int:
     """round_done of the checkpoint on disk (0 before the first), after checking that it loads.
 
     A load can race with the server's next checkpoint (which removes the safetensors file the old
-    state.json named); it is retried when state.json changed meanwhile, and a failure with an
-    unchanged state.json is a corrupt checkpoint.
+    state.json named, or replaces state.json between our read and the loader's); it is retried
+    when state.json changed meanwhile, and a failure with an unchanged state.json is a corrupt
+    checkpoint.
     """
     path = run_dir / STATE_FILE
     for _ in range(20):
@@ -171,6 +172,8 @@ def check_checkpoint(run_dir: Path) -> int:
             if path.read_bytes() != before:
                 continue
             raise AssertionError(f"the checkpoint does not load: {type(e).__name__}: {e}") from None
+        if path.read_bytes() != before:
+            continue  # a newer checkpoint landed between the two reads; compare like with like
         assert loaded is not None
         state, groups = loaded
         doc = json.loads(before)
