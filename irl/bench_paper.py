@@ -411,12 +411,17 @@ def run_cell(tier: Tier, cell: Cell, cells_dir: Path, command: str,
     pools = _pools(tier, cell.task)
     expert_best = max(float(p.meta["mean_return"]) for p in pools if "mean_return" in p.meta)
     rand = float(summary["random_return"])
+    last = next((h for h in reversed(history) if "true_return_mean" in h), {"clients": []})
+    keys = sorted({k for c in last["clients"] for k in c if k.startswith("eval/reward_")})
+    components = {k.removeprefix("eval/"): float(np.mean([c[k] for c in last["clients"] if k in c]))
+                  for k in keys}
     curve = [{"round": h["round"], "true_return_mean": h["true_return_mean"],
               "per_client": [c["eval/true_return"] for c in h["clients"]]}
              for h in history if "true_return_mean" in h]
     result = {
         "true_return_mean": summary["true_return_mean"],
         "true_return_per_client": summary["true_return_per_client"],
+        "true_return_components": components,
         "eval_episodes": 0 if finite else learner.irl.eval_episodes,
         "return_kind": "exact discounted return of the Boltzmann policy" if finite else
                        "undiscounted true return, deterministic (mean) action, fixed eval seeds",
@@ -450,7 +455,7 @@ def run_transfer(tier: Tier, cell: Cell, cells_dir: Path, command: str,
     from fmlirl.common.tensors import load_tensors
     from fmlirl.irl.continuous import EVAL_SEED, ContinuousLearner
     from fmlirl.irl.learner import make_learner
-    from fmlirl.irl.sac import evaluate_episodes, train_sac
+    from fmlirl.irl.sac import evaluate_rollouts, train_sac
 
     t0 = time.perf_counter()
     budget = tier.task(cell.task)
@@ -476,8 +481,9 @@ def run_transfer(tier: Tier, cell: Cell, cells_dir: Path, command: str,
         learner._sac_steps(budget.transfer_steps)  # SAC steps on r_theta only, no reward step
         sac, env_steps = learner.sac, learner.env_steps
         source_return = source["result"]["true_return_mean"]
-    returns, lengths = evaluate_episodes(cell.task, sac, episodes, EVAL_SEED)
+    returns, lengths, components = evaluate_rollouts(cell.task, sac, episodes, EVAL_SEED)
     result = {"true_return_mean": float(np.mean(returns)), "true_return_std": float(np.std(returns)),
+              "true_return_components": components,
               "eval_episodes": episodes, "sac_steps": budget.transfer_steps,
               "source_true_return_mean": source_return,
               "reward": "true" if cell.method == "true_reward" else f"{cell.method}'s, client 0's "

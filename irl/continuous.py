@@ -12,6 +12,7 @@ persist across local steps and rounds.
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Sequence
 
 import gymnasium as gym
@@ -22,7 +23,7 @@ from torch import Tensor, nn
 from fmlirl.common.aggregation import Groups
 from fmlirl.common.shards import Shard
 from fmlirl.irl.config import LearnerConfig
-from fmlirl.irl.sac import SAC, ReplayBuffer, evaluate_episodes
+from fmlirl.irl.sac import SAC, ReplayBuffer, evaluate_rollouts
 
 EVAL_SEED = 1_000_003  # evaluation episodes use fixed env seeds, disjoint from training seeds
 
@@ -216,10 +217,13 @@ class ContinuousLearner:
 def true_return_metrics(env_id: str, sac: SAC, episodes: int) -> dict[str, float]:
     """``eval/true_return`` (mean) and its std over ``episodes`` deterministic episodes on the
     true reward, from the fixed evaluation seeds: what every continuous learner reports;
-    ``eval/env_steps`` is what the evaluation cost (never counted in a learner's ``env_steps``)."""
-    returns, lengths = evaluate_episodes(env_id, sac, episodes, EVAL_SEED)
+    ``eval/env_steps`` is what the evaluation cost (never counted in a learner's ``env_steps``);
+    ``eval/reward_*`` the mean per-episode sums of the env's reward terms (where it reports them),
+    which say where a return comes from (e.g. distance against control cost)."""
+    returns, lengths, components = evaluate_rollouts(env_id, sac, episodes, EVAL_SEED)
     return {"eval/true_return": float(np.mean(returns)), "eval/true_return_std": float(np.std(returns)),
-            "eval/env_steps": float(sum(lengths))}
+            "eval/env_steps": float(sum(lengths)),
+            **{f"eval/{k}": v for k, v in components.items() if math.isfinite(v)}}
 
 
 def random_policy_return(env_id: str, episodes: int, seed: int) -> float:

@@ -558,26 +558,48 @@ def evaluate(env_id: str, sac: SAC, episodes: int, seed: int, deterministic: boo
     return evaluate_episodes(env_id, sac, episodes, seed, deterministic)[0]
 
 
-def evaluate_episodes(env_id: str, sac: SAC, episodes: int, seed: int,
-                      deterministic: bool = True) -> tuple[list[float], list[int]]:
-    """`evaluate`'s returns and each episode's length in env steps (what evaluation costs)."""
+class Rollouts(NamedTuple):
+    """Evaluation episodes: each one's true return and length, and ``components``, the mean over
+    episodes of each episode's sum of every numeric ``info["reward_*"]`` term the env reports
+    (MuJoCo v5: e.g. ``reward_dist`` and ``reward_ctrl`` for Reacher, ``reward_forward`` and
+    ``reward_ctrl`` for HalfCheetah); empty for an env that reports none."""
+
+    returns: list[float]
+    lengths: list[int]
+    components: dict[str, float]
+
+
+def evaluate_rollouts(env_id: str, sac: SAC, episodes: int, seed: int,
+                      deterministic: bool = True) -> Rollouts:
+    """`evaluate`'s episodes with their lengths and the env's reward components."""
     env = gym.make(env_id)
     returns, lengths = [], []
+    sums: dict[str, float] = {}
     try:
         for ep in range(episodes):
             obs, _ = env.reset(seed=seed + ep)
             total, done, steps = 0.0, False, 0
             while not done:
                 action = sac.to_env(sac.act(np.ravel(obs), deterministic=deterministic))
-                obs, reward, terminated, truncated, _ = env.step(action)
+                obs, reward, terminated, truncated, info = env.step(action)
                 total += float(reward)
+                for key, value in info.items():
+                    if key.startswith("reward_") and isinstance(value, (int, float, np.number)):
+                        sums[key] = sums.get(key, 0.0) + float(value)
                 steps += 1
                 done = terminated or truncated
             returns.append(total)
             lengths.append(steps)
     finally:
         env.close()
-    return returns, lengths
+    return Rollouts(returns, lengths, {k: v / max(episodes, 1) for k, v in sorted(sums.items())})
+
+
+def evaluate_episodes(env_id: str, sac: SAC, episodes: int, seed: int,
+                      deterministic: bool = True) -> tuple[list[float], list[int]]:
+    """`evaluate`'s returns and each episode's length in env steps (what evaluation costs)."""
+    rollouts = evaluate_rollouts(env_id, sac, episodes, seed, deterministic)
+    return rollouts.returns, rollouts.lengths
 
 
 def train_sac(

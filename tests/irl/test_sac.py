@@ -24,6 +24,7 @@ from fmlirl.irl.sac import (
     SACConfig,
     TwinQ,
     evaluate,
+    evaluate_rollouts,
     train_sac,
 )
 
@@ -340,6 +341,23 @@ def test_train_sac_history_and_callback() -> None:
     assert steps == list(range(1, 301))
     assert sac.metrics()  # it updated after start_steps
     assert len(evaluate("Pendulum-v1", sac, 2, seed=0)) == 2
+
+
+def test_evaluation_reward_components_add_up_to_the_return() -> None:
+    """Reacher-v5 reports reward_dist and reward_ctrl; their per-episode sums make up the return
+    (what the benchmark reports use to say where a return comes from). Pendulum reports none."""
+    import gymnasium as gym
+
+    env = gym.make("Reacher-v5")
+    assert env.action_space.shape is not None and env.observation_space.shape is not None
+    sac = SAC(env.observation_space.shape[0], env.action_space.shape[0], env.action_space.low,
+              env.action_space.high, TINY, seed=0)
+    returns, lengths, components = evaluate_rollouts("Reacher-v5", sac, 2, seed=3)
+    assert lengths == [50, 50] and set(components) == {"reward_ctrl", "reward_dist"}
+    assert sum(components.values()) == pytest.approx(np.mean(returns), rel=1e-9)
+    assert returns == evaluate("Reacher-v5", sac, 2, seed=3)
+    pend = SAC(3, 1, np.array([-2.0]), np.array([2.0]), TINY, seed=0)
+    assert evaluate_rollouts("Pendulum-v1", pend, 1, seed=0).components == {}
 
 
 @pytest.mark.slow
