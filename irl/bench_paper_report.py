@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -37,26 +37,41 @@ def _records(tier: Tier, exp: str, cells_dir: Path, tasks: Sequence[str] | None,
     return out
 
 
-def _values(recs: dict[Cell, dict[str, Any]], **match: Any) -> list[float]:
-    """Final true returns (mean over clients) of the cells matching every field, one per seed."""
-    return [r["result"]["true_return_mean"] for c, r in recs.items()
-            if all(getattr(c, k) == v for k, v in match.items())]
+def final_return(record: dict[str, Any]) -> float:
+    """A run cell's final true return, mean over clients (what Table I reports)."""
+    return float(record["result"]["true_return_mean"])
+
+
+def late_return(record: dict[str, Any]) -> float:
+    """Mean over the evaluations in the last half of a run's rounds (round > M / 2) of the true
+    return (mean over clients): how well a method holds what it learned, where ``final_return``
+    is one evaluation that a late collapse or a lucky spike decides."""
+    rounds = int(record["cell"]["rounds"])
+    late = [p["true_return_mean"] for p in record["result"]["curve"] if 2 * p["round"] > rounds]
+    return float(np.mean(late)) if late else final_return(record)
+
+
+def _values(recs: dict[Cell, dict[str, Any]], value: Callable[[dict[str, Any]], float] = final_return,
+            **match: Any) -> list[float]:
+    """``value`` (default: the final true return) of the cells matching every field, one per seed."""
+    return [value(r) for c, r in recs.items() if all(getattr(c, k) == v for k, v in match.items())]
 
 
 def fmt(values: Sequence[float]) -> str:
     return f"{np.mean(values):.4g} ± {np.std(values):.2g}" if values else "not run"
 
 
-def table1_rows(tier: Tier, recs: dict[Cell, dict[str, Any]]) -> list[str]:
-    """Table I: one row per (task, N, L), mean ± std over seeds of the mean-over-clients final
-    true return per method; the best mean of each row in bold."""
+def table1_rows(tier: Tier, recs: dict[Cell, dict[str, Any]],
+                value: Callable[[dict[str, Any]], float] = final_return) -> list[str]:
+    """Table I: one row per (task, N, L), mean ± std over seeds of each method's ``value`` (the
+    mean-over-clients final true return); the best mean of each row in bold."""
     methods = list(tier.methods)
     lines = ["| task | setting (N, L) | " + " | ".join(LABELS[m] for m in methods) + " |",
              "|---|---|" + "---|" * len(methods)]
     for t in tier.tasks:
         for n in tier.clients:
             for length in (t.short, t.long):
-                vals = {m: _values(recs, task=t.env_id, clients=n, length=length, method=m,
+                vals = {m: _values(recs, value, task=t.env_id, clients=n, length=length, method=m,
                                    rounds=t.rounds, local_steps=t.local_steps) for m in methods}
                 if not any(vals.values()):
                     continue
@@ -90,6 +105,36 @@ def table2_rows(tier: Tier, recs: dict[Cell, dict[str, Any]]) -> list[str]:
                     scale = _scale(recs, t.env_id)
                     diff = f"{(np.mean(f) - np.mean(c)) / scale:+.3f}" if scale else "-"
                 lines.append(f"| {t.env_id} | ({n}, {length}) | {fmt(f)} | {fmt(c)} | {diff} |")
+    return lines
+
+
+def components_rows(tier: Tier, recs: dict[Cell, dict[str, Any]]) -> list[str]:
+    """Where the final return comes from, for the tasks whose env reports its reward terms
+    (``true_return_components``: e.g. Reacher's distance and control cost): per (task, N, L,
+    method), the mean over seeds of each term's per-episode sum, mean over clients."""
+    lines: list[str] = []
+    for t in tier.tasks:
+        rows = [(c, r["result"]["true_return_components"]) for c, r in recs.items()
+                if c.task == t.env_id and c.kind == "run" and r["result"].get("true_return_components")
+                and c.rounds == t.rounds and c.local_steps == t.local_steps]
+        keys = sorted({k for _, comp in rows for k in comp})
+        if not keys:
+            continue
+        lines += [f"| {t.env_id}: setting (N, L) | method | seeds | return | "
+                  + " | ".join(f"`{k}`" for k in keys) + " |", "|---|---|---|---|" + "---|" * len(keys)]
+        for n in tier.clients:
+            for length in (t.short, t.long):
+                for m in tier.methods:
+                    mine = [(c, comp) for c, comp in rows
+                            if c.clients == n and c.length == length and c.method == m]
+                    if not mine:
+                        continue
+                    ret = np.mean([recs[c]["result"]["true_return_mean"] for c, _ in mine])
+                    terms = [f"{np.mean([comp[k] for _, comp in mine if k in comp]):.4g}"
+                             if any(k in comp for _, comp in mine) else "-" for k in keys]
+                    lines.append(f"| ({n}, {length}) | {LABELS[m]} | {len(mine)} | {ret:.4g} | "
+                                 + " | ".join(terms) + " |")
+        lines.append("")
     return lines
 
 
@@ -382,7 +427,20 @@ def write_reports(tier: Tier, exps: Sequence[str], cells_dir: Path, out: Path, c
                      "only the ML-IRL family.", "", *table1_rows(tier, recs), "",
                      *_reference_lines(tier, recs), "",
                      "## Table II: F-ML-IRL against centralized ML-IRL (all trajectories pooled)", "",
-                     *table2_rows(tier, recs), ""]
+                     *table2_rows(tier, recs), "",
+                     "## Late training: mean over the last half of the rounds", "",
+                     "The same cells, each scored by the mean of its evaluations in rounds M/2 < "
+                     "m <= M instead of the last one alone: a policy that collapses in the last "
+                     "round, or spikes in it, moves the table above but not this one. The verdicts "
+                     "in docs/results/README.md use the final return (the paper's measure).", "",
+                     *table1_rows(tier, recs, late_return), ""]
+            comp = components_rows(tier, recs)
+            if comp:
+                lines += ["## Where the return comes from", "",
+                          "The env's own reward terms (gymnasium's `info[\"reward_*\"]`) of the final "
+                          "evaluation, per-episode sums, mean over clients and seeds; they add up "
+                          "to the return. A state-only reward (f-IRL's r(s), GAIL's D(s)) cannot "
+                          "see a control cost.", "", *comp]
             path = out / "table1.md"
             path.write_text("\n".join(lines))
         elif exp == "transfer":

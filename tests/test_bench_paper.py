@@ -17,7 +17,7 @@ from fmlirl.common.config import ConfigError
 from fmlirl.common.shards import Shard, save_shard
 from fmlirl.irl import bench_paper
 from fmlirl.irl.bench_paper import TIERS, Cell, client_shards, exp_cells, level_paths, main, read_cell
-from fmlirl.irl.bench_paper_report import claims, table1_rows
+from fmlirl.irl.bench_paper_report import claims, components_rows, late_return, table1_rows
 
 QUICK = TIERS["quick"]
 
@@ -153,6 +153,28 @@ def test_table_marks_the_best_of_each_row() -> None:
     assert short.count("**") == 2 and "**-9.5 ± 0.5**" in short  # fmlirl, mean of -10 and -9
     assert "-29.5 ± 0.5" in short and "**-29.5" not in short
     assert "**5 ± 0**" in long and "| 1 ± 0 |" in long and long.count("not run") == 4
+
+
+def test_late_return_and_reward_terms() -> None:
+    """late_return averages the evaluations after round M/2 (a last-round collapse barely moves
+    it); the reward-terms table averages each term over seeds."""
+    t = QUICK.task("Pendulum-v1")
+    cell, rec = _synthetic("fmlirl", "Pendulum-v1", 3, t.short, 0, -900.0)
+    rec["cell"] = {"rounds": 4}
+    rec["result"]["curve"] = [{"round": r, "true_return_mean": v}
+                              for r, v in [(1, -1000.0), (2, -500.0), (3, -200.0), (4, -900.0)]]
+    assert late_return(rec) == pytest.approx(-550.0)  # rounds 3 and 4 only
+    rec["result"]["curve"] = []
+    assert late_return(rec) == -900.0  # no curve: the final return
+    recs = {}
+    for seed, (dist, ctrl) in enumerate([(-10.0, -2.0), (-14.0, -4.0)]):
+        c, r = _synthetic("firl_fkl", "Pendulum-v1", 3, t.long, seed, dist + ctrl)
+        r["result"]["true_return_components"] = {"reward_dist": dist, "reward_ctrl": ctrl}
+        recs[c] = r
+    recs[cell] = rec  # no terms: not listed
+    rows = components_rows(QUICK, recs)
+    assert rows[0].startswith("| Pendulum-v1") and "`reward_ctrl` | `reward_dist`" in rows[0]
+    assert rows[2] == f"| (3, {t.long}) | f-IRL (FKL) | 2 | -15 | -3 | -12 |" and len(rows) == 4
 
 
 def test_claims_are_computed_from_cells(tmp_path: Path) -> None:
