@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 
 from fmlirl.common.aggregation import AggregateMode
 from fmlirl.common.config import ConfigError
@@ -411,7 +412,8 @@ def run_cell(tier: Tier, cell: Cell, cells_dir: Path, command: str,
     pools = _pools(tier, cell.task)
     expert_best = max(float(p.meta["mean_return"]) for p in pools if "mean_return" in p.meta)
     rand = float(summary["random_return"])
-    last = next((h for h in reversed(history) if "true_return_mean" in h), {"clients": []})
+    last: dict[str, Any] = next((h for h in reversed(history) if "true_return_mean" in h),
+                                {"clients": []})
     keys = sorted({k for c in last["clients"] for k in c if k.startswith("eval/reward_")})
     components = {k.removeprefix("eval/"): float(np.mean([c[k] for c in last["clients"] if k in c]))
                   for k in keys}
@@ -531,6 +533,31 @@ def data_status(tier: Tier, env_id: str, clients: int, length: int) -> str:
             f"{pools[0].observations.shape[1]} steps under {Path(tier.data_root) / env_id})")
 
 
+def with_overrides(tier: Tier, overrides: Sequence[str]) -> Tier:
+    """``tier`` with each ``KEY=VALUE`` (a dotted LearnerConfig field, the value JSON or a bare
+    string) applied to every task's learner, validated, and named in the tier's note."""
+    tasks = []
+    for t in tier.tasks:
+        data = t.learner.model_dump(mode="json", exclude_unset=True)
+        for item in overrides:
+            key, sep, raw = item.partition("=")
+            parts = key.strip().split(".")
+            if not sep or len(parts) != 2 or not all(parts):
+                raise ConfigError(f"--set {item!r}: expected SECTION.FIELD=VALUE, e.g. irl.reward_lr=1e-4")
+            try:
+                value = json.loads(raw)
+            except json.JSONDecodeError:
+                value = raw
+            data.setdefault(parts[0], {})[parts[1]] = value
+        try:
+            learner = LearnerConfig.model_validate(data)
+        except ValidationError as e:
+            raise ConfigError(f"--set {' '.join(overrides)} for {t.env_id}: {e}") from None
+        tasks.append(replace(t, learner=learner))
+    return replace(tier, tasks=tuple(tasks),
+                   note=f"{tier.note} Variant: {', '.join(overrides)} on every task.")
+
+
 # -- command line -----------------------------------------------------------------------------
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="fml bench paper", description=__doc__,
@@ -545,24 +572,46 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dry-run", action="store_true", help="list the cells and estimates only")
     p.add_argument("--report-only", action="store_true",
                    help="run nothing: write the reports from the cells already on disk")
+    p.add_argument("--methods", nargs="+", help="only the cells of these methods (a transfer "
+                   "cell counts as its source's method)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="a learner setting for every task of the tier, e.g. irl.reward_lr=1e-4 "
+                   "(repeatable; needs --variant)")
+    p.add_argument("--variant", help="name of a --set experiment: its cells and reports go to "
+                   "docs/results/<tier>/variants/<name>/, apart from the tier's")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     tier = TIERS[args.tier]
+    if bool(args.overrides) != bool(args.variant):
+        raise ConfigError("--set and --variant go together (a variant's cells must not mix with "
+                          "the tier's)")
+    base = f"docs/results/{tier.name}"
+    if args.variant:
+        if not re.fullmatch(r"[a-z0-9][a-z0-9_.-]{0,63}", args.variant):
+            raise ConfigError(f"--variant {args.variant!r}: use lower-case letters, digits, . _ -")
+        tier = with_overrides(tier, args.overrides)
+        base = f"{base}/variants/{args.variant}"
     exps = list(EXPERIMENTS) if "all" in args.exp else list(args.exp)
-    cells_dir = Path(args.cells_dir or f"docs/results/{tier.name}/cells")
-    out = Path(args.out or f"docs/results/{tier.name}")
+    cells_dir = Path(args.cells_dir or f"{base}/cells")
+    out = Path(args.out or base)
     for t in args.tasks or []:
         tier.task(t)
     if args.dry_run:
         from fmlirl.irl.bench_paper_cost import dry_run
 
-        print("\n".join(dry_run(tier, exps, args.tasks, args.seeds, cells_dir)))
+        print("\n".join(dry_run(tier, exps, args.tasks, args.seeds, cells_dir, args.methods)))
         return 0
     import torch
 
     from fmlirl.irl.bench_paper_report import write_reports
 
-    every = [c for exp in exps for c in exp_cells(tier, exp, args.tasks, args.seeds)]
+    def chosen(exp: str) -> list[Cell]:
+        return [c for c in exp_cells(tier, exp, args.tasks, args.seeds)
+                if not args.methods or c.method in args.methods]
+
+    every = [c for exp in exps for c in chosen(exp)]
+    if not every:
+        raise ConfigError("no cells match --exp/--tasks/--methods")
     missing = [f"{env_id}: {status}" for env_id in dict.fromkeys(c.task for c in every)
                if (status := data_status(tier, env_id, max(c.clients for c in every if c.task == env_id),
                                          max(c.length for c in every if c.task == env_id))
@@ -574,13 +623,14 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     counts = {"ran": 0, "kept": 0}
     for exp in [] if args.report_only else exps:
-        c = run_cells(tier, exp_cells(tier, exp, args.tasks, args.seeds), cells_dir, command,
+        c = run_cells(tier, chosen(exp), cells_dir, command,
                       progress=not args.no_progress)
         counts = {k: counts[k] + c[k] for k in counts}
     wall = time.perf_counter() - t0
     # Reports cover every cell of the tier on disk, not only this invocation's --tasks.
     report_seeds = sorted({*tier.seeds, *(args.seeds or [])})
-    written = write_reports(tier, exps, cells_dir, out, command, wall, None, report_seeds)
+    written = write_reports(tier, exps, cells_dir, out, command, wall, None, report_seeds,
+                            readme=not args.variant)
     print(f"{counts['ran']} cells ran, {counts['kept']} kept, {wall:.0f} s; wrote "
           + ", ".join(str(w) for w in written))
     return 0

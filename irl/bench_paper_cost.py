@@ -82,11 +82,15 @@ def hms(seconds: float) -> str:
 
 
 def dry_run(tier: Tier, exps: Sequence[str], tasks: Sequence[str] | None,
-            seeds: Sequence[int] | None, cells_dir: Path) -> list[str]:
-    """Every cell with its env-step budget and estimated time, totals per experiment, and
-    whether each task's data is there."""
+            seeds: Sequence[int] | None, cells_dir: Path,
+            methods: Sequence[str] | None = None) -> list[str]:
+    """Every cell (of ``methods``, default all) with its env-step budget and estimated time,
+    totals per experiment, and whether each task's data is there."""
+    def chosen(exp: str) -> list[Cell]:
+        return [c for c in exp_cells(tier, exp, tasks, seeds) if not methods or c.method in methods]
+
     lines = [f"tier {tier.name}: {tier.note}", f"cells dir {cells_dir}", ""]
-    every = [c for exp in exps for c in exp_cells(tier, exp, tasks, seeds)]
+    every = [c for exp in exps for c in chosen(exp)]
     for env_id in dict.fromkeys(c.task for c in every):
         mine = [c for c in every if c.task == env_id]
         need_n, need_l = max(c.clients for c in mine), max(c.length for c in mine)
@@ -96,7 +100,7 @@ def dry_run(tier: Tier, exps: Sequence[str], tasks: Sequence[str] | None,
     seen: set[str] = set()
     grand = 0.0
     for exp in exps:
-        cells = exp_cells(tier, exp, tasks, seeds)
+        cells = chosen(exp)
         total = steps_total = 0.0
         todo = 0
         lines.append(f"== {exp}: {len(cells)} cells")

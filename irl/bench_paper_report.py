@@ -411,8 +411,9 @@ def _header(tier: Tier, title: str, recs: dict[Cell, dict[str, Any]], command: s
 
 def write_reports(tier: Tier, exps: Sequence[str], cells_dir: Path, out: Path, command: str,
                   wall: float, tasks: Sequence[str] | None = None,
-                  seeds: Sequence[int] | None = None) -> list[Path]:
-    """Write each experiment's report (those with cells) and the claims; returns the paths."""
+                  seeds: Sequence[int] | None = None, readme: bool = True) -> list[Path]:
+    """Write each experiment's report (those with cells) and the claims, and (``readme``)
+    docs/results/README.md from every tier's claims; returns the paths."""
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     for exp in exps:
@@ -470,7 +471,8 @@ def write_reports(tier: Tier, exps: Sequence[str], cells_dir: Path, out: Path, c
         "cell_wall_seconds": round(sum(r["wall_seconds"] for r in every.values()), 1),
         "claims": verdicts}, indent=1) + "\n")
     written.append(out / "claims.json")
-    written.append(write_readme(out.parent))
+    if readme:
+        written.append(write_readme(out.parent))
     return written
 
 
@@ -497,7 +499,9 @@ apart, the evaluation env steps (the random-policy reference of 30 episodes per 
 Running a tier: `fml bench paper --tier cpu --exp all` (cells under `docs/results/cpu/cells/`,
 reports under `docs/results/cpu/`). It is resumable: a finished cell is kept and skipped, a cell
 cut short is redone. Cells are separate files, so processes on disjoint `--tasks` may run side by
-side, one per core.
+side, one per core. A variant (`--set irl.reward_weight_decay=0 --variant wd0`, with `--tasks`
+and `--methods` to pick cells) reruns cells with a changed learner under
+`docs/results/<tier>/variants/<name>/`, apart from the tier's cells.
 The cpu and paper tiers read `data/paper/<env>/level{k}_*.npz` (`fml experts` makes them).
 """
 

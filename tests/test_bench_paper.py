@@ -223,3 +223,24 @@ def test_a_run_without_its_demonstrations_is_refused_up_front(tmp_path: Path,
         main(["--tier", "cpu", "--exp", "fig2", "--cells-dir", str(tmp_path / "cells"),
               "--out", str(tmp_path / "out")])
     assert not (tmp_path / "cells").exists()
+
+
+def test_a_variant_overrides_every_tasks_learner_and_keeps_its_cells_apart(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    tier = bench_paper.with_overrides(TIERS["cpu"], ["irl.reward_weight_decay=0", "sac.alpha=0.1"])
+    for t, base in zip(tier.tasks, TIERS["cpu"].tasks, strict=True):
+        assert t.learner.irl.reward_weight_decay == 0 and t.learner.sac.alpha == 0.1
+        assert t.learner.irl.env_steps == base.learner.irl.env_steps  # the rest unchanged
+    assert "Variant: irl.reward_weight_decay=0, sac.alpha=0.1" in tier.note
+    for bad in ["irl.bogus=1", "reward_lr=1", "irl.reward_lr"]:
+        with pytest.raises(ConfigError, match="--set"):
+            bench_paper.with_overrides(TIERS["cpu"], [bad])
+    with pytest.raises(ConfigError, match="go together"):
+        main(["--tier", "cpu", "--set", "irl.reward_lr=1e-4", "--dry-run"])
+    with pytest.raises(ConfigError, match="--variant"):
+        main(["--tier", "cpu", "--set", "irl.reward_lr=1e-4", "--variant", "../x", "--dry-run"])
+    assert main(["--tier", "cpu", "--exp", "fig4", "--tasks", "Pendulum-v1", "--methods", "fmlirl",
+                 "--set", "irl.reward_lr=1e-4", "--variant", "lr1e-4", "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "cells dir docs/results/cpu/variants/lr1e-4/cells" in out
+    assert "fig4: 3 cells" in out and "q_only" not in out
