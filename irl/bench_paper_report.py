@@ -558,6 +558,9 @@ def write_readme(results: Path) -> Path:
         for c in data["claims"]:
             lines.append(f"| {c['claim']} | {c['paper']} | **{c['verdict']}** | {c['evidence'] or '-'} |")
         lines += ["", f"Tables and figures: [{name}/]({name}/).", ""]
+        findings = results / name / "findings.md"
+        if findings.is_file():  # the analysis, written by hand from the cells (not generated)
+            lines += [findings.read_text().strip(), ""]
     path = results / "README.md"
     path.write_text("\n".join(lines))
     return path
