@@ -230,8 +230,10 @@ def _methods_for(tier: Tier, env_id: str, methods: Sequence[str]) -> list[str]:
 
 
 def exp_cells(tier: Tier, exp: str, tasks: Sequence[str] | None = None,
-              seeds: Sequence[int] | None = None) -> list[Cell]:
-    """The cells ``exp`` reads, in run order (a transfer after its source run)."""
+              seeds: Sequence[int] | None = None,
+              methods: Sequence[str] | None = None) -> list[Cell]:
+    """The cells ``exp`` reads, in run order (a transfer after its source run); with
+    ``methods``, only theirs (a transfer cell counts as its source's method)."""
     def wanted(env_id: str) -> bool:
         return not tasks or env_id in tasks
 
@@ -288,7 +290,7 @@ def exp_cells(tier: Tier, exp: str, tasks: Sequence[str] | None = None,
                     cells.append(replace(run, kind="transfer"))
     elif exp not in EXPERIMENTS:
         raise ConfigError(f"unknown experiment {exp!r}; choose from {EXPERIMENTS} or all")
-    return cells
+    return [c for c in cells if not methods or c.method in methods]
 
 
 # -- data -------------------------------------------------------------------------------------
@@ -606,8 +608,7 @@ def main(argv: list[str] | None = None) -> int:
     from fmlirl.irl.bench_paper_report import write_reports
 
     def chosen(exp: str) -> list[Cell]:
-        return [c for c in exp_cells(tier, exp, args.tasks, args.seeds)
-                if not args.methods or c.method in args.methods]
+        return exp_cells(tier, exp, args.tasks, args.seeds, args.methods)
 
     every = [c for exp in exps for c in chosen(exp)]
     if not every:

@@ -87,7 +87,7 @@ def dry_run(tier: Tier, exps: Sequence[str], tasks: Sequence[str] | None,
     """Every cell (of ``methods``, default all) with its env-step budget and estimated time,
     totals per experiment, and whether each task's data is there."""
     def chosen(exp: str) -> list[Cell]:
-        return [c for c in exp_cells(tier, exp, tasks, seeds) if not methods or c.method in methods]
+        return exp_cells(tier, exp, tasks, seeds, methods)
 
     lines = [f"tier {tier.name}: {tier.note}", f"cells dir {cells_dir}", ""]
     every = [c for exp in exps for c in chosen(exp)]
