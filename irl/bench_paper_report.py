@@ -129,7 +129,7 @@ def components_rows(tier: Tier, recs: dict[Cell, dict[str, Any]]) -> list[str]:
                             if c.clients == n and c.length == length and c.method == m]
                     if not mine:
                         continue
-                    ret = np.mean([recs[c]["result"]["true_return_mean"] for c, _ in mine])
+                    ret = np.mean([final_return(recs[c]) for c, _ in mine])
                     terms = [f"{np.mean([comp[k] for _, comp in mine if k in comp]):.4g}"
                              if any(k in comp for _, comp in mine) else "-" for k in keys]
                     lines.append(f"| ({n}, {length}) | {LABELS[m]} | {len(mine)} | {ret:.4g} | "

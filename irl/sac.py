@@ -555,7 +555,7 @@ def _box_dims(env: gym.Env) -> tuple[int, int, np.ndarray, np.ndarray]:
 def evaluate(env_id: str, sac: SAC, episodes: int, seed: int, deterministic: bool = True) -> list[float]:
     """True-reward returns of `episodes` episodes on a fresh env, reset with seed, seed+1, ...
     Deterministic uses the mean action; otherwise noise comes from `sac.generator`."""
-    return evaluate_episodes(env_id, sac, episodes, seed, deterministic)[0]
+    return evaluate_rollouts(env_id, sac, episodes, seed, deterministic).returns
 
 
 class Rollouts(NamedTuple):
@@ -593,13 +593,6 @@ def evaluate_rollouts(env_id: str, sac: SAC, episodes: int, seed: int,
     finally:
         env.close()
     return Rollouts(returns, lengths, {k: v / max(episodes, 1) for k, v in sorted(sums.items())})
-
-
-def evaluate_episodes(env_id: str, sac: SAC, episodes: int, seed: int,
-                      deterministic: bool = True) -> tuple[list[float], list[int]]:
-    """`evaluate`'s returns and each episode's length in env steps (what evaluation costs)."""
-    rollouts = evaluate_rollouts(env_id, sac, episodes, seed, deterministic)
-    return rollouts.returns, rollouts.lengths
 
 
 def train_sac(
