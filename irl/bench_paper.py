@@ -346,13 +346,16 @@ def client_shards(tier: Tier, env_id: str, clients: int, length: int) -> list[Sh
 
 # -- running cells ----------------------------------------------------------------------------
 def git_state() -> dict[str, Any]:
-    """The commit (git rev-parse HEAD) and whether the working tree had changes."""
+    """The commit (git rev-parse HEAD) and whether tracked files had changes, apart from those
+    under ``docs/results/`` (benchmark outputs: a concurrent run's report rewrite is no change to
+    the code that made a cell)."""
     def git(*args: str) -> str:
         return subprocess.run(["git", *args], capture_output=True, text=True, check=True).stdout
 
     try:
         return {"sha": git("rev-parse", "HEAD").strip(),
-                "dirty": bool(git("status", "--porcelain", "--untracked-files=no").strip())}
+                "dirty": bool(git("status", "--porcelain", "--untracked-files=no", "--",
+                                      ":(top)", ":(top,exclude)docs/results").strip())}
     except (OSError, subprocess.CalledProcessError):
         return {"sha": "unknown", "dirty": None}
 

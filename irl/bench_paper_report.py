@@ -493,8 +493,9 @@ clients' trajectories pooled (Table II's upper bound); `bc`, `gail`, `firl_fkl` 
 trained per client without communication (as in the paper) on the same SAC, reward net and
 env-step budget per local step; `q_only`, `reward_only` = Figure 4's ablation. Finite MDPs have only
 the ML-IRL family. Figure 3's T sweep keeps M T fixed. Every cell file records the commit (and
-whether the tree was dirty), the command, the seeds, its wall time, the learning env steps and,
-apart, the evaluation env steps (the random-policy reference of 30 episodes per run is not counted).
+whether tracked files outside `docs/results/` had changes: `+dirty`), the command, the seeds,
+its wall time, the learning env steps and, apart, the evaluation env steps (the random-policy
+reference of 30 episodes per run is not counted).
 
 Running a tier: `fml bench paper --tier cpu --exp all` (cells under `docs/results/cpu/cells/`,
 reports under `docs/results/cpu/`). It is resumable: a finished cell is kept and skipped, a cell

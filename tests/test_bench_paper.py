@@ -244,3 +244,27 @@ def test_a_variant_overrides_every_tasks_learner_and_keeps_its_cells_apart(
     out = capsys.readouterr().out
     assert "cells dir docs/results/cpu/variants/lr1e-4/cells" in out
     assert "fig4: 3 cells" in out and "q_only" not in out
+
+
+def test_git_state_ignores_benchmark_outputs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A report rewritten under docs/results/ (by a concurrent run) does not mark a cell's commit
+    dirty; a change to code does, seen from a subdirectory too."""
+    import subprocess
+
+    def git(*args: str) -> None:
+        subprocess.run(["git", "-c", "user.email=t@t", "-c", "user.name=t", *args],
+                       cwd=tmp_path, check=True, capture_output=True)
+
+    (tmp_path / "docs" / "results").mkdir(parents=True)
+    (tmp_path / "irl").mkdir()
+    (tmp_path / "docs" / "results" / "table1.md").write_text("a\n")
+    (tmp_path / "irl" / "x.py").write_text("a = 1\n")
+    git("init", "-q")
+    git("add", ".")
+    git("commit", "-qm", "init")
+    monkeypatch.chdir(tmp_path / "irl")
+    assert bench_paper.git_state()["dirty"] is False
+    (tmp_path / "docs" / "results" / "table1.md").write_text("b\n")
+    assert bench_paper.git_state()["dirty"] is False
+    (tmp_path / "irl" / "x.py").write_text("a = 2\n")
+    assert bench_paper.git_state()["dirty"] is True
