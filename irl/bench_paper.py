@@ -360,6 +360,14 @@ def git_state() -> dict[str, Any]:
         return {"sha": "unknown", "dirty": None}
 
 
+@functools.cache
+def code_state() -> dict[str, Any]:
+    """:func:`git_state` as it was when this process first asked (``run_cells`` asks before its
+    first cell): the code a long run executes is the code it imported, whatever is committed
+    while it runs."""
+    return git_state()
+
+
 def write_atomic(path: Path, record: dict[str, Any]) -> None:
     """Write JSON to a temporary file in the same folder and rename it over ``path``: a crash
     leaves either no cell or a whole one."""
@@ -394,7 +402,7 @@ def method_config(budget: TaskBudget, method: str) -> LearnerConfig:
 
 def _common(tier: Tier, cell: Cell, command: str, t0: float) -> dict[str, Any]:
     return {"version": CELL_VERSION, "tier": tier.name, "cell": asdict(cell), "name": cell.name,
-            "commit": git_state(), "command": command, "wall_seconds": time.perf_counter() - t0,
+            "commit": code_state(), "command": command, "wall_seconds": time.perf_counter() - t0,
             "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
 
@@ -506,6 +514,7 @@ def run_cells(tier: Tier, cells: Sequence[Cell], cells_dir: Path, command: str,
     """Run every missing cell (finished ones are skipped); returns how many ran and were kept."""
     from tqdm import tqdm
 
+    code_state()  # the commit of the code this process runs, before any cell
     ran = kept = 0
     for cell in tqdm(cells, desc=f"cells ({tier.name})", unit="cell", disable=not progress):
         path = cell.path(cells_dir)
