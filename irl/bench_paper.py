@@ -591,19 +591,27 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="a learner setting for every task of the tier, e.g. irl.reward_lr=1e-4 "
                    "(repeatable; needs --variant)")
-    p.add_argument("--variant", help="name of a --set experiment: its cells and reports go to "
-                   "docs/results/<tier>/variants/<name>/, apart from the tier's")
+    p.add_argument("--extra-methods", nargs="+", default=[], choices=sorted(METHODS),
+                   metavar="METHOD", help="Table I methods the tier does not list, e.g. firl_rkl "
+                   "firl_js (needs --variant)")
+    p.add_argument("--variant", help="name of a --set / --extra-methods experiment: its cells "
+                   "and reports go to docs/results/<tier>/variants/<name>/, apart from the tier's")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     tier = TIERS[args.tier]
-    if bool(args.overrides) != bool(args.variant):
-        raise ConfigError("--set and --variant go together (a variant's cells must not mix with "
-                          "the tier's)")
+    if bool(args.overrides or args.extra_methods) != bool(args.variant):
+        raise ConfigError("--set / --extra-methods and --variant go together (a variant's cells "
+                          "must not mix with the tier's)")
     base = f"docs/results/{tier.name}"
     if args.variant:
         if not re.fullmatch(r"[a-z0-9][a-z0-9_.-]{0,63}", args.variant):
             raise ConfigError(f"--variant {args.variant!r}: use lower-case letters, digits, . _ -")
-        tier = with_overrides(tier, args.overrides)
+        if args.overrides:
+            tier = with_overrides(tier, args.overrides)
+        extra = [m for m in dict.fromkeys(args.extra_methods) if m not in tier.methods]
+        if extra:
+            tier = replace(tier, methods=(*tier.methods, *extra),
+                           note=f"{tier.note} Variant: Table I adds {', '.join(extra)}.")
         base = f"{base}/variants/{args.variant}"
     exps = list(EXPERIMENTS) if "all" in args.exp else list(args.exp)
     cells_dir = Path(args.cells_dir or f"{base}/cells")

@@ -268,3 +268,20 @@ def test_git_state_ignores_benchmark_outputs(tmp_path: Path, monkeypatch: pytest
     assert bench_paper.git_state()["dirty"] is False
     (tmp_path / "irl" / "x.py").write_text("a = 2\n")
     assert bench_paper.git_state()["dirty"] is True
+
+
+def test_extra_methods_run_as_a_variant_with_their_own_table_column(tmp_path: Path) -> None:
+    """--extra-methods adds a Table I method the tier does not list (f-IRL RKL here), only as a
+    variant; its cells run and the variant's Table I gets the column."""
+    with pytest.raises(ConfigError, match="go together"):
+        main(["--tier", "quick", "--extra-methods", "firl_rkl", "--dry-run"])
+    cells, out = tmp_path / "cells", tmp_path / "out"
+    assert main(["--tier", "quick", "--exp", "table1", "--tasks", "Pendulum-v1", "--seeds", "0",
+                 "--extra-methods", "firl_rkl", "--methods", "firl_rkl", "--variant", "rkl",
+                 "--cells-dir", str(cells), "--out", str(out), "--no-progress"]) == 0
+    names = sorted(p.name for p in cells.rglob("*.json") if "work" not in p.parts)
+    assert names and all("_firl_rkl_s0" in n for n in names) and len(names) == 4
+    rec = read_cell(next(p for p in cells.rglob("*.json") if "work" not in p.parts))
+    assert rec is not None and rec["method"] == {"irl_method": "rkl", "aggregate": "none"}
+    table = (out / "table1.md").read_text()
+    assert "f-IRL (RKL)" in table and "Table I adds firl_rkl" in table
