@@ -499,10 +499,11 @@ reference of 30 episodes per run is not counted).
 
 Running a tier: `fml bench paper --tier cpu --exp all` (cells under `docs/results/cpu/cells/`,
 reports under `docs/results/cpu/`). It is resumable: a finished cell is kept and skipped, a cell
-cut short is redone. Cells are separate files, so processes on disjoint `--tasks` may run side by
-side, one per core. A variant (`--set irl.reward_weight_decay=0 --variant wd0`, with `--tasks`
-and `--methods` to pick cells) reruns cells with a changed learner under
-`docs/results/<tier>/variants/<name>/`, apart from the tier's cells.
+cut short is redone. Cells are separate files, so processes on disjoint `--tasks` or `--methods`
+may run side by side, one per core. A variant (`--set irl.reward_weight_decay=0 --variant wd0`,
+with `--tasks`, `--methods` and `--seeds` to pick cells) reruns cells with a changed learner
+under `docs/results/<tier>/variants/<name>/`, apart from the tier's cells; `--extra-methods
+firl_rkl firl_js --variant NAME` adds Table I methods the tier does not list.
 The cpu and paper tiers read `data/paper/<env>/level{k}_*.npz` (`fml experts` makes them).
 """
 
