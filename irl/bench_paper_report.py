@@ -504,7 +504,11 @@ may run side by side, one per core. A variant (`--set irl.reward_weight_decay=0 
 with `--tasks`, `--methods` and `--seeds` to pick cells) reruns cells with a changed learner
 under `docs/results/<tier>/variants/<name>/`, apart from the tier's cells; `--extra-methods
 firl_rkl firl_js --variant NAME` adds Table I methods the tier does not list.
-The cpu and paper tiers read `data/paper/<env>/level{k}_*.npz` (`fml experts` makes them).
+The cpu and paper tiers read `data/paper/<env>/level{k}_*.npz` (`fml experts` makes them); the
+true returns of each level (the table of the paper's Data 1-7 that it never published) are in
+`data/paper/<env>/experts.md`: [Pendulum-v1](../../data/paper/Pendulum-v1/experts.md),
+[Reacher-v5](../../data/paper/Reacher-v5/experts.md),
+[HalfCheetah-v5](../../data/paper/HalfCheetah-v5/experts.md).
 """
 
 
