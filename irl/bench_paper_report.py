@@ -491,11 +491,14 @@ Methods: `fmlirl` = F-ML-IRL (dual aggregation of reward, critic and actor); `ml
 on each client's own trajectory, no communication; `centralized` = one ML-IRL learner on all the
 clients' trajectories pooled (Table II's upper bound); `bc`, `gail`, `firl_fkl` = the baselines,
 trained per client without communication (as in the paper) on the same SAC, reward net and
-env-step budget per local step; `q_only`, `reward_only` = Figure 4's ablation. Finite MDPs have only
-the ML-IRL family. Figure 3's T sweep keeps M T fixed. Every cell file records the commit (and
-whether tracked files outside `docs/results/` had changes: `+dirty`), the command, the seeds,
-its wall time, the learning env steps and, apart, the evaluation env steps (the random-policy
-reference of 30 episodes per run is not counted).
+env-step budget per local step (f-IRL's covariance pools 10 resampled expert trajectories with
+the agent's, as the reference code does: `irl.firl_expert_resample`; 0, the covariance over
+agent trajectories only as in Ni et al.'s Theorem 4.1, is much weaker here: see the cpu
+findings); `q_only`, `reward_only` = Figure 4's ablation. Finite MDPs have only the ML-IRL family.
+Figure 3's T sweep keeps M T fixed. Every cell file records the commit (and whether tracked
+files outside `docs/results/` had changes: `+dirty`), the command, the seeds, its wall time, the
+learning env steps and, apart, the evaluation env steps (the random-policy reference of 30
+episodes per run is not counted).
 
 Running a tier: `fml bench paper --tier cpu --exp all` (cells under `docs/results/cpu/cells/`,
 reports under `docs/results/cpu/`). It is resumable: a finished cell is kept and skipped, a cell

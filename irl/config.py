@@ -91,7 +91,8 @@ class ContinuousConfig(_Frozen):
     firl_expert_resample: int = Field(
         0, ge=0, description="f-IRL: expert trajectories resampled (with replacement) and pooled "
         "with the agent trajectories in the covariance, as the reference code does (10 there); "
-        "0 = the paper's covariance over agent trajectories only")
+        "0 = the covariance over agent trajectories only (Ni et al.'s Theorem 4.1); the "
+        "bench tiers use 10")
     bc_steps: int = Field(100, ge=1, description="bc: actor gradient steps per local step")
     bc_batch: int = Field(1000, ge=1, description="bc: expert (s, a) pairs per gradient step "
                           "(all of them if fewer)")
