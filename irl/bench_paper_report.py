@@ -349,6 +349,8 @@ def claims(tier: Tier, cells_dir: Path, tasks: Sequence[str] | None = None,
     for b in ("bc", "gail"):
         pairwise(f"F-ML-IRL beats {LABELS[b]} with scarce data (the short trajectories)",
                  "Table I: BC and GAIL lower, failing in some settings", short, "fmlirl", b)
+    pairwise("F-ML-IRL beats f-IRL (FKL)", "Table I: f-IRL does well in some settings but below "
+             "F-ML-IRL in most", t1, "fmlirl", "firl_fkl")
     f4 = _records(tier, "fig4", cells_dir, tasks, seeds)
     wins = total = 0
     ev = []

@@ -194,6 +194,22 @@ def test_claims_are_computed_from_cells(tmp_path: Path) -> None:
     verdicts = {c["claim"]: c["verdict"] for c in claims(QUICK, tmp_path)}
     assert verdicts[alone] == "mostly holds (2 of 3)"
     assert verdicts["dual aggregation beats aggregating only Q (q_only) or only the reward"] == "not run yet"
+    firl = "F-ML-IRL beats f-IRL (FKL)"
+    assert verdicts[firl] == "not run yet"
+    for n, value in ((3, -70.0), (5, -1.0)):  # f-IRL below F-ML-IRL at N = 3 (L long), above at 5
+        cell, rec = _synthetic("firl_fkl", "Pendulum-v1", n, t.long, 0, value)
+        bench_paper.write_atomic(cell.path(tmp_path), {**rec, "version": bench_paper.CELL_VERSION})
+    assert {c["claim"]: c["verdict"] for c in claims(QUICK, tmp_path)}[firl] == "mixed (1 of 2)"
+
+
+def test_tiers_run_f_irl_with_the_reference_codes_expert_resampling() -> None:
+    """Every tier's f-IRL pools 10 resampled expert trajectories into its covariance; the config
+    default (0) stays Ni et al.'s estimator over agent trajectories only."""
+    assert bench_paper.LearnerConfig().irl.firl_expert_resample == 0
+    for tier in TIERS.values():
+        for t in tier.tasks:
+            if not bench_paper.is_finite(t.env_id):
+                assert bench_paper.method_config(t, "firl_fkl").irl.firl_expert_resample == 10, t.env_id
 
 
 def test_dry_runs_list_every_cell_with_its_budget(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
