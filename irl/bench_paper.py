@@ -120,6 +120,11 @@ def _learner(irl: dict[str, Any], sac: dict[str, Any]) -> LearnerConfig:
 
 _FINITE = LearnerConfig()  # exact gradient (10), the finite learner's defaults
 BASELINES = ("fmlirl", "mlirl_alone", "centralized", "bc", "gail", "firl_fkl")
+# Expert trajectories f-IRL resamples into its covariance in every tier (the reference code's 10;
+# the config default 0 is Ni et al.'s estimator as written, much weaker: docs/results/cpu/findings.md).
+FIRL_EXPERT_RESAMPLE = 10
+_FIRL_NOTE = (f"f-IRL pools {FIRL_EXPERT_RESAMPLE} resampled expert trajectories into its covariance, "
+              "as the reference code does")
 
 TIERS: dict[str, Tier] = {
     # Minutes, a CI smoke test: tiny budgets, so the numbers say that the pipeline runs, not how
@@ -131,7 +136,8 @@ TIERS: dict[str, Tier] = {
             TaskBudget("FrozenLake8x8-v1", 6, 5, _FINITE, short=100, long=600),
             TaskBudget("Pendulum-v1", 2, 1, _learner(
                 {"env_steps": 150, "agent_trajectories": 2, "reward_lr": 1e-3, "eval_episodes": 1,
-                 "disc_steps": 5, "disc_batch": 64, "bc_steps": 20, "firl_expert_resample": 10},
+                 "disc_steps": 5, "disc_batch": 64, "bc_steps": 20,
+                 "firl_expert_resample": FIRL_EXPERT_RESAMPLE},
                 {"hidden": (32, 32), "batch_size": 64, "start_steps": 100}),
                 short=50, long=200, transfer_steps=300),
         ),
@@ -149,17 +155,17 @@ TIERS: dict[str, Tier] = {
         tasks=(
             TaskBudget("Pendulum-v1", 16, 5, _learner(
                 {"env_steps": 500, "agent_trajectories": 5, "reward_lr": 1e-3, "eval_episodes": 5,
-                 "disc_steps": 30, "firl_expert_resample": 10},
+                 "disc_steps": 30, "firl_expert_resample": FIRL_EXPERT_RESAMPLE},
                 {"hidden": (64, 64), "batch_size": 100, "start_steps": 1000}),
                 short=50, long=200, eval_every=2, transfer_steps=40_000),
             TaskBudget("Reacher-v5", 8, 5, _learner(
                 {"env_steps": 400, "agent_trajectories": 10, "reward_lr": 1e-3, "eval_episodes": 10,
-                 "disc_steps": 30, "firl_expert_resample": 10},
+                 "disc_steps": 30, "firl_expert_resample": FIRL_EXPERT_RESAMPLE},
                 {"hidden": (64, 64), "batch_size": 100, "start_steps": 1000}),
                 short=20, long=50, eval_every=2, transfer_steps=16_000),
             TaskBudget("HalfCheetah-v5", 8, 5, _learner(
                 {"env_steps": 1000, "agent_trajectories": 3, "reward_lr": 1e-3, "eval_episodes": 3,
-                 "disc_steps": 50, "firl_expert_resample": 10},
+                 "disc_steps": 50, "firl_expert_resample": FIRL_EXPERT_RESAMPLE},
                 {"hidden": (64, 64), "batch_size": 100, "start_steps": 2000}),
                 short=200, long=1000, eval_every=4, transfer_steps=40_000, seeds=(0, 1)),
         ),
@@ -171,8 +177,7 @@ TIERS: dict[str, Tier] = {
         transfer_tasks=("Pendulum-v1", "Reacher-v5"),
         note="64x64 SAC, lr 1e-3 reward steps, 30-50 discriminator steps per local step; "
              "Pendulum-v1 at the budget of docs/pendulum-results.md (40k SAC steps per client), "
-             "Reacher-v5 at 16k, HalfCheetah-v5 at 40k (the paper: 5M); f-IRL pools 10 resampled "
-             "expert trajectories into its covariance, as the reference code does."),
+             "Reacher-v5 at 16k, HalfCheetah-v5 at 40k (the paper: 5M); " + _FIRL_NOTE + "."),
     # The paper's numbers (Section V and its Table I of hyper-parameters); not expected to finish
     # on this machine (see --dry-run).
     "paper": Tier(
@@ -180,7 +185,7 @@ TIERS: dict[str, Tier] = {
         tasks=tuple(
             TaskBudget(env, 200, 5, _learner(
                 {"env_steps": 5000, "agent_trajectories": 10, "eval_episodes": 10,
-                 "firl_expert_resample": 10},
+                 "firl_expert_resample": FIRL_EXPERT_RESAMPLE},
                 {"hidden": (256, 256), "batch_size": 100, "start_steps": 10_000}),
                 short=200, long=1000, eval_every=10, transfer_steps=1_000_000)
             for env in ("Ant-v5", "HalfCheetah-v5", "Hopper-v5", "Humanoid-v5", "Walker2d-v5")),
@@ -191,8 +196,8 @@ TIERS: dict[str, Tier] = {
         fig4_tasks=("Ant-v5", "Walker2d-v5"),
         transfer_tasks=("Hopper-v5",),
         note="M = 200, T = 5, 5,000 env steps per local step, 10 agent trajectories, 256x256 "
-             "SAC (batch 100), 64x64 reward, one trajectory of 200 or 1000 steps per client; f-IRL "
-             "pools 10 resampled expert trajectories into its covariance (the reference code)."),
+             "SAC (batch 100), 64x64 reward, one trajectory of 200 or 1000 steps per client; "
+             + _FIRL_NOTE + "."),
 }
 
 
