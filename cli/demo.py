@@ -2,7 +2,7 @@
 
 The server and the clients are separate processes talking gRPC on loopback, exactly as
 deployed: mutual TLS with certificates and tokens made for the demo by ``fml credentials init``
-(in RUN_DIR/credentials), every call checked. Only the shards come from ``data/<env>/``.
+(in RUN_DIR/credentials), every call checked. The shards are the bundled ones (``fmlirl.data``).
 Progress is read from the server's checkpoint as rounds complete; the run ends with a table of
 each client's expert return against the return of the policy the federation recovered, and a
 learning-curve PNG.
@@ -69,9 +69,11 @@ def _table(summary: dict[str, Any], shards: list[Path]) -> list[str]:
 def run_demo(env_id: str, run_dir: Path, rounds: int | None, local_steps: int | None,
              timeout_s: float) -> int:
     task = DEMO_TASKS.get(env_id, {"rounds": 10, "local_steps": 5, "flags": []})
-    shards = sorted((Path("data") / env_id).glob("*.npz"))
+    from fmlirl.common.shards import bundled_shards
+
+    shards = bundled_shards(env_id)
     if not shards:
-        print(f"fml demo: no bundled shards under data/{env_id}/", file=sys.stderr)
+        print(f"fml demo: no bundled shards for {env_id}", file=sys.stderr)
         return 2
     rounds = rounds or task["rounds"]
     local_steps = local_steps or task["local_steps"]

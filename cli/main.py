@@ -19,7 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from fmlirl.common.aggregation import AggregateMode, RobustConfig, Weighting
 from fmlirl.common.config import ConfigError, add_flags, load_settings
-from fmlirl.common.shards import ShardError, load_shard, summary
+from fmlirl.common.shards import ShardError, bundled_shards, load_shard, summary
 from fmlirl.irl.attacks import AttackConfig
 from fmlirl.irl.config import LearnerConfig
 from fmlirl.irl.sac import SACConfig
@@ -32,7 +32,8 @@ class SimulateSettings(LearnerConfig):
 
     env: str = Field(DEFAULT_ENV, description="environment id (gymnasium id or "
                      "fmlirl/Gridworld-v0)")
-    shards: tuple[str, ...] = Field((), description="client shards; default: data/<env>/*.npz")
+    shards: tuple[str, ...] = Field((), description="client shards; default: the env's "
+                                   "bundled shards (fmlirl.data)")
     rounds: int = Field(40, ge=1, description="communication rounds M")
     local_steps: int = Field(5, ge=1, description="local steps T between aggregations")
     aggregate: AggregateMode = Field(AggregateMode.DUAL, description="which groups are averaged")
@@ -71,10 +72,10 @@ def _simulate(args: argparse.Namespace) -> int:
     torch.set_num_threads(settings.threads)
     shard_paths = [Path(p) for p in (args.shards or settings.shards)]
     if not shard_paths:
-        shard_paths = sorted(data_dir(settings.env).glob("*.npz"))
+        shard_paths = bundled_shards(settings.env)
         if not shard_paths:
-            raise ConfigError(f"no shards given and none bundled under {data_dir(settings.env)}/ "
-                              f"(make them with: fml experts --env {settings.env})")
+            raise ConfigError(f"no shards given and none bundled for {settings.env} (make them "
+                              f"with: fml experts --env {settings.env}, then pass --shards)")
     spec_env = space_spec(settings.env)
     shards = [load_shard(p, spec_env) for p in shard_paths]
     method = "" if settings.irl.method == "mlirl" else f"-{settings.irl.method}"

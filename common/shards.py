@@ -103,6 +103,15 @@ def save_shard(path: str | Path, shard: Shard) -> None:
     np.savez_compressed(path, **arrays)  # type: ignore[arg-type]
 
 
+def bundled_shards(env_id: str) -> list[Path]:
+    """The shards installed with the package for ``env_id`` (``fmlirl.data``: one per expertise
+    level, best first), from a checkout and from a wheel alike; empty if none are bundled."""
+    from importlib.resources import as_file, files
+
+    with as_file(files("fmlirl.data")) as root:  # a real directory: the package is not zipped
+        return sorted((Path(root) / env_id).glob("*.npz"))
+
+
 MAX_SHARD_BYTES = 1 << 30
 """Default limit on the uncompressed size a shard's zip directory may declare (all members)."""
 

@@ -26,48 +26,25 @@ bootstrap() {
     echo "$want" > "$stamp"
 }
 
-typecheck() {
-    # mypy cannot follow the editable install's package-dir mapping (it would see every
-    # fmlirl.* import as Any): give it a tree of links laid out as the installed package.
-    local tree=build/typecheck
-    rm -rf "$tree"
-    "$PY" - "$tree" <<'PYEOF'
-import os, pathlib, sys, tomllib
-tree = pathlib.Path(sys.argv[1])
-dirs = tomllib.loads(pathlib.Path("pyproject.toml").read_text())["tool"]["setuptools"]["package-dir"]
-for pkg, src in sorted(dirs.items(), key=lambda kv: kv[0].count(".")):
-    dest = tree.joinpath(*pkg.split("."))
-    dest.mkdir(parents=True, exist_ok=True)
-    for f in pathlib.Path(src).iterdir():
-        if f.suffix in (".py", ".pyi") or f.name == "py.typed":
-            (dest / f.name).symlink_to(os.path.relpath(f.resolve(), dest))
-PYEOF
-    (cd "$tree" && "../../$VENV/bin/mypy" --config-file ../../pyproject.toml -p fmlirl)
-}
-
 check_wheel() {
-    # The package-dir mapping only works for listed packages: build the wheel and check that it
-    # holds every module of the source tree.
+    # Build the wheel and check that it holds every module of every subpackage that
+    # src/fmlirl/ links to, and the bundled shards (data/, without paper/ and checkpoints/).
     local dir
     dir=$(mktemp -d)
     "$PY" -m pip wheel -q --no-deps --no-build-isolation . -w "$dir" >/dev/null
     "$PY" - "$dir" <<'PYEOF'
-import pathlib, sys, tomllib, zipfile
+import os, pathlib, sys, zipfile
 wheel = next(pathlib.Path(sys.argv[1]).glob("*.whl"))
 names = set(zipfile.ZipFile(wheel).namelist())
-cfg = tomllib.loads(pathlib.Path("pyproject.toml").read_text())["tool"]["setuptools"]
-missing = []
-for pkg, src in cfg["package-dir"].items():
-    for f in pathlib.Path(src).rglob("*.py"):
-        rel = f.relative_to(src)
-        if "__pycache__" in rel.parts:
-            continue
-        name = "/".join([*pkg.split("."), *rel.parts])
-        if name not in names:
-            missing.append(name)
+want = {f"fmlirl/{pathlib.Path(d, f).relative_to('src/fmlirl').as_posix()}"
+        for d, _, files in os.walk("src/fmlirl", followlinks=True)
+        for f in files if f.endswith(".py") and "__pycache__" not in d}
+want |= {f"fmlirl/{f.as_posix()}" for f in pathlib.Path("data").rglob("*.npz")
+         if not {"paper", "checkpoints"} & set(f.parts)}  # the bundled shards
+missing = sorted(want - names)
 if missing:
-    sys.exit(f"wheel {wheel.name} lacks {missing}: add their packages to pyproject.toml")
-print(f"wheel {wheel.name}: all {len(names)} files present")
+    sys.exit(f"wheel {wheel.name} lacks {missing}")
+print(f"wheel {wheel.name}: all {len(want)} modules and bundled shards present ({len(names)} files)")
 PYEOF
     rm -rf "$dir"
 }
@@ -82,7 +59,7 @@ case "$cmd" in
     test)
         bootstrap
         "$VENV/bin/ruff" check .
-        typecheck
+        "$VENV/bin/mypy" -p fmlirl
         check_wheel
         bash scripts/check_proto.sh
         exec "$PY" -m pytest "$@"

@@ -17,6 +17,8 @@ def _single_thread() -> None:
 
 
 def bundled(env_id: str) -> list[Path]:
-    paths = sorted((DATA / env_id).glob("*.npz"))
-    assert paths, f"no bundled shards under {DATA / env_id}"
+    from fmlirl.common.shards import bundled_shards
+
+    paths = bundled_shards(env_id)
+    assert paths, f"no bundled shards for {env_id}"
     return paths

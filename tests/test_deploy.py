@@ -16,7 +16,6 @@ import signal
 import subprocess
 import sys
 import time
-import tomllib
 import uuid
 from pathlib import Path
 from typing import Any
@@ -274,9 +273,14 @@ def dockerfile_instructions(text: str) -> list[tuple[str, str]]:
     return out
 
 
-def package_dirs() -> set[str]:
-    cfg = tomllib.loads((ROOT / "pyproject.toml").read_text())
-    return {Path(src).parts[0] for src in cfg["tool"]["setuptools"]["package-dir"].values()}
+def stages(steps: list[tuple[str, str]]) -> list[list[tuple[str, str]]]:
+    """The instructions of each build stage (a FROM starts one)."""
+    out: list[list[tuple[str, str]]] = []
+    for word, arg in steps:
+        if word == "FROM":
+            out.append([])
+        out[-1].append((word, arg))
+    return out
 
 
 def test_dockerfile_instructions() -> None:
@@ -284,32 +288,33 @@ def test_dockerfile_instructions() -> None:
     words = [w for w, _ in steps]
     assert set(words) <= KNOWN_INSTRUCTIONS, f"unknown: {set(words) - KNOWN_INSTRUCTIONS}"
     assert all(w == w.upper() for w in words)
-    assert words[0] == "FROM" and steps[0][1] == "python:3.11-slim"
-    assert words.count("FROM") == 1
+    build, image = stages(steps)  # the wheel, then the image
+    assert build[0][1] == "python:3.11-slim AS wheel" and image[0][1] == "python:3.11-slim"
     for word, arg in steps:
         if word in ("CMD", "ENTRYPOINT") or (word == "RUN" and arg.startswith("[")):
             assert isinstance(json.loads(arg), list), f"{word} {arg}: exec form must be JSON"
         if word == "ADD":
             assert not re.search(r"https?://", arg), "no ADD from a URL"
-        if word == "COPY":
+        if word == "COPY" and not arg.startswith("--from"):
             for src in arg.split()[:-1]:
-                if not src.startswith("--"):
-                    assert (ROOT / src).exists(), f"COPY {src}: not in the repository"
+                assert (ROOT / src).exists(), f"COPY {src}: not in the repository"
 
 
 def test_dockerfile_pins_cpu_torch_before_the_project() -> None:
-    steps = dockerfile_instructions(DOCKERFILE.read_text())
-    runs = [(i, arg) for i, (w, arg) in enumerate(steps) if w == "RUN"]
-    torch_pin = re.search(r'"torch==([^"]+)"', (ROOT / "pyproject.toml").read_text())
-    assert torch_pin
-    torch_steps = [i for i, arg in runs if f"torch=={torch_pin.group(1)}" in arg
+    _, image = stages(dockerfile_instructions(DOCKERFILE.read_text()))
+    runs = [(i, arg) for i, (w, arg) in enumerate(image) if w == "RUN"]
+    torch_steps = [i for i, arg in runs if re.search(r"torch==\d", arg)
                    and "--index-url https://download.pytorch.org/whl/cpu" in arg]
-    project_steps = [i for i, arg in runs if re.search(r"pip install \.(\s|&|$)", arg)]
-    assert torch_steps and project_steps, "expected the CPU torch pin and `pip install .`"
-    assert torch_steps[0] < project_steps[0], "torch must be installed before the project"
+    deps_steps = [i for i, arg in runs if "pip install -r /tmp/requirements.txt" in arg]
+    project_steps = [i for i, arg in runs if "pip install --no-deps /wheels/" in arg]
+    assert torch_steps and deps_steps and project_steps, \
+        "expected the CPU torch pin, the dependencies, then the project's wheel"
+    assert torch_steps[0] < deps_steps[0] < project_steps[0], "torch, then the deps, then the code"
     assert not any("[dev]" in arg or "-e " in arg for _, arg in runs), "no dev extras, no editable"
-    copied = {arg.split()[0].rstrip("/") for w, arg in steps if w == "COPY"}
-    assert package_dirs() <= copied, f"pyproject packages not copied: {package_dirs() - copied}"
+    # Only the wheel and the probe come into the image (the context's files stay in stage 1).
+    copies = [arg for w, arg in image if w == "COPY"]
+    assert sorted(copies) == sorted(["pyproject.toml /tmp/pyproject.toml", "--from=wheel /wheels /wheels",
+                                     "deploy/healthcheck.py /usr/local/bin/fml-healthcheck"])
 
 
 def test_dockerfile_runs_unprivileged_without_secrets() -> None:
@@ -332,20 +337,28 @@ def test_dockerfile_runs_unprivileged_without_secrets() -> None:
     assert "HEALTHCHECK" not in {w for w, _ in steps}, "the clients share the image: probe in compose"
 
 
-def test_dockerignore_keeps_the_context_small_and_private() -> None:
-    lines = [ln.strip() for ln in DOCKERIGNORE.read_text().splitlines()
-             if ln.strip() and not ln.startswith("#")]
-    assert lines[0] == "*", "whitelist: everything is excluded first"
-    included = {ln[1:].rstrip("/") for ln in lines if ln.startswith("!")}
-    for private in (".venv", "runs", "build", ".git", "data", ".env"):
-        assert not any(inc == private or inc.startswith(private + "/") for inc in included)
-    steps = dockerfile_instructions(DOCKERFILE.read_text())
-    for word, arg in steps:
-        if word == "COPY":
-            for src in arg.split()[:-1]:
-                src = src.rstrip("/")
-                assert src == "." or any(src == inc or src.startswith(inc + "/") for inc in included), \
-                    f"COPY {src}: excluded from the build context by .dockerignore"
+def test_dockerignore_keeps_secrets_runs_and_benchmark_data_out_of_the_context() -> None:
+    import fnmatch
+
+    patterns = [ln.strip() for ln in DOCKERIGNORE.read_text().splitlines()
+                if ln.strip() and not ln.startswith("#")]
+    assert not any(p.startswith("!") for p in patterns), "a deny-list: it names no package"
+
+    def excluded(path: str) -> bool:
+        parts = path.split("/")
+        prefixes = ["/".join(parts[: k + 1]) for k in range(len(parts))]
+        return any(fnmatch.fnmatch(pre, pat.removeprefix("**/")) or fnmatch.fnmatch(pre, pat)
+                   or fnmatch.fnmatch(parts[-1], pat.removeprefix("**/"))
+                   for pat in patterns for pre in prefixes)
+
+    for private in (".git", ".venv", ".env", "runs/x/state.json", "build/lib", "deploy/secrets/ca.key",
+                    "secrets/server/server.key", "x/client.pem", "site0/token", "server/clients.toml",
+                    "data/paper/Hopper-v5/level1_1.00.npz", "data/Pendulum-v1/checkpoints/a.safetensors",
+                    "docs/results/cpu/cells/x.json", "tests/conftest.py"):
+        assert excluded(private), f"{private} reaches the build context"
+    for needed in ("pyproject.toml", "README.md", "src/fmlirl/__init__.py", "server/coordinator.py",
+                   "data/fmlirl/Gridworld-v0/0_expert.npz", "deploy/healthcheck.py"):
+        assert not excluded(needed), f"{needed} is needed by the build"
 
 
 # --- the health probe, against a real fml-server ----------------------------------------------

@@ -552,7 +552,7 @@ def test_committed_generated_code_is_up_to_date() -> None:
 def test_check_proto_fails_on_stale_code(tmp_path: Path) -> None:
     for d in ("scripts", "proto"):
         shutil.copytree(ROOT / d, tmp_path / d)
-    stale = tmp_path / "proto" / "fmlirl" / "v1" / "federation_pb2.py"
+    stale = tmp_path / "proto" / "v1" / "federation_pb2.py"
     stale.write_text(stale.read_text() + "# edited by hand\n")
     res = run_script(tmp_path / "scripts" / "check_proto.sh")
     assert res.returncode != 0
