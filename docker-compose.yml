@@ -27,11 +27,11 @@ services:
       FMLIRL_HOST: "0.0.0.0"
       FMLIRL_PORT: "50051"
       FMLIRL_ENV: "fmlirl/Gridworld-v0"
-      FMLIRL_ROUNDS: "${FML_ROUNDS:-30}"
+      FMLIRL_ROUNDS: "${FML_ROUNDS:-40}"
       FMLIRL_LOCAL_STEPS: "${FML_LOCAL_STEPS:-5}"
       FMLIRL_MIN_CLIENTS: "3"
       FMLIRL_CREDENTIALS_DIR: "/secrets"
-      FMLIRL_RUN_DIR: "/runs/fmlirl_Gridworld-v0-r${FML_ROUNDS:-30}-t${FML_LOCAL_STEPS:-5}"
+      FMLIRL_RUN_DIR: "/runs/fmlirl_Gridworld-v0-r${FML_ROUNDS:-40}-t${FML_LOCAL_STEPS:-5}"
     volumes:
       - "runs:/runs"
       - "./deploy/secrets/server:/secrets:ro"

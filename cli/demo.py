@@ -22,14 +22,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-# Learner settings per task, sized so the demo ends in a few minutes on 2 cores.
-DEMO_TASKS: dict[str, dict[str, Any]] = {
-    "fmlirl/Gridworld-v0": {"rounds": 30, "local_steps": 5, "flags": []},
-    "FrozenLake8x8-v1": {"rounds": 20, "local_steps": 5, "flags": []},
-    "Pendulum-v1": {"rounds": 16, "local_steps": 5, "flags": [
-        "--irl.env-steps", "500", "--irl.agent-trajectories", "5", "--irl.reward-lr", "1e-3",
-        "--sac.hidden", "64,64", "--sac.batch-size", "100", "--eval-every", "2"]},
-}
+from fmlirl.common.shards import bundled_envs, bundled_shards
 
 
 def _wait_for_port(run_dir: Path, server: subprocess.Popen[bytes], timeout_s: float) -> int:
@@ -46,10 +39,13 @@ def _wait_for_port(run_dir: Path, server: subprocess.Popen[bytes], timeout_s: fl
 
 
 def _rounds_done(run_dir: Path) -> int:
+    from fmlirl.server.checkpoint import read_state
+
     try:
-        return int(json.loads((run_dir / "state.json").read_text())["round_done"])
-    except (OSError, ValueError, KeyError):
+        state = read_state(run_dir)
+    except OSError:  # the run directory is being made
         return 0
+    return state.round_done if state is not None else 0
 
 
 def _table(summary: dict[str, Any], shards: list[Path]) -> list[str]:
@@ -68,15 +64,17 @@ def _table(summary: dict[str, Any], shards: list[Path]) -> list[str]:
 
 def run_demo(env_id: str, run_dir: Path, rounds: int | None, local_steps: int | None,
              timeout_s: float) -> int:
-    task = DEMO_TASKS.get(env_id, {"rounds": 10, "local_steps": 5, "flags": []})
-    from fmlirl.common.shards import bundled_shards
+    """The server's cpu preset sizes the run (minutes on 2 cores); ``rounds`` and
+    ``local_steps`` override it."""
+    from fmlirl.irl.config import RunSettings
 
     shards = bundled_shards(env_id)
     if not shards:
         print(f"fml demo: no bundled shards for {env_id}", file=sys.stderr)
         return 2
-    rounds = rounds or task["rounds"]
-    local_steps = local_steps or task["local_steps"]
+    given = {k: v for k, v in (("rounds", rounds), ("local_steps", local_steps)) if v}
+    settings = RunSettings.model_validate({"env": env_id, **given})
+    rounds, local_steps = settings.rounds, settings.local_steps
     if run_dir.exists():  # a demo starts afresh (a real server would resume from it)
         shutil.rmtree(run_dir)
     run_dir.mkdir(parents=True)
@@ -89,8 +87,7 @@ def run_demo(env_id: str, run_dir: Path, rounds: int | None, local_steps: int | 
     server_cmd = [py, "-m", "fmlirl.server.main", "--env", env_id, "--rounds", str(rounds),
                   "--local-steps", str(local_steps), "--min-clients", str(len(shards)),
                   "--run-dir", str(run_dir), "--port", "0", "--round-deadline-s", "600",
-                  "--credentials-dir", str(creds / "server"),
-                  *task["flags"]]
+                  "--credentials-dir", str(creds / "server")]
     procs: list[subprocess.Popen[bytes]] = []
     t0 = time.perf_counter()
     try:
@@ -99,7 +96,8 @@ def run_demo(env_id: str, run_dir: Path, rounds: int | None, local_steps: int | 
         procs.append(server)
         port = _wait_for_port(run_dir, server, 60)
         print(f"fml demo: server on 127.0.0.1:{port}, {len(shards)} clients, {env_id}, "
-              f"M={rounds}, T={local_steps}, mutual TLS; logs in {run_dir}/")
+              f"preset {settings.preset}, M={rounds}, T={local_steps}, mutual TLS; logs in "
+              f"{run_dir}/")
         for i, shard in enumerate(shards):
             with (run_dir / f"client{i}.log").open("wb") as log:
                 procs.append(subprocess.Popen(
@@ -129,7 +127,7 @@ def run_demo(env_id: str, run_dir: Path, rounds: int | None, local_steps: int | 
                 p.wait()
     summary = json.loads((run_dir / "summary.json").read_text())
     history = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    from fmlirl.irl.plots import convergence_plot
+    from fmlirl.bench.plots import convergence_plot
 
     convergence_plot(history, summary, run_dir / "convergence.png")
     lines = [f"# fml demo: {env_id}, {summary['aggregate']}, {len(shards)} client processes "
@@ -143,11 +141,11 @@ def run_demo(env_id: str, run_dir: Path, rounds: int | None, local_steps: int | 
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--env", default="Pendulum-v1", choices=sorted(DEMO_TASKS),
+    p.add_argument("--env", default="Pendulum-v1", choices=bundled_envs(),
                    help="task with bundled shards (default Pendulum-v1)")
     p.add_argument("--run-dir", default="runs/demo", help="server run directory (made afresh)")
-    p.add_argument("--rounds", type=int, help="rounds M (default per task)")
-    p.add_argument("--local-steps", type=int, help="local steps T (default per task)")
+    p.add_argument("--rounds", type=int, help="rounds M (default: the cpu preset's, per task)")
+    p.add_argument("--local-steps", type=int, help="local steps T (default: the cpu preset's)")
     p.add_argument("--timeout-s", type=float, default=900.0, help="give up after this long")
 
 

@@ -1,10 +1,12 @@
-"""``fml``: simulate, experts, inspect, bench.
+"""``fml``: simulate, experts, inspect, demo, credentials, bench.
 
-    fml simulate [--env ENV] [--shards A.npz B.npz ...] [--rounds M] [--local-steps T]
-                 [--aggregate dual|q_only|reward_only|none|centralized] [--seed S] [--out DIR]
+    fml simulate [--env ENV] [--preset cpu|paper|none] [--shards A.npz B.npz ...] [--rounds M]
+                 [--local-steps T] [--aggregate dual|q_only|reward_only|none|centralized]
+                 [--seed S] [--out DIR]
     fml experts --env ENV [--out DIR] [--levels N --trajectories P --length T]
-    fml inspect FILE
+    fml inspect FILE [--check-env]
     fml demo [--env Pendulum-v1]
+    fml credentials init|revoke|show --out DIR
     fml bench sac-speed | finite | pendulum | poison | paper
 """
 
@@ -17,35 +19,21 @@ from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from fmlirl.common.aggregation import AggregateMode, RobustConfig, Weighting
+from fmlirl.bench.attacks import AttackConfig
 from fmlirl.common.config import ConfigError, add_flags, load_settings
 from fmlirl.common.shards import ShardError, bundled_shards, load_shard, summary
-from fmlirl.irl.attacks import AttackConfig
-from fmlirl.irl.config import LearnerConfig
+from fmlirl.irl.config import RunSettings
+from fmlirl.irl.presets import epilog as presets_epilog
 from fmlirl.irl.sac import SACConfig
 
-DEFAULT_ENV = "fmlirl/Gridworld-v0"
 
+class SimulateSettings(RunSettings):
+    """An in-process run of Algorithm 1: the run's settings plus where its data and outputs are."""
 
-class SimulateSettings(LearnerConfig):
-    """An in-process run of Algorithm 1: the run's shape plus the learner settings."""
-
-    env: str = Field(DEFAULT_ENV, description="environment id (gymnasium id or "
-                     "fmlirl/Gridworld-v0)")
     shards: tuple[str, ...] = Field((), description="client shards; default: the env's "
                                    "bundled shards (fmlirl.data)")
-    rounds: int = Field(40, ge=1, description="communication rounds M")
-    local_steps: int = Field(5, ge=1, description="local steps T between aggregations")
-    aggregate: AggregateMode = Field(AggregateMode.DUAL, description="which groups are averaged")
-    weighting: Weighting = Field(Weighting.UNIFORM, description="client weights: uniform (1/N) "
-                                 "or by demonstration count")
-    robust: RobustConfig = Field(RobustConfig(), description="robust aggregation per group "
-                                 "(median, trimmed mean, update clipping); default: the mean")
     attack: AttackConfig = Field(AttackConfig(), description="experiment only: clients that send "
                                  "poisoned updates (scale, sign_flip, random)")
-    seed: int = Field(0, description="run seed; client i uses seed*1000+i")
-    eval_every: int = Field(1, ge=1, description="evaluate the true return every this many "
-                            "rounds")
     out: str = Field("", description="run directory; default runs/<env>-<aggregate>[-<method>]-s<seed>")
     threads: int = Field(1, ge=1, description="torch intra-op threads (small nets run fastest "
                          "on one; the clients of a simulation share the cores anyway)")
@@ -63,7 +51,9 @@ def data_dir(env_id: str) -> Path:
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    from fmlirl.irl.federation import RunSpec, simulate
+    from fmlirl.bench.attacks import Poisoner
+    from fmlirl.bench.plots import convergence_plot
+    from fmlirl.irl.federation import simulate
     from fmlirl.irl.learner import space_spec
 
     settings = load_settings(SimulateSettings, args, args.config)
@@ -81,13 +71,11 @@ def _simulate(args: argparse.Namespace) -> int:
     method = "" if settings.irl.method == "mlirl" else f"-{settings.irl.method}"
     out = Path(settings.out or f"runs/{settings.env.replace('/', '_')}-{settings.aggregate.value}"
                                f"{method}-s{settings.seed}")
-    spec = RunSpec(settings.env, shards, settings.rounds, settings.local_steps,
-                   settings.aggregate, settings.weighting, settings.seed, settings.eval_every,
-                   LearnerConfig.model_validate(settings.model_dump(
-                       include=set(LearnerConfig.model_fields))),
-                   robust=settings.robust, attack=settings.attack)
-    result = simulate(spec, out)
-    print(json.dumps({k: result[k] for k in ("true_return_mean", "true_return_per_client",
+    run = RunSettings.model_validate(settings.model_dump(include=set(RunSettings.model_fields)))
+    tamper = Poisoner(settings.attack, settings.seed) if settings.attack.active() else None
+    result, history = simulate(run, shards, out, tamper=tamper)
+    convergence_plot(history, result, out / "convergence.png")
+    print(json.dumps({k: result[k] for k in ("preset", "true_return_mean", "true_return_per_client",
                                              "expert_return_per_client", "random_return",
                                              "wall_seconds")}, indent=2))
     print(f"run directory: {out}")
@@ -147,19 +135,19 @@ def _inspect(args: argparse.Namespace) -> int:
 
 def _bench(args: argparse.Namespace) -> int:
     if args.what == "sac-speed":
-        from fmlirl.irl.bench_sac import main as sac_speed_main
+        from fmlirl.bench.sac_speed import main as sac_speed_main
 
         return sac_speed_main(args.rest)
     if args.what in ("finite", "pendulum"):
-        from fmlirl.irl.bench_federation import main as federation_main
+        from fmlirl.bench.federation import main as federation_main
 
         return federation_main(args.rest, which=args.what)
     if args.what == "paper":
-        from fmlirl.irl.bench_paper import main as paper_main
+        from fmlirl.bench.paper.cli import main as paper_main
 
         return paper_main(args.rest)
     if args.what == "poison":
-        from fmlirl.irl.bench_poison import main as poison_main
+        from fmlirl.bench.poison import main as poison_main
 
         return poison_main(args.rest)
     raise ConfigError(f"unknown benchmark {args.what!r}")
@@ -169,7 +157,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fml", description="Federated maximum-likelihood IRL")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    sim = sub.add_parser("simulate", help="run Algorithm 1 in one process")
+    sim = sub.add_parser("simulate", help="run Algorithm 1 in one process", epilog=presets_epilog(),
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
     sim.add_argument("--config", help="TOML file with the same keys as the flags")
     sim.add_argument("--shards", nargs="+", help="client shards (one client each)")
     add_flags(sim, SimulateSettings, skip=("shards",))

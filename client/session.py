@@ -37,8 +37,7 @@ from fmlirl.common.wire import (
     group_spec,
 )
 from fmlirl.irl.config import LearnerConfig
-from fmlirl.irl.federation import client_seed
-from fmlirl.irl.learner import Learner, make_learner
+from fmlirl.irl.learner import Learner, federated_learner, run_local_steps
 from fmlirl.proto.v1 import federation_pb2 as pb
 from fmlirl.proto.v1 import federation_pb2_grpc as pb_grpc
 
@@ -257,9 +256,8 @@ def run_client(session: Session, env_id: str, seed: int | None = None) -> int:
         raise ClientError(f"the server's run seed is {reply.seed}, not {seed}")
     index = reply.client_index
     config = LearnerConfig.model_validate_json(reply.learner_config_json)
-    # As build_learners in simulate: own env/noise seed, the run's common initialisation.
-    learner: Learner = make_learner(env_id, [session.shard], config, client_seed(reply.seed, index),
-                                    init_seed=int(reply.seed))
+    # Client `index` of `fml simulate`: own env/noise seed, the run's common initialisation.
+    learner = federated_learner(env_id, [session.shard], config, int(reply.seed), index)
     names = list(reply.groups)
     spec: GroupsSpec | None = group_spec(learner.get_groups(names)) if names else None
     want = reply.current_round
@@ -286,7 +284,7 @@ def _one_round(session: Session, learner: Learner, names: list[str],
     blog = log.bind(round=r, client_id=session.client_id)
     if groups:
         learner.set_groups(groups)
-    env_steps = int(getattr(learner, "env_steps", 0))
+    env_steps = learner.env_steps
     if head.evaluate or head.finished:
         metrics = learner.evaluate()
         if head.finished:
@@ -308,14 +306,12 @@ def _one_round(session: Session, learner: Learner, names: list[str],
         return r + 1
     steps = head.local_steps
     blog.info("training", local_steps=steps)
-    sums: dict[str, float] = {}
     with Pacemaker(session, r, steps, session.join_reply.heartbeat_interval_s) as pace:
-        for k in range(steps):
-            for key, v in learner.local_step().items():
-                sums[key] = sums.get(key, 0.0) + v / steps
-            env_steps = int(getattr(learner, "env_steps", 0))
-            pace.progress = (k + 1, env_steps)
-            session.heartbeat(r, k + 1, steps, env_steps)
-    ok = session.push(r, learner.get_groups(names) if names else {}, sums, steps)
+        def progress(k: int) -> None:
+            pace.progress = (k, learner.env_steps)
+            session.heartbeat(r, k, steps, learner.env_steps)
+
+        means = run_local_steps(learner, steps, after_step=progress)
+    ok = session.push(r, learner.get_groups(names) if names else {}, means, steps)
     blog.info("pushed", counted=ok)
     return r + 1

@@ -31,11 +31,13 @@ def _is_model(tp: Any) -> bool:
     return isinstance(tp, type) and issubclass(tp, BaseModel)
 
 
-def _leaf_fields(model: type[BaseModel], prefix: tuple[str, ...] = ()) -> list[tuple[tuple[str, ...], Any]]:
+def leaf_fields(model: type[BaseModel], prefix: tuple[str, ...] = ()) -> list[tuple[tuple[str, ...], Any]]:
+    """Every leaf setting of ``model``: (path of field names, its FieldInfo), nested models
+    walked into (``("sac", "batch_size")``)."""
     out: list[tuple[tuple[str, ...], Any]] = []
     for name, info in model.model_fields.items():
         if _is_model(info.annotation):
-            out += _leaf_fields(info.annotation, (*prefix, name))  # type: ignore[arg-type]
+            out += leaf_fields(info.annotation, (*prefix, name))  # type: ignore[arg-type]
         else:
             out.append(((*prefix, name), info))
     return out
@@ -55,7 +57,7 @@ def _parse_text(text: str) -> Any:
 def add_flags(parser: argparse.ArgumentParser, model: type[BaseModel],
               skip: tuple[str, ...] = ()) -> None:
     """Add one flag per leaf field of ``model`` (default None = not given)."""
-    for path, info in _leaf_fields(model):
+    for path, info in leaf_fields(model):
         if path[0] in skip:
             continue
         flag = "--" + ".".join(p.replace("_", "-") for p in path)
@@ -83,10 +85,12 @@ def _set(tree: dict[str, Any], path: tuple[str, ...], value: Any) -> None:
     tree[path[-1]] = value
 
 
-def _merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+def merge_trees(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """``base`` with ``over`` laid on top, key by key and into nested mappings (over wins)."""
     out = dict(base)
     for k, v in over.items():
-        out[k] = _merge(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), dict) else v
+        out[k] = merge_trees(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) \
+            else v
     return out
 
 
@@ -102,7 +106,7 @@ def load_settings(model: type[M], flags: argparse.Namespace | None = None,
             raise ConfigError(f"{toml_path}: {e}") from None
         except RecursionError:
             raise ConfigError(f"{toml_path}: arrays or tables nested too deeply") from None
-    leaves = {".".join(p): p for p, _ in _leaf_fields(model)}
+    leaves = {".".join(p): p for p, _ in leaf_fields(model)}
     env_tree: dict[str, Any] = {}
     env_names: dict[tuple[str, ...], str] = {}
     for key, value in (os.environ if environ is None else environ).items():
@@ -113,14 +117,14 @@ def load_settings(model: type[M], flags: argparse.Namespace | None = None,
             raise ConfigError(f"environment variable {key}: unknown setting {dotted!r}")
         _set(env_tree, leaves[dotted], _parse_text(value))
         env_names[leaves[dotted]] = f"environment variable {key}"
-    tree = _merge(tree, env_tree)
+    tree = merge_trees(tree, env_tree)
     flag_tree: dict[str, Any] = {}
     flag_names: dict[tuple[str, ...], str] = {}
     for dotted, value in vars(flags or argparse.Namespace()).items():
         if dotted in leaves and value is not None:
             _set(flag_tree, leaves[dotted], _parse_text(value) if isinstance(value, str) else value)
             flag_names[leaves[dotted]] = "flag --" + dotted.replace("_", "-")
-    tree = _merge(tree, flag_tree)
+    tree = merge_trees(tree, flag_tree)
     try:
         return model.model_validate(tree)
     except ValidationError as e:
@@ -145,4 +149,4 @@ def _source(loc: tuple[Any, ...], flag_names: Mapping[tuple[str, ...], str],
     return f" (from {toml_path})" if toml_path else ""
 
 
-__all__ = ["ConfigError", "add_flags", "load_settings"]
+__all__ = ["ConfigError", "add_flags", "leaf_fields", "load_settings", "merge_trees"]

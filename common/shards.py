@@ -112,6 +112,15 @@ def bundled_shards(env_id: str) -> list[Path]:
         return sorted((Path(root) / env_id).glob("*.npz"))
 
 
+def bundled_envs() -> list[str]:
+    """The env ids with bundled shards."""
+    from importlib.resources import as_file, files
+
+    with as_file(files("fmlirl.data")) as root:
+        return sorted({p.parent.relative_to(root).as_posix() for p in Path(root).rglob("*.npz")
+                       if not {"paper", "checkpoints"} & set(p.relative_to(root).parts)})
+
+
 MAX_SHARD_BYTES = 1 << 30
 """Default limit on the uncompressed size a shard's zip directory may declare (all members)."""
 

@@ -15,13 +15,16 @@ matched relative to the repository root (or absolute), sorted; client i mounts s
 at /data/shard.npz and nothing else. With fewer shards than clients the shards are reused in
 turn (a note on stderr): fine for a load test, but such clients hold the same expert.
 
-ENV defaults to the shards' directory under data/ (data/<env id>/*.npz). Rounds, local steps and
-the learner settings default per task (the sizes ``fml demo`` uses); ``--set sac.batch_size=64``
-adds FMLIRL_SAC__BATCH_SIZE=64 to the server. Rounds and local steps stay overridable at
-``docker compose up`` time through FML_ROUNDS / FML_LOCAL_STEPS. The committed docker-compose.yml
-is exactly ``make_compose.py 3 'data/fmlirl/Gridworld-v0/*.npz'`` (a test checks it).
+ENV defaults to the shards' directory under data/ (data/<env id>/*.npz). Every setting not given
+comes from the server's preset (``cpu`` by default: ``fmlirl.irl.presets``, per task); the
+generator writes the preset's rounds and local steps into the file, overridable at ``docker
+compose up`` time through FML_ROUNDS / FML_LOCAL_STEPS (they name the run directory), and
+``--set sac.batch_size=64`` adds FMLIRL_SAC__BATCH_SIZE=64 to the server. The committed
+docker-compose.yml is exactly ``make_compose.py 3 'data/fmlirl/Gridworld-v0/*.npz'`` (a test
+checks it).
 
-Standard library only (no PyYAML): the YAML is written by hand, every string JSON-quoted.
+It needs the fmlirl package (for the presets), nothing else: the YAML is written by hand, every
+string JSON-quoted.
 """
 
 from __future__ import annotations
@@ -41,17 +44,6 @@ SECRETS = "./deploy/secrets"
 """Host directory of the deployment's credentials (git-ignored; outside the build context)."""
 APP_UID = 10001
 """The image's non-root user (deploy/Dockerfile), owner of the credentials files."""
-
-# Rounds, local steps and learner settings per task, sized like `fml demo` (cli/demo.py).
-# task -> (rounds, local steps, server settings)
-PRESETS: dict[str, tuple[int, int, dict[str, str]]] = {
-    "fmlirl/Gridworld-v0": (30, 5, {}),
-    "FrozenLake8x8-v1": (20, 5, {}),
-    "Pendulum-v1": (16, 5, {
-        "irl.env_steps": "500", "irl.agent_trajectories": "5", "irl.reward_lr": "1e-3",
-        "sac.hidden": "64,64", "sac.batch_size": "100", "eval_every": "2"}),
-}
-DEFAULT_PRESET: tuple[int, int, dict[str, str]] = (40, 5, {})
 
 # Set by the generator itself; --set may not override them.
 RESERVED = {"host", "port", "env", "rounds", "local_steps", "min_clients", "run_dir"}
@@ -192,8 +184,10 @@ def main(argv: list[str] | None = None) -> int:
     env_id = args.env or infer_env(shards)
     if env_id is None:
         return fail("cannot tell the environment from the shard paths: give --env")
-    preset_rounds, preset_steps, preset_settings = PRESETS.get(env_id, DEFAULT_PRESET)
-    settings = dict(preset_settings)
+    from fmlirl.irl.presets import DEFAULT_PRESET, preset_values
+
+    preset = preset_values(DEFAULT_PRESET, env_id)  # what the server will fill in
+    settings: dict[str, str] = {}
     for item in args.set:
         key, sep, value = item.partition("=")
         key = key.strip().replace("-", "_")
@@ -202,8 +196,8 @@ def main(argv: list[str] | None = None) -> int:
         if key in RESERVED:
             return fail(f"--set {key}: use the generator's own flag for it")
         settings[key] = value
-    rounds = args.rounds or preset_rounds
-    local_steps = args.local_steps or preset_steps
+    rounds = args.rounds or int(preset.get("rounds", 40))
+    local_steps = args.local_steps or int(preset.get("local_steps", 5))
     min_clients = args.min_clients or args.n
     if not 1 <= min_clients <= args.n:
         return fail(f"--min-clients must be between 1 and N={args.n}")

@@ -4,8 +4,8 @@ The paper trains every baseline on each client's own data without communication 
 clients' returns, so a baseline is a learner run with ``aggregate=none``. GAIL and f-IRL keep the
 ML-IRL loop of :class:`~fmlirl.irl.continuous.ContinuousLearner` (same SAC, replay buffer,
 relabeling at sampling time, ``env_steps`` SAC steps plus ``agent_trajectories`` agent
-trajectories per local step) and replace only its upper level (``_reward_update``) and, for
-GAIL, the reward SAC learns from (``_relabel``). Settings follow the reference implementation
+trajectories per local step) and replace only its upper level (``reward_step``) and, for
+GAIL, the reward SAC learns from (``policy_reward``). Settings follow the reference implementation
 (github twni2016/f-IRL, which also holds GAIL and BC); deviations are named where they occur.
 
 - GAIL: a state-only discriminator D(s) (2 x ``disc_hidden`` tanh MLP on observations
@@ -184,17 +184,18 @@ class GAILLearner(ContinuousLearner):
         self.disc_steps = cfg.disc_steps or max(1, cfg.env_steps // 10)
         self.disc_batch = cfg.disc_batch or 256
 
-    def _relabel(self, obs: Tensor, act: Tensor) -> Tensor:
+    def policy_reward(self, obs: Tensor, act: Tensor) -> Tensor:
         return self.config.irl.gail_reward_scale * F.logsigmoid(self.discriminator(obs))
 
-    def _reward_update(self, a_obs: Tensor, a_act: Tensor, a_mask: Tensor) -> dict[str, float]:
+    def reward_step(self, a_obs: Tensor, a_act: Tensor, a_mask: Tensor) -> dict[str, float]:
         """``disc_steps`` discriminator updates: expert states against agent states from the
         replay buffer (``gail_agent_states="buffer"``) or from this step's trajectories."""
         cfg = self.config.irl
         with torch.no_grad():  # before the update, like ML-IRL's reward_gap
-            gap = ((self._relabel(self.expert_obs, self.expert_act) * self._weights(self.expert_mask))
-                   .sum(1).mean()
-                   - (self._relabel(a_obs, a_act) * self._weights(a_mask)).sum(1).mean())
+            expert = (self.policy_reward(self.expert_obs, self.expert_act)
+                      * self.step_weights(self.expert_mask))
+            agent = self.policy_reward(a_obs, a_act) * self.step_weights(a_mask)
+            gap = expert.sum(1).mean() - agent.sum(1).mean()
         if cfg.gail_agent_states == "buffer":
             def agent_batch(n: int) -> Tensor:
                 return self.buffer.sample(n, self.disc_generator).obs
@@ -259,7 +260,7 @@ class FIRLLearner(ContinuousLearner):
         self.disc_steps = cfg.disc_steps or 1200
         self.disc_batch = cfg.disc_batch or 800
 
-    def _reward_update(self, a_obs: Tensor, a_act: Tensor, a_mask: Tensor) -> dict[str, float]:
+    def reward_step(self, a_obs: Tensor, a_act: Tensor, a_mask: Tensor) -> dict[str, float]:
         cfg = self.config.irl
         states = a_obs[a_mask > 0]
 
@@ -279,9 +280,9 @@ class FIRLLearner(ContinuousLearner):
         with torch.no_grad():
             logits = self.discriminator(obs)
             h_sums = (firl_h(self.div, logits) * mask).sum(1)
-            r_expert = (self.reward_net(self._reward_input(self.expert_obs, self.expert_act))
-                        * self._weights(self.expert_mask)).sum(1).mean()
-        r = self.reward_net(self._reward_input(obs, act))
+            r_expert = (self.reward_net(self.reward_input(self.expert_obs, self.expert_act))
+                        * self.step_weights(self.expert_mask)).sum(1).mean()
+        r = self.reward_net(self.reward_input(obs, act))
         r_sums = (r * mask).sum(1)
         loss = firl_surrogate(h_sums, r_sums, self.horizon)
         self.reward_opt.zero_grad(set_to_none=True)
@@ -290,7 +291,7 @@ class FIRLLearner(ContinuousLearner):
                                     if p.grad is not None), torch.zeros(())))
         self.reward_opt.step()
         with torch.no_grad():
-            r_agent = (r[: a_obs.shape[0]] * self._weights(a_mask)).sum(1).mean()
+            r_agent = (r[: a_obs.shape[0]] * self.step_weights(a_mask)).sum(1).mean()
         return {"irl/reward_loss": loss.item(), "irl/reward_gap": float(r_expert - r_agent),
                 "irl/grad_norm": float(grad_norm),
                 "irl/agent_length": float(a_mask.sum(1).mean()),
@@ -303,7 +304,7 @@ def tanh_gaussian_log_prob(actor: Actor, obs: Tensor, act: Tensor) -> Tensor:
     Gaussian (log_std clamped as in the actor): with u = atanh(a),
     log pi = sum_i [log N(u_i; mean_i, std_i) - log(1 - a_i^2)]. Actions are first clipped to
     [-1 + 1e-6, 1 - 1e-6] so that expert actions on the box edge stay finite."""
-    mean, log_std = actor._mean_log_std(obs)
+    mean, log_std = actor.mean_log_std(obs)
     log_std = log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
     a = act.clamp(-1 + _ACTION_EDGE, 1 - _ACTION_EDGE)
     u = torch.atanh(a)
@@ -363,21 +364,30 @@ class BCLearner:
             else (self.expert_obs[idx], self.expert_act[idx])
         return -tanh_gaussian_log_prob(self.sac.actor, obs, act).mean()
 
-    def local_step(self) -> dict[str, float]:
-        """``bc_steps`` Adam steps on the NLL; ``bc/nll`` is their mean minibatch loss."""
-        cfg = self.config.irl
+    def train_policy(self, steps: int) -> None:
+        """``steps`` Adam steps on the NLL (BC's policy training; it has no reward)."""
+        self._nll_steps(steps)
+
+    def _nll_steps(self, steps: int) -> Tensor:
+        """``steps`` Adam steps on minibatches of the NLL; the sum of their losses."""
+        batch = self.config.irl.bc_batch
         n = self.expert_obs.shape[0]
         total = torch.zeros(())
-        for _ in range(cfg.bc_steps):
-            idx = None if n <= cfg.bc_batch \
-                else torch.randperm(n, generator=self.sac.generator)[: cfg.bc_batch]
+        for _ in range(steps):
+            idx = None if n <= batch else torch.randperm(n, generator=self.sac.generator)[:batch]
             loss = self.nll(idx)
             self.opt.zero_grad(set_to_none=True)
             loss.backward()
             self.opt.step()
             total += loss.detach()
+        return total
+
+    def local_step(self) -> dict[str, float]:
+        """``bc_steps`` Adam steps on the NLL; ``bc/nll`` is their mean minibatch loss."""
+        steps = self.config.irl.bc_steps
+        total = self._nll_steps(steps)
         self.steps += 1
-        return {"bc/nll": float(total / cfg.bc_steps)}
+        return {"bc/nll": float(total / steps)}
 
     def get_groups(self, names: Sequence[str] | None = None) -> Groups:
         for n in names or self.group_names:

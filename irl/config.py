@@ -1,7 +1,10 @@
-"""Learner settings: one frozen, documented model per backend, shared by every front end.
+"""Settings: the learner (one frozen, documented model per backend) and a run of Algorithm 1.
 
-``fml simulate`` and (later) the server and client turn these fields into ``--section.field``
-flags and TOML sections, so the same name means the same thing everywhere.
+``fml simulate`` and ``fml-server`` turn these fields into ``--section.field`` flags, TOML keys
+and ``FMLIRL_*`` variables (:mod:`fmlirl.common.config`), and the server sends the learner
+sections to every client at join, so the same name means the same thing everywhere.
+:class:`RunSettings` is the run's shape (M, T, aggregation, seed, ...) plus the learner, under a
+named preset (:mod:`fmlirl.irl.presets`) that sizes every setting the user leaves out to the task.
 """
 
 from __future__ import annotations
@@ -10,6 +13,10 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from fmlirl.common.aggregation import AggregateMode, RobustConfig, Weighting
+from fmlirl.common.config import merge_trees
+from fmlirl.irl.mdp import GRIDWORLD_ID
+from fmlirl.irl.presets import DEFAULT_PRESET, PRESETS, Preset, preset_values
 from fmlirl.irl.sac import SACConfig
 
 
@@ -113,3 +120,60 @@ class LearnerConfig(_Frozen):
     finite: FiniteConfig = FiniteConfig()
     irl: ContinuousConfig = ContinuousConfig()
     sac: SACConfig = SACConfig()
+
+
+DEFAULT_ENV = GRIDWORLD_ID
+
+
+class RunSettings(LearnerConfig):
+    """A run of Algorithm 1, in one process (``fml simulate``) or over the network
+    (``fml-server``): its shape and the learner sections, under a preset.
+
+    The preset fills in every field (and every learner field) that was not given, per task;
+    what was given, from any source, wins field by field.
+    """
+
+    preset: Preset = Field(DEFAULT_PRESET, description="per-task settings for every field not "
+                           "given: cpu (minutes on a laptop CPU), paper (the paper's Section V), "
+                           "none (the fields' own defaults); the presets are listed below")
+    env: str = Field(DEFAULT_ENV, description="environment id (a gymnasium id or "
+                     "fmlirl/Gridworld-v0); every client's shard must match it")
+    rounds: int = Field(40, ge=1, description="communication rounds M")
+    local_steps: int = Field(5, ge=1, description="local steps T between aggregations")
+    aggregate: AggregateMode = Field(AggregateMode.DUAL, description="which groups are averaged "
+                                     "(centralized: one learner on all shards pooled, fml "
+                                     "simulate only)")
+    weighting: Weighting = Field(Weighting.UNIFORM, description="client weights: uniform (1/N) "
+                                 "or by demonstration count (over the arrived updates)")
+    robust: RobustConfig = Field(RobustConfig(), description="robust aggregation per group "
+                                 "(median, trimmed mean, update clipping); default: the mean")
+    seed: int = Field(0, description="run seed; client i uses seed*1000+i")
+    eval_every: int = Field(1, ge=1, description="evaluate the true return every this many "
+                            "rounds (and after the last)")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _apply_preset(cls, data: Any) -> Any:
+        if not isinstance(data, dict):
+            return data
+        given = {k: v.model_dump(exclude_unset=True) if k in LearnerConfig.model_fields
+                 and isinstance(v, BaseModel) else v for k, v in data.items()}
+        name, env = given.get("preset", DEFAULT_PRESET), given.get("env", DEFAULT_ENV)
+        if name not in PRESETS or not isinstance(env, str):
+            return given  # the field validation names the bad value
+        return merge_trees(preset_values(name, env), given)
+
+    def learner(self) -> LearnerConfig:
+        """The learner sections: what every client's learner is built from."""
+        return LearnerConfig.model_validate(self.model_dump(include=set(LearnerConfig.model_fields)))
+
+    def learner_json(self) -> str:
+        """The learner sections as JSON, as the server sends them to every client."""
+        return self.learner().model_dump_json()
+
+    @classmethod
+    def of(cls, learner: LearnerConfig, **run: Any) -> RunSettings:
+        """Exactly ``learner`` and the given run fields, no preset (benchmarks, tests): a field
+        not given keeps its default."""
+        sections = learner.model_dump(exclude_unset=True)
+        return cls.model_validate({**sections, "preset": "none", **run})

@@ -97,19 +97,25 @@ class ContinuousLearner:
         self.expert_mask = torch.as_tensor(np.concatenate(mask)[:, : self.horizon], dtype=torch.float32)
         self.num_demos = int(self.expert_obs.shape[0])
 
-    def _reward_input(self, obs: Tensor, act: Tensor) -> Tensor:
+    def reward_input(self, obs: Tensor, act: Tensor) -> Tensor:
+        """What the reward net reads: [s | normalised a], or s for r(s)."""
         return torch.cat([obs, act], -1) if self.config.irl.reward_input == "sa" else obs
 
-    def _weights(self, mask: Tensor) -> Tensor:
+    def step_weights(self, mask: Tensor) -> Tensor:
+        """The weight w_t of each step in a trajectory's reward sum (K, H): the mask of real
+        steps, times gamma^t with ``discount_reward``."""
         if not self.config.irl.discount_reward:
             return mask
         t = torch.arange(mask.shape[1], dtype=torch.float32)
         return mask * self.config.sac.gamma ** t
 
     # -- lower level: SAC under the current reward -------------------------------------------
-    def _sac_steps(self, n: int) -> None:
+    def train_policy(self, steps: int) -> None:
+        """``steps`` env steps of SAC, each followed by its updates on the current reward
+        (relabelled at sampling time); the first ``start_steps`` env steps of the learner's
+        life (its ``env_steps``, agent trajectories included) take uniform random actions."""
         cfg = self.config.sac
-        for _ in range(n):
+        for _ in range(steps):
             if self.env_steps < cfg.start_steps:
                 action = (torch.rand(self.act_dim, generator=self.sac.generator) * 2 - 1).numpy()
             else:
@@ -124,13 +130,13 @@ class ContinuousLearner:
                 for _ in range(cfg.updates_per_step):
                     batch = self.buffer.sample(cfg.batch_size, self.sac.generator)
                     with torch.no_grad():  # relabel with the current reward at sampling time
-                        r = self._relabel(batch.obs, batch.act)
+                        r = self.policy_reward(batch.obs, batch.act)
                     self.sac.update(batch._replace(reward=r))
 
-    def _relabel(self, obs: Tensor, act: Tensor) -> Tensor:
+    def policy_reward(self, obs: Tensor, act: Tensor) -> Tensor:
         """The reward SAC learns from, (B,), for a batch of (s, normalised a): the reward net.
         A hook: GAIL (:mod:`fmlirl.irl.baselines`) relabels with its discriminator instead."""
-        return self.reward_net(self._reward_input(obs, act))
+        return self.reward_net(self.reward_input(obs, act))
 
     def _agent_trajectories(self) -> tuple[Tensor, Tensor, Tensor]:
         """K trajectories from the stochastic policy, the K envs stepped in lockstep."""
@@ -158,18 +164,18 @@ class ContinuousLearner:
     # -- the learner interface ---------------------------------------------------------------
     def local_step(self) -> dict[str, float]:
         """One ML-IRL iteration: SAC steps, agent samples, one reward gradient step."""
-        self._sac_steps(self.config.irl.env_steps)
-        metrics = self._reward_update(*self._agent_trajectories())
+        self.train_policy(self.config.irl.env_steps)
+        metrics = self.reward_step(*self._agent_trajectories())
         self.steps += 1
         return {**metrics, **self.sac.metrics()}
 
-    def _reward_update(self, a_obs: Tensor, a_act: Tensor, a_mask: Tensor) -> dict[str, float]:
+    def reward_step(self, a_obs: Tensor, a_act: Tensor, a_mask: Tensor) -> dict[str, float]:
         """The upper level on K agent trajectories (K, H, .), mask (K, H): one ML-IRL reward
         step. A hook: GAIL and f-IRL (:mod:`fmlirl.irl.baselines`) replace it."""
-        r_expert = (self.reward_net(self._reward_input(self.expert_obs, self.expert_act))
-                    * self._weights(self.expert_mask)).sum(1).mean()
-        r_agent = (self.reward_net(self._reward_input(a_obs, a_act))
-                   * self._weights(a_mask)).sum(1).mean()
+        r_expert = (self.reward_net(self.reward_input(self.expert_obs, self.expert_act))
+                    * self.step_weights(self.expert_mask)).sum(1).mean()
+        r_agent = (self.reward_net(self.reward_input(a_obs, a_act))
+                   * self.step_weights(a_mask)).sum(1).mean()
         loss = r_agent - r_expert  # minimised: gradient ascent on the likelihood (10)-(12)
         self.reward_opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -43,7 +43,7 @@ def finite_expert_shards(env_id: str, out_dir: Path, trajectories: int = 5,
     rng = np.random.default_rng(seed)
     paths = []
     for i, (name, beta) in enumerate(levels):
-        policy = soft.boltzmann_policy(soft.soft_value_iteration(mdp.P, beta * mdp.R, gamma))
+        policy = soft.boltzmann_policy(soft.soft_optimal_q(mdp.P, beta * mdp.R, gamma))
         states, actions = mdp.sample_trajectories(policy, trajectories, length, rng)
         meta: dict[str, Any] = {
             "env_id": env_id, "expertise": name, "level": i, "beta": beta, "gamma": gamma,

@@ -1,29 +1,27 @@
 """Algorithm 1 in one process: N learners, T local steps, then aggregation, for M rounds.
 
-The same learner and aggregation code as the networked server and client; only the transport
-differs. ``centralized`` runs a single learner on all shards pooled (the paper's upper bound).
-``robust`` selects robust aggregation rules per group; ``attack`` poisons chosen clients' updates
-(an experiment option, :mod:`fmlirl.irl.attacks`).
+The same learners (:func:`fmlirl.irl.learner.federated_learner`), local steps
+(:func:`fmlirl.irl.learner.run_local_steps`), aggregation (:func:`fmlirl.common.aggregation.aggregate`)
+and metric rows (:mod:`fmlirl.irl.records`) as the networked server and client; only the
+transport differs. ``centralized`` runs a single learner on all shards pooled (the paper's
+upper bound). An experiment may pass a :class:`Tamper` that changes chosen clients' updates
+before aggregation (the poisoning experiments of :mod:`fmlirl.bench.attacks`).
 """
 
 from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Collection, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
-import torch
 from tqdm import tqdm
 
 from fmlirl.common.aggregation import (
     AggregateMode,
     Groups,
-    RobustConfig,
-    Weighting,
     aggregate,
     aggregation_weights,
     client_weights,
@@ -32,71 +30,70 @@ from fmlirl.common.aggregation import (
 from fmlirl.common.config import ConfigError
 from fmlirl.common.shards import Shard
 from fmlirl.common.tensors import save_tensors
-from fmlirl.irl.attacks import AttackConfig, poison
-from fmlirl.irl.config import LearnerConfig
+from fmlirl.irl.config import RunSettings
 from fmlirl.irl.finite import FiniteLearner
-from fmlirl.irl.learner import Learner, make_learner
+from fmlirl.irl.learner import Learner, federated_learner, run_local_steps
+from fmlirl.irl.records import add_evaluations, round_row, run_summary
 
 
-@dataclass(frozen=True)
-class RunSpec:
-    env_id: str
-    shards: Sequence[Shard]
-    rounds: int
-    local_steps: int
-    aggregate: AggregateMode = AggregateMode.DUAL
-    weighting: Weighting = Weighting.UNIFORM
-    seed: int = 0
-    eval_every: int = 1
-    learner: LearnerConfig = field(default_factory=LearnerConfig)
-    robust: RobustConfig = field(default_factory=RobustConfig)
-    attack: AttackConfig = field(default_factory=AttackConfig)
+class Tamper(Protocol):
+    """Changes chosen clients' updates before aggregation: an experiment option (the networked
+    server has none)."""
+
+    @property
+    def clients(self) -> Collection[int]:
+        """The clients whose updates it changes."""
+        ...
+
+    def __call__(self, client: int, round_: int, update: Groups, start: Groups) -> Groups:
+        """Client ``client``'s update in round ``round_``, from its honest ``update`` and the
+        model ``start`` it began the round from."""
+        ...
+
+    def describe(self) -> dict[str, Any]:
+        """What it does, for ``summary.json`` (key ``tamper``)."""
+        ...
 
 
-def client_seed(seed: int, client: int) -> int:
-    """Every client gets its own seed (environment, sampling, network init)."""
-    return seed * 1000 + client
+class RunResult(NamedTuple):
+    summary: dict[str, Any]
+    """What ``summary.json`` holds."""
+    history: list[dict[str, Any]]
+    """One row per round, what ``metrics.jsonl`` holds."""
 
 
-def build_learners(spec: RunSpec) -> list[Learner]:
+def build_learners(settings: RunSettings, shards: Sequence[Shard]) -> list[Learner]:
     """One learner per shard (all pooled for ``centralized``), each with its own seed and the
     run's common initialisation."""
-    if spec.aggregate is AggregateMode.CENTRALIZED:
-        return [make_learner(spec.env_id, list(spec.shards), spec.learner,
-                             client_seed(spec.seed, 0), init_seed=spec.seed)]
-    return [make_learner(spec.env_id, [s], spec.learner, client_seed(spec.seed, i),
-                         init_seed=spec.seed)
-            for i, s in enumerate(spec.shards)]
+    learner = settings.learner()
+    if settings.aggregate is AggregateMode.CENTRALIZED:
+        return [federated_learner(settings.env, list(shards), learner, settings.seed, 0)]
+    return [federated_learner(settings.env, [s], learner, settings.seed, i)
+            for i, s in enumerate(shards)]
 
 
-def run_round(learners: Sequence[Learner], spec: RunSpec, reference: Groups | None = None,
-              round_: int = 1) -> list[dict[str, float]]:
+def run_round(learners: Sequence[Learner], settings: RunSettings, reference: Groups | None = None,
+              round_: int = 1, tamper: Tamper | None = None) -> list[dict[str, float]]:
     """T local steps on every client, then the mode's aggregation; per-client mean metrics.
 
     ``reference`` is the previous round's global model (None in round 1), against which robust
-    aggregation clips updates. Clients in ``spec.attack.clients`` send poisoned groups, built
-    from their honest update relative to the model they started the round from.
+    aggregation clips updates. ``tamper`` changes its clients' updates before aggregation.
     """
-    names = groups_for_mode(spec.aggregate, learners[0].group_names)
+    names = groups_for_mode(settings.aggregate, learners[0].group_names)
     federated = bool(names) and len(learners) > 1
-    attacked = [i for i in range(len(learners)) if federated and spec.attack.active()
-                and i in spec.attack.clients]
-    start = {i: learners[i].get_groups(names) for i in attacked}
-    sums: list[dict[str, float]] = [{} for _ in learners]
-    for _ in range(spec.local_steps):
-        for i, learner in enumerate(learners):
-            for k, v in learner.local_step().items():
-                sums[i][k] = sums[i].get(k, 0.0) + v / spec.local_steps
+    tampered = sorted(i for i in tamper.clients if federated) if tamper is not None else []
+    start = {i: learners[i].get_groups(names) for i in tampered}
+    means = [run_local_steps(learner, settings.local_steps) for learner in learners]
     if federated:
-        weights = aggregation_weights(spec.weighting, [lr.num_demos for lr in learners])
+        weights = aggregation_weights(settings.weighting, [lr.num_demos for lr in learners])
         updates = [lr.get_groups(names) for lr in learners]
-        for i in attacked:
-            gen = torch.Generator().manual_seed(client_seed(spec.seed, i) * 100_003 + round_)
-            updates[i] = poison(updates[i], start[i], spec.attack, gen)
-        merged = aggregate(updates, weights, names, spec.robust, reference)
+        for i in tampered:
+            assert tamper is not None
+            updates[i] = tamper(i, round_, updates[i], start[i])
+        merged = aggregate(updates, weights, names, settings.robust, reference)
         for learner in learners:
             learner.set_groups(merged)
-    return sums
+    return means
 
 
 class _FiniteDiagnostics:
@@ -104,10 +101,9 @@ class _FiniteDiagnostics:
     likelihood (privileged: the harness sees all shards, also for a centralized learner), and the
     log-policy distance to the soft-optimal policy of theta."""
 
-    def __init__(self, spec: RunSpec) -> None:
-        self.judges = [FiniteLearner(spec.env_id, [s], spec.learner.finite, 0)
-                       for s in spec.shards]
-        self.weights = client_weights(spec.weighting, [j.num_demos for j in self.judges])
+    def __init__(self, settings: RunSettings, shards: Sequence[Shard]) -> None:
+        self.judges = [FiniteLearner(settings.env, [s], settings.finite, 0) for s in shards]
+        self.weights = client_weights(settings.weighting, [j.num_demos for j in self.judges])
 
     def __call__(self, learners: Sequence[Learner]) -> dict[str, float]:
         fl = [lr for lr in learners if isinstance(lr, FiniteLearner)]
@@ -123,51 +119,44 @@ class _FiniteDiagnostics:
                                                           for lr in fl]))}
 
 
-def simulate(spec: RunSpec, out: Path | None = None, progress: bool = True,
-             on_round: Callable[[dict[str, Any]], None] | None = None,
-             plot: bool = True) -> dict[str, Any]:
-    """Run the federation; write metrics.jsonl, summary.json, reward and (``plot``) the
-    convergence plot under ``out``."""
+def _check_tamper(tamper: Tamper, settings: RunSettings, learners: Sequence[Learner]) -> None:
+    if not groups_for_mode(settings.aggregate, learners[0].group_names) or len(learners) < 2:
+        raise ConfigError(f"tampering changes aggregated updates; aggregate="
+                          f"{settings.aggregate.value} with {len(learners)} learner(s) aggregates none")
+    bad = [i for i in tamper.clients if not 0 <= i < len(learners)]
+    if bad:
+        raise ConfigError(f"tampered clients {sorted(tamper.clients)}: the run has clients "
+                          f"0..{len(learners) - 1}")
+
+
+def simulate(settings: RunSettings, shards: Sequence[Shard], out: Path | None = None,
+             progress: bool = True, on_round: Callable[[dict[str, Any]], None] | None = None,
+             tamper: Tamper | None = None) -> RunResult:
+    """Run the federation; with ``out``, write metrics.jsonl (a line per round, as it ends),
+    summary.json and the learned reward(s) there. Returns the summary and the rows."""
     t0 = time.perf_counter()
-    learners = build_learners(spec)
-    if spec.attack.active():
-        if not groups_for_mode(spec.aggregate, learners[0].group_names) or len(learners) < 2:
-            raise ConfigError(f"an attack poisons aggregated updates; aggregate={spec.aggregate.value} "
-                             f"with {len(learners)} learner(s) aggregates none")
-        if max(spec.attack.clients) >= len(learners) or min(spec.attack.clients) < 0:
-            raise ConfigError(f"attack.clients {list(spec.attack.clients)}: the run has clients "
-                             f"0..{len(learners) - 1}")
+    learners = build_learners(settings, shards)
+    if tamper is not None:
+        _check_tamper(tamper, settings, learners)
     random_return = learners[0].random_return()
-    diagnostics = _FiniteDiagnostics(spec) if isinstance(learners[0], FiniteLearner) else None
+    diagnostics = (_FiniteDiagnostics(settings, shards) if isinstance(learners[0], FiniteLearner)
+                   else None)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "metrics.jsonl").write_text("")
     history: list[dict[str, Any]] = []
-    last_eval: list[float] = []
-    bar = tqdm(range(spec.rounds), desc=f"{spec.aggregate.value} {spec.env_id}",
+    bar = tqdm(range(settings.rounds), desc=f"{settings.aggregate.value} {settings.env}",
                disable=not progress, unit="round")
-    names = groups_for_mode(spec.aggregate, learners[0].group_names)
+    names = groups_for_mode(settings.aggregate, learners[0].group_names)
     reference: Groups | None = None
     for m in bar:
-        train = run_round(learners, spec, reference, m + 1)
+        r = m + 1
+        training = run_round(learners, settings, reference, r, tamper)
         if names and len(learners) > 1:
             reference = learners[0].get_groups(names)  # the global model every client now holds
-        row: dict[str, Any] = {"round": m + 1, "local_steps_done": (m + 1) * spec.local_steps}
-        evaluate = (m + 1) % spec.eval_every == 0 or m + 1 == spec.rounds
-        clients = []
-        for i, (learner, tm) in enumerate(zip(learners, train, strict=True)):
-            entry: dict[str, Any] = {"client": i, **tm}
-            if evaluate:
-                entry.update(learner.evaluate())
-            clients.append(entry)
-        row["clients"] = clients
-        for key in ("irl/reward_gap", "irl/reward_loss", "irl/grad_norm"):
-            values = [c[key] for c in clients if key in c]
-            if values:  # a baseline may not have the quantity (BC has no reward)
-                row[f"{key}_mean"] = float(np.mean(values))
-        if evaluate:
-            last_eval = [c["eval/true_return"] for c in clients]
-            row["true_return_mean"] = float(np.mean(last_eval))
+        row = round_row(r, settings.local_steps, dict(enumerate(training)))
+        if r % settings.eval_every == 0 or r == settings.rounds:
+            add_evaluations(row, {i: lr.evaluate() for i, lr in enumerate(learners)})
             if diagnostics is not None:
                 row.update(diagnostics(learners))
         row["wall_seconds"] = time.perf_counter() - t0
@@ -179,34 +168,19 @@ def simulate(spec: RunSpec, out: Path | None = None, progress: bool = True,
             on_round(row)
         if "true_return_mean" in row:
             bar.set_postfix(true_return=f"{row['true_return_mean']:.4g}")
-    summary: dict[str, Any] = {
-        "env": spec.env_id,
-        "aggregate": spec.aggregate.value,
-        "weighting": spec.weighting.value,
-        "method": spec.learner.irl.method,
-        "robust": spec.robust.model_dump(mode="json"),
-        "rounds": spec.rounds,
-        "local_steps": spec.local_steps,
-        "seed": spec.seed,
-        "clients": len(spec.shards),
-        "true_return_mean": float(np.mean(last_eval)),
-        "true_return_per_client": last_eval,
-        "expert_return_per_client": [s.meta.get("mean_return") for s in spec.shards],
-        "random_return": random_return,
-        "env_steps": int(sum(getattr(lr, "env_steps", 0) for lr in learners)),
-        "wall_seconds": time.perf_counter() - t0,
-    }
-    if spec.attack.active():  # an experiment only (the server has no attacks)
-        summary["attack"] = spec.attack.model_dump(mode="json")
+    summary = run_summary(settings, clients=len(shards), learners=range(len(learners)),
+                          history=history,
+                          expert_returns=[s.meta.get("mean_return") for s in shards],
+                          random_return=random_return,
+                          env_steps=sum(lr.env_steps for lr in learners),
+                          wall_seconds=time.perf_counter() - t0)
+    if tamper is not None:
+        summary["tamper"] = tamper.describe()
     if out is not None:
         save_tensors(out / "reward.safetensors", learners[0].reward_state(),
-                     {"env_id": spec.env_id, "aggregate": spec.aggregate.value})
+                     {"env_id": settings.env, "aggregate": settings.aggregate.value})
         for i, learner in enumerate(learners[1:], start=1):
-            if spec.aggregate not in (AggregateMode.DUAL, AggregateMode.REWARD_ONLY):
+            if settings.aggregate not in (AggregateMode.DUAL, AggregateMode.REWARD_ONLY):
                 save_tensors(out / f"reward_client{i}.safetensors", learner.reward_state())
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        if plot:
-            from fmlirl.irl.plots import convergence_plot
-
-            convergence_plot(history, summary, out / "convergence.png")
-    return summary
+    return RunResult(summary, history)

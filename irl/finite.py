@@ -56,6 +56,7 @@ class FiniteLearner:
         self.theta = np.zeros(self.phi.shape[2])
         self.q = np.zeros((self.mdp.n_states, self.mdp.n_actions))
         self.steps = 0  # local steps taken so far, the mT + k of the step-size schedule
+        self.env_steps = 0  # the model is known: learning takes no environment steps
 
     @property
     def policy(self) -> np.ndarray:
@@ -90,6 +91,13 @@ class FiniteLearner:
         return {"irl/grad_norm": float(np.linalg.norm(g)), "irl/reward_gap": gap,
                 "irl/step_size": alpha, "irl/reward_loss": -gap}
 
+    def train_policy(self, steps: int) -> None:
+        """``steps`` sweeps of soft policy iteration under the current reward, eq. (7)-(9)
+        (evaluate the Boltzmann policy of q, take its Q), with no reward step."""
+        r = self.reward()
+        for _ in range(steps):
+            self.q = soft.soft_policy_evaluation(self.mdp.P, r, self.policy, self.gamma)
+
     def get_groups(self, names: Sequence[str] | None = None) -> Groups:
         groups = {"reward": {"theta": torch.from_numpy(self.theta.copy())},
                   "critic": {"q": torch.from_numpy(self.q.copy())}}
@@ -104,7 +112,7 @@ class FiniteLearner:
     def soft_optimal_policy(self, theta: np.ndarray | None = None) -> np.ndarray:
         """pi_theta: the Boltzmann policy of the soft-optimal Q* under r(theta)."""
         return soft.boltzmann_policy(
-            soft.soft_value_iteration(self.mdp.P, self.reward(theta), self.gamma, q0=self.q))
+            soft.soft_optimal_q(self.mdp.P, self.reward(theta), self.gamma, q0=self.q))
 
     def likelihood_gradient(self, theta: np.ndarray,
                             policy: np.ndarray | None = None) -> np.ndarray:
@@ -118,7 +126,7 @@ class FiniteLearner:
 
     def log_policy_distance(self) -> float:
         """||log pi - log pi_theta||_inf against the soft-optimal policy of theta (Theorem 1 (i))."""
-        q_star = soft.soft_value_iteration(self.mdp.P, self.reward(), self.gamma, q0=self.q)
+        q_star = soft.soft_optimal_q(self.mdp.P, self.reward(), self.gamma, q0=self.q)
         return float(np.max(np.abs(soft.log_boltzmann_policy(self.q)
                                    - soft.log_boltzmann_policy(q_star))))
 

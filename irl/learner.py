@@ -20,8 +20,8 @@ What a synchronisation does (``set_groups``), in one place:
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import TYPE_CHECKING, Protocol
+from collections.abc import Callable, Sequence
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -30,17 +30,26 @@ from fmlirl.common.aggregation import Groups
 from fmlirl.common.shards import Shard, SpaceSpec
 from fmlirl.irl.config import LearnerConfig
 
-if TYPE_CHECKING:
-    from fmlirl.common.wire import GroupsSpec
-
 
 class Learner(Protocol):
     group_names: tuple[str, ...]
+    """The parameter groups this learner has (a subset of reward, critic, actor)."""
     num_demos: int
+    """Demonstrations it holds (the ``demos`` weighting)."""
     steps: int
+    """Local steps done."""
+    env_steps: int
+    """Learning environment steps spent so far (evaluation episodes are not counted; 0 on a
+    finite MDP, whose model is known)."""
 
     def local_step(self) -> dict[str, float]:
         """Run one local bi-level step; return its metrics (keys prefixed ``irl/``, ``sac/``)."""
+        ...
+
+    def train_policy(self, steps: int) -> None:
+        """``steps`` steps of the lower level alone, under the current reward (no reward step):
+        SAC environment steps, each with its updates (continuous); soft policy iteration sweeps,
+        eq. (7)-(9) (finite MDP); gradient steps (BC, which has no reward)."""
         ...
 
     def get_groups(self, names: Sequence[str] | None = None) -> Groups:
@@ -125,21 +134,27 @@ def make_learner(env_id: str, shards: Sequence[Shard], config: LearnerConfig,
     return FIRLLearner(env_id, shards, config, seed, init_seed=init_seed)
 
 
-def learner_spec(env_id: str, config: LearnerConfig) -> GroupsSpec:
-    """What every client's groups look like for ``env_id`` and ``config``: group -> tensor name ->
-    (dtype, shape), from a learner built on a one-trajectory placeholder shard (shapes depend on
-    the spaces and the settings, never on the demonstrations). The server checks every update
-    against it, so no client, the first one included, can impose other shapes on a run."""
-    from fmlirl.common.wire import group_spec
+def client_seed(seed: int, client: int) -> int:
+    """Every client gets its own seed (environment, sampling, network init)."""
+    return seed * 1000 + client
 
-    space = space_spec(env_id)
-    if space.kind == "finite":
-        obs = np.zeros((1, 2), dtype=np.int64)
-        act = np.zeros((1, 2), dtype=np.int64)
-    else:
-        obs = np.zeros((1, 2, space.obs_dim), dtype=np.float32)
-        act = np.zeros((1, 2, space.act_dim), dtype=np.float32)
-    placeholder = Shard(obs, act, np.array([2], dtype=np.int64), {"env_id": env_id},
-                        path="<placeholder>")
-    learner = make_learner(env_id, [placeholder], config, seed=0)
-    return group_spec(learner.get_groups(getattr(learner, "group_names", None)))
+
+def federated_learner(env_id: str, shards: Sequence[Shard], config: LearnerConfig, run_seed: int,
+                      index: int) -> Learner:
+    """Client ``index``'s learner in a run seeded ``run_seed``: its own seed for environments
+    and sampling, the run's common initialisation. The in-process simulation and the client
+    daemon both build their learners here, so client i is the same learner in either."""
+    return make_learner(env_id, shards, config, client_seed(run_seed, index), init_seed=run_seed)
+
+
+def run_local_steps(learner: Learner, steps: int,
+                    after_step: Callable[[int], None] | None = None) -> dict[str, float]:
+    """T local steps (Algorithm 1, lines 6-14 of a round); returns the mean of each metric over
+    them, what a client reports for the round. ``after_step(k)`` runs after step k = 1..T."""
+    sums: dict[str, float] = {}
+    for k in range(steps):
+        for key, v in learner.local_step().items():
+            sums[key] = sums.get(key, 0.0) + v / steps
+        if after_step is not None:
+            after_step(k + 1)
+    return sums

@@ -41,7 +41,9 @@ class SACConfig(BaseModel):
     tau: float = Field(0.005, gt=0, le=1, description="polyak rate: target <- (1-tau) target + tau online")
     batch_size: int = Field(100, ge=1, description="transitions per gradient update")
     buffer_size: int = Field(1_000_000, ge=1, description="replay buffer capacity (transitions)")
-    start_steps: int = Field(1000, ge=0, description="uniform-random env steps before learning starts")
+    start_steps: int = Field(1000, ge=0, description="env steps with uniform-random actions and no "
+                             "updates before learning starts; an IRL learner counts all its learning "
+                             "env steps, its agent trajectories' included")
     updates_per_step: int = Field(1, ge=1, description="gradient updates per env step after start_steps")
 
     @field_validator("hidden")
@@ -117,7 +119,7 @@ class Actor(nn.Module):
         self.body = nn.ModuleList(self._linears)  # registers the layers; _linears is a typed view
         self.head = nn.Linear(widths[-1], 2 * act_dim)
 
-    def _mean_log_std(self, obs: Tensor) -> tuple[Tensor, Tensor]:
+    def mean_log_std(self, obs: Tensor) -> tuple[Tensor, Tensor]:
         h = obs
         for layer in self._linears:  # F.linear skips nn.Module.__call__ overhead
             h = F.linear(h, layer.weight, layer.bias).relu_()  # addmm backward needs no output
@@ -126,12 +128,12 @@ class Actor(nn.Module):
 
     def mean_action(self, obs: Tensor) -> Tensor:
         """The deterministic action tanh(mean)."""
-        return torch.tanh(self._mean_log_std(obs)[0])
+        return torch.tanh(self.mean_log_std(obs)[0])
 
     def forward(self, obs: Tensor, noise: Tensor) -> tuple[Tensor, Tensor]:
         """Reparameterised sample tanh(mean + std * noise) and its log-probability (shape (B,)).
         `SAC.update` computes the same sample and log-probability with its own kernels."""
-        mean, log_std = self._mean_log_std(obs)
+        mean, log_std = self.mean_log_std(obs)
         log_std = log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
         u = torch.addcmul(mean, log_std.exp(), noise)
         # log p(a) = log N(u) - log(1 - tanh(u)^2), with log N(u) = -noise^2/2 - log_std - log(2pi)/2

@@ -43,15 +43,16 @@ def soft_policy_evaluation(
     return r + gamma * P @ V
 
 
-def soft_value_iteration(
+def soft_optimal_q(
     P: np.ndarray, r: np.ndarray, gamma: float, tol: float = 1e-10, max_iter: int = 1000,
     q0: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Soft-optimal Q*, the fixed point of Q = r + gamma P log sum_a exp Q.
+    """Soft-optimal Q*, the fixed point of Q = r + gamma P log sum_a exp Q (soft value iteration's).
 
-    Computed by soft policy iteration (exact evaluation (8), Boltzmann improvement (9)), which
-    reaches the same fixed point as the gamma-contraction of value iteration in a handful of
-    iterations instead of thousands. ``q0`` warm-starts it.
+    Computed by soft POLICY iteration, not value iteration: exact evaluation (8) of the
+    Boltzmann policy (9) of the current Q, repeated; it reaches the same fixed point as value
+    iteration's gamma-contraction in a handful of iterations instead of thousands. ``q0``
+    warm-starts it.
     """
     Q = np.zeros_like(r) if q0 is None else q0
     for _ in range(max_iter):

@@ -27,7 +27,7 @@ from fmlirl.common.aggregation import (
     groups_for_mode,
 )
 from fmlirl.common.logs import get_logger
-from fmlirl.common.shards import SpaceSpec
+from fmlirl.common.shards import Shard, SpaceSpec
 from fmlirl.common.wire import (
     PROTOCOL_VERSION,
     GroupsSpec,
@@ -35,9 +35,11 @@ from fmlirl.common.wire import (
     WireError,
     WireLimits,
     chunk_payload,
+    group_spec,
     serialize_groups,
 )
-from fmlirl.irl.learner import learner_spec
+from fmlirl.irl.config import LearnerConfig
+from fmlirl.irl.learner import make_learner, space_spec
 from fmlirl.proto.v1 import federation_pb2 as pb
 from fmlirl.server.checkpoint import ClientEntry, RunState, load_checkpoint, save_checkpoint
 from fmlirl.server.report import finalize_row, round_row, summary_of
@@ -49,10 +51,28 @@ from fmlirl.server.rounds import (
     RoundView,
     check_metrics,
 )
-from fmlirl.server.settings import ServerSettings, learner_config, run_identity
+from fmlirl.server.settings import ServerSettings, run_identity
 
-__all__ = ["Code", "Coordinator", "JoinResult", "RefusedError"]
+__all__ = ["Code", "Coordinator", "JoinResult", "RefusedError", "expected_groups"]
 log = get_logger("fmlirl.server")
+
+
+def expected_groups(env_id: str, config: LearnerConfig) -> GroupsSpec:
+    """What every client's groups look like for ``env_id`` and ``config``: group -> tensor name ->
+    (dtype, shape), from a learner built on a one-trajectory placeholder shard (shapes depend on
+    the spaces and the settings, never on the demonstrations). The server checks every update
+    against it, so no client, the first one included, can impose other shapes on a run."""
+    space = space_spec(env_id)
+    if space.kind == "finite":
+        obs = np.zeros((1, 2), dtype=np.int64)
+        act = np.zeros((1, 2), dtype=np.int64)
+    else:
+        obs = np.zeros((1, 2, space.obs_dim), dtype=np.float32)
+        act = np.zeros((1, 2, space.act_dim), dtype=np.float32)
+    placeholder = Shard(obs, act, np.array([2], dtype=np.int64), {"env_id": env_id},
+                        path="<placeholder>")
+    learner = make_learner(env_id, [placeholder], config, seed=0)
+    return group_spec(learner.get_groups(learner.group_names))
 
 
 @dataclass
@@ -85,7 +105,7 @@ class Coordinator:
         self.limits = limits or WireLimits()
         # What every update must look like comes from the learner the settings describe, not
         # from the first update that arrives (which could otherwise impose its shapes on a run).
-        self.spec = learner_spec(settings.env, learner_config(settings))
+        self.spec = expected_groups(settings.env, settings.learner())
         self.names = groups_for_mode(settings.aggregate, tuple(self.spec))
         self.run_dir = Path(settings.run_dir)
         self.cond = threading.Condition()

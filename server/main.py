@@ -1,8 +1,8 @@
 """``fml-server``: serve one federated run until it is finished, resuming from RUN_DIR if present.
 
     fml-server --credentials-dir DIR/server [--config run.toml] [--port 0] [--env ENV]
-               [--rounds M] [--local-steps T] [--aggregate dual|q_only|reward_only|none]
-               [--min-clients N] [--run-dir DIR]
+               [--preset cpu|paper|none] [--rounds M] [--local-steps T]
+               [--aggregate dual|q_only|reward_only|none] [--min-clients N] [--run-dir DIR]
                [--sac.* / --irl.* / --finite.* learner settings, as in fml simulate]
 
 Transport and admission (docs/security.md): TLS with the certificate in ``--credentials-dir``
@@ -30,7 +30,10 @@ LINGER_S = 1.0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="fml-server", description="F-ML-IRL federation server")
+    from fmlirl.irl.presets import epilog
+
+    parser = argparse.ArgumentParser(prog="fml-server", description="F-ML-IRL federation server",
+                                     epilog=epilog(), formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", help="TOML file with the same keys as the flags")
     add_flags(parser, ServerSettings)
     return parser
@@ -41,12 +44,11 @@ def serve(settings: ServerSettings) -> int:
     import torch
 
     from fmlirl.common.aggregation import AggregateMode
+    from fmlirl.common.files import write_atomic
     from fmlirl.irl.learner import space_spec
     from fmlirl.server.auth import resolve_security
-    from fmlirl.server.checkpoint import write_atomic
     from fmlirl.server.coordinator import Coordinator
     from fmlirl.server.service import start_server
-    from fmlirl.server.settings import learner_json
 
     torch.set_num_threads(settings.threads)
     if settings.aggregate is AggregateMode.CENTRALIZED:
@@ -65,7 +67,7 @@ def serve(settings: ServerSettings) -> int:
     if coordinator.state.finished:
         print(f"fml-server: the run in {settings.run_dir} is already finished")
         return 0
-    server, port, _ = start_server(coordinator, learner_json(settings), settings.host, settings.port,
+    server, port, _ = start_server(coordinator, settings.learner_json(), settings.host, settings.port,
                                    settings.grpc_workers, security)
     try:
         run_dir = Path(settings.run_dir)

@@ -1,4 +1,4 @@
-"""Settings of ``fml-server``: the run's shape, the network, and the learner sections."""
+"""Settings of ``fml-server``: the run (as in ``fml simulate``), the network and the files."""
 
 from __future__ import annotations
 
@@ -6,27 +6,16 @@ from typing import Any
 
 from pydantic import Field, model_validator
 
-from fmlirl.common.aggregation import AggregateMode, RobustConfig, Weighting
 from fmlirl.common.wire import DEFAULT_CHUNK_SIZE
-from fmlirl.irl.config import LearnerConfig
-
-DEFAULT_ENV = "fmlirl/Gridworld-v0"
+from fmlirl.irl.config import RunSettings
 
 
-class ServerSettings(LearnerConfig):
-    """A networked run of Algorithm 1; the learner sections mean what they mean in ``fml simulate``."""
+class ServerSettings(RunSettings):
+    """A networked run of Algorithm 1; the run and learner fields mean what they mean in
+    ``fml simulate`` (the same :class:`~fmlirl.irl.config.RunSettings`, presets included)."""
 
     host: str = Field("127.0.0.1", description="address to listen on")
     port: int = Field(0, ge=0, le=65535, description="port; 0 = the OS picks (written to RUN_DIR/port)")
-    env: str = Field(DEFAULT_ENV, description="environment id every client's shard must match")
-    rounds: int = Field(40, ge=1, description="communication rounds M")
-    local_steps: int = Field(5, ge=1, description="local steps T between aggregations")
-    aggregate: AggregateMode = Field(AggregateMode.DUAL, description="which groups are averaged "
-                                     "(centralized is not a federation and is refused)")
-    weighting: Weighting = Field(Weighting.UNIFORM, description="client weights: uniform (1/N) "
-                                 "or by demonstration count, re-normalised over the arrived updates")
-    robust: RobustConfig = Field(RobustConfig(), description="robust aggregation per group "
-                                 "(median, trimmed mean, update clipping); default: the mean")
     min_clients: int = Field(1, ge=1, description="joined clients needed before a round opens")
     clients_per_round: int = Field(0, ge=0, description="clients sampled per round; 0 = all joined")
     round_deadline_s: float = Field(600.0, gt=0, description="a round closes this long after it "
@@ -38,10 +27,7 @@ class ServerSettings(LearnerConfig):
     heartbeat_interval_s: float = Field(10.0, gt=0, description="heartbeat interval asked of clients")
     chunk_size: int = Field(DEFAULT_CHUNK_SIZE, ge=1024, le=4 * DEFAULT_CHUNK_SIZE,
                             description="bytes per payload chunk")
-    eval_every: int = Field(1, ge=1, description="clients evaluate every this many rounds (and "
-                            "after the last)")
     run_dir: str = Field("runs/server", description="checkpoints, metrics.jsonl, summary.json")
-    seed: int = Field(0, description="run seed; client i uses seed*1000+i")
     threads: int = Field(1, ge=1, description="torch intra-op threads")
     grpc_workers: int = Field(64, ge=4, description="gRPC handler threads; every waiting client "
                               "holds one during its long poll (at most 10 s)")
@@ -78,18 +64,9 @@ CLIENT_LONG_POLL_S = 5.0
 
 
 def run_identity(s: ServerSettings) -> dict[str, Any]:
-    """What must not change when a run is resumed."""
+    """What must not change when a run is resumed (the preset only matters through the values
+    it gave, which are all here)."""
     return {"env": s.env, "rounds": s.rounds, "local_steps": s.local_steps,
             "aggregate": s.aggregate.value, "weighting": s.weighting.value,
             "robust": s.robust.model_dump_json(), "seed": s.seed,
-            "learner": learner_json(s)}
-
-
-def learner_config(s: ServerSettings) -> LearnerConfig:
-    """The LearnerConfig sections of ``s``: what every client's learner is built from."""
-    return LearnerConfig.model_validate(s.model_dump(include=set(LearnerConfig.model_fields)))
-
-
-def learner_json(s: ServerSettings) -> str:
-    """The LearnerConfig sections of ``s`` as JSON, sent to every client."""
-    return learner_config(s).model_dump_json()
+            "learner": s.learner_json()}

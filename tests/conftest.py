@@ -1,14 +1,27 @@
-"""Shared fixtures: single-threaded torch, the bundled shards."""
+"""Shared fixtures: single-threaded torch, the repository, the bundled shards, a local cluster.
+
+The tests mirror the package (``tests/irl``, ``tests/common``, ``tests/server``,
+``tests/client``, ``tests/bench``, ``tests/cli``, ``tests/deploy``; ``test_layering.py``
+checks the whole package). No test module imports another: what several share is a fixture
+here or in a directory's own ``conftest.py``.
+"""
 
 from __future__ import annotations
 
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-DATA = ROOT / "data"
+from fmlirl.common.shards import bundled_shards
 
 
 @pytest.fixture(autouse=True, scope="session")
@@ -16,9 +29,115 @@ def _single_thread() -> None:
     torch.set_num_threads(1)
 
 
-def bundled(env_id: str) -> list[Path]:
-    from fmlirl.common.shards import bundled_shards
+@pytest.fixture(scope="session")
+def repo() -> Path:
+    """The repository checkout the tests run from."""
+    return Path(__file__).resolve().parents[1]
 
-    paths = bundled_shards(env_id)
-    assert paths, f"no bundled shards for {env_id}"
-    return paths
+
+@pytest.fixture(scope="session")
+def bundled() -> Callable[[str], list[Path]]:
+    """``bundled(env_id)``: the env's bundled shards (3 levels, best first)."""
+    def shards(env_id: str) -> list[Path]:
+        paths = bundled_shards(env_id)
+        assert len(paths) == 3, f"expected 3 bundled shards for {env_id}, found {paths}"
+        return paths
+
+    return shards
+
+
+def process_env() -> dict[str, str]:
+    """The environment of a spawned server or client: no FMLIRL_* settings leak in, one thread."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("FMLIRL_")}
+    return {**env, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+
+
+class Cluster:
+    """``fml-server`` and ``fml-client`` processes of one test, on localhost with the deployed
+    security (mutual TLS, a token per client); every process is killed when the test ends."""
+
+    def __init__(self, tmp: Path, clients: int = 3) -> None:
+        from fmlirl.common.credentials import init_deployment
+
+        self.tmp = tmp
+        self.procs: list[subprocess.Popen[bytes]] = []
+        self.env = process_env()
+        self.creds = tmp / "credentials"
+        init_deployment(self.creds, [f"client{i}" for i in range(clients)], ["127.0.0.1"])
+
+    def _spawn(self, args: Sequence[str], name: str) -> subprocess.Popen[bytes]:
+        with (self.tmp / f"{name}.out").open("ab") as out, (self.tmp / f"{name}.err").open("ab") as err:
+            p = subprocess.Popen([sys.executable, "-m", *args], stdout=out, stderr=err, env=self.env,
+                                 cwd=self.tmp)
+        self.procs.append(p)
+        return p
+
+    def server(self, run_dir: Path, flags: Sequence[str], port: int = 0,
+               timeout_s: float = 30) -> tuple[subprocess.Popen[bytes], int]:
+        """Start ``fml-server`` on ``run_dir``; wait until it listens; (process, port)."""
+        (run_dir / "port").unlink(missing_ok=True)
+        p = self._spawn(["fmlirl.server.main", "--run-dir", str(run_dir), "--port", str(port),
+                         "--credentials-dir", str(self.creds / "server"), *flags], "server")
+        end = time.monotonic() + timeout_s
+        while not (run_dir / "port").is_file():
+            assert p.poll() is None, self.log("server")
+            assert time.monotonic() < end, "server did not start"
+            time.sleep(0.05)
+        return p, int((run_dir / "port").read_text())
+
+    def client(self, shard: Path, port: int, index: int, name: str | None = None,
+               seed: int | None = None) -> subprocess.Popen[bytes]:
+        """Start ``fml-client`` ``client{index}`` on ``shard``."""
+        extra = [] if seed is None else ["--seed", str(seed)]
+        return self._spawn(["fmlirl.client.main", "--data", str(shard), "--server",
+                            f"127.0.0.1:{port}", "--index", str(index), "--client-id",
+                            f"client{index}", "--credentials", str(self.creds / f"client{index}"),
+                            "--give-up-s", "60", *extra], name or f"client{index}")
+
+    def run(self, env_id: str, shards: Sequence[Path], flags: Sequence[str], timeout_s: float = 60,
+            seed: int = 0) -> Path:
+        """One whole networked run, one client per shard; returns its run directory."""
+        run_dir = self.tmp / "run"
+        run_dir.mkdir()
+        server, port = self.server(run_dir, ["--env", env_id, "--min-clients", str(len(shards)),
+                                             "--seed", str(seed), "--final-grace-s", "20", *flags])
+        clients = [self.client(s, port, i, seed=seed) for i, s in enumerate(shards)]
+        codes = self.wait_all([*clients, server], timeout_s)
+        names = ["server", *(f"client{i}" for i in range(len(shards)))]
+        assert codes == [0] * (len(shards) + 1), "\n".join(self.log(n) for n in names)
+        return run_dir
+
+    def log(self, name: str, tail: int | None = 3000) -> str:
+        """A process's stderr: its last ``tail`` characters (for failure messages), or all."""
+        path = self.tmp / f"{name}.err"
+        text = path.read_text() if path.is_file() else ""
+        return text if tail is None else text[-tail:]
+
+    def wait_all(self, procs: Sequence[subprocess.Popen[bytes]], timeout_s: float) -> list[int]:
+        end = time.monotonic() + timeout_s
+        return [p.wait(timeout=max(0.1, end - time.monotonic())) for p in procs]
+
+    def kill_all(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGKILL)
+                p.wait(timeout=10)
+
+
+@pytest.fixture
+def cluster(tmp_path: Path) -> Iterator[Cluster]:
+    """A :class:`Cluster` in the test's temporary directory."""
+    c = Cluster(tmp_path)
+    try:
+        yield c
+    finally:
+        c.kill_all()
+
+
+@pytest.fixture(scope="session")
+def read_rows() -> Callable[[Path], list[dict[str, Any]]]:
+    """``read_rows(run_dir)``: the rows of a run's metrics.jsonl."""
+    def rows(run_dir: Path) -> list[dict[str, Any]]:
+        return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+    return rows

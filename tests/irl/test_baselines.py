@@ -14,7 +14,7 @@ import torch.nn.functional as F
 from pydantic import ValidationError
 
 from fmlirl.common.aggregation import AggregateMode
-from fmlirl.common.shards import Shard, load_shard
+from fmlirl.common.shards import Shard, bundled_shards, load_shard
 from fmlirl.irl.baselines import (
     BCLearner,
     Discriminator,
@@ -26,12 +26,11 @@ from fmlirl.irl.baselines import (
     firl_surrogate,
     tanh_gaussian_log_prob,
 )
-from fmlirl.irl.config import ContinuousConfig, LearnerConfig
+from fmlirl.irl.config import ContinuousConfig, LearnerConfig, RunSettings
 from fmlirl.irl.continuous import ContinuousLearner
-from fmlirl.irl.federation import RunSpec, simulate
+from fmlirl.irl.federation import simulate
 from fmlirl.irl.learner import make_learner
 from fmlirl.irl.sac import Actor, SACConfig
-from tests.conftest import bundled
 
 ENV = "Pendulum-v1"
 TINY_IRL = {"env_steps": 120, "agent_trajectories": 2, "eval_episodes": 1, "horizon": 50}
@@ -45,7 +44,7 @@ def tiny(method: str, **irl: object) -> LearnerConfig:
 
 @pytest.fixture(scope="module")
 def expert() -> Shard:
-    return load_shard(bundled(ENV)[0])  # 0_expert.npz: 5 trajectories of 200 steps, return -143
+    return load_shard(bundled_shards(ENV)[0])  # 0_expert.npz: 5 trajectories of 200 steps, return -143
 
 
 # -- losses, by hand -----------------------------------------------------------------------------
@@ -166,7 +165,7 @@ def test_method_dispatch_and_config_validation(expert: Shard) -> None:
 def test_mlirl_numbers_unchanged(expert: Shard) -> None:
     """Produced by the code BEFORE the baselines were added (/tmp script, same settings):
     ContinuousLearner(ENV, [0_expert.npz], TINY, seed=3, init_seed=1), two local steps; TINY is
-    tests/test_continuous.py's. The hooks must leave ML-IRL bit-for-bit as it was (checked
+    tests/irl/test_continuous.py's. The hooks must leave ML-IRL bit-for-bit as it was (checked
     identical on the development machine; the tolerance only allows for other CPUs' kernels)."""
     cfg = LearnerConfig(irl=ContinuousConfig.model_validate(TINY_IRL), sac=TINY_SAC)
     lr = make_learner(ENV, [expert], cfg, seed=3, init_seed=1)
@@ -212,11 +211,11 @@ def test_gail_reward_is_its_discriminator(expert: Shard) -> None:
     torch.testing.assert_close(groups["reward"]["obs_mean"], a.expert_states.mean(0))
     s = a.expert_states[:7]
     with torch.no_grad():
-        r = a._relabel(s, torch.zeros(7, 1))
+        r = a.policy_reward(s, torch.zeros(7, 1))
         assert torch.allclose(r, 0.2 * F.logsigmoid(a.discriminator(s)))
         assert (r <= 0).all()
         b.set_groups(groups)
-        torch.testing.assert_close(b._relabel(s, torch.zeros(7, 1)), r, rtol=0, atol=0)
+        torch.testing.assert_close(b.policy_reward(s, torch.zeros(7, 1)), r, rtol=0, atol=0)
     torch.testing.assert_close(b.reward_state()["last.bias"], groups["reward"]["last.bias"])
 
 
@@ -241,10 +240,10 @@ def test_bc_beats_random_on_the_expert_shard(expert: Shard) -> None:
 
 @pytest.mark.parametrize("method", ["gail", "bc"])
 def test_simulate_runs_a_baseline_without_communication(tmp_path: Path, method: str) -> None:
-    shards = [load_shard(p) for p in bundled(ENV)[:2]]
+    shards = [load_shard(p) for p in bundled_shards(ENV)[:2]]
     cfg = tiny(method, disc_steps=5, disc_batch=64, bc_steps=5)
-    summary = simulate(RunSpec(ENV, shards, 1, 2, AggregateMode.NONE, learner=cfg),
-                       tmp_path / "run", progress=False)
+    settings = RunSettings.of(cfg, env=ENV, rounds=1, local_steps=2, aggregate=AggregateMode.NONE)
+    summary = simulate(settings, shards, tmp_path / "run", progress=False).summary
     assert len(summary["true_return_per_client"]) == 2
     assert summary["env_steps"] == (0 if method == "bc" else 2 * 2 * (120 + 2 * 50))
     assert (tmp_path / "run" / "reward.safetensors").is_file()
@@ -266,10 +265,10 @@ def test_firl_reward_step_favours_the_expert_like_trajectory(expert: Shard, meth
 
     def gap() -> float:
         with torch.no_grad():
-            r = lr.reward_net(lr._reward_input(a_obs, a_act)).sum(1)
+            r = lr.reward_net(lr.reward_input(a_obs, a_act)).sum(1)
         return float(r[0] - r[1])
 
     before = gap()
-    m = lr._reward_update(a_obs, a_act, a_mask)
+    m = lr.reward_step(a_obs, a_act, a_mask)
     assert m["irl/disc_accuracy"] > 0.6
     assert gap() > before

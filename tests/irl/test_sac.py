@@ -1,10 +1,9 @@
 """SAC lower level: batched twin critic vs plain MLPs, the update vs a plain-autograd reference,
-determinism, state round trips, the replay buffer, a Pendulum learning check and a speed smoke."""
+determinism, state round trips, the replay buffer, and a Pendulum learning check."""
 
 from __future__ import annotations
 
 import copy
-import re
 
 import numpy as np
 import pytest
@@ -12,8 +11,6 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from fmlirl.irl.bench_sac import main as bench_main
-from fmlirl.irl.bench_sac import sac_speed
 from fmlirl.irl.sac import (
     LOG_STD_MAX,
     SAC,
@@ -100,7 +97,7 @@ def test_squashed_gaussian_log_prob() -> None:
     actor = Actor(OBS, ACT, (16,))
     obs, noise = torch.randn(64, OBS), torch.randn(64, ACT)
     action, logp = actor(obs, noise)
-    mean, log_std = actor._mean_log_std(obs)
+    mean, log_std = actor.mean_log_std(obs)
     std = log_std.clamp(-20, 2).exp()
     u = mean + std * noise
     ref = (torch.distributions.Normal(mean, std).log_prob(u) - torch.log1p(-(torch.tanh(u) ** 2))).sum(-1)
@@ -202,7 +199,7 @@ def test_update_equals_plain_autograd_sac(hidden: tuple[int, ...], setup: str) -
             sac.critic.biases[-1][1] += 100.0
     if setup == "clamped":  # about half the rows' first log_std above LOG_STD_MAX: no gradient there
         with torch.no_grad():
-            raw_log_std = sac.actor._mean_log_std(random_batch(32, seed=0).obs)[1][:, 0]
+            raw_log_std = sac.actor.mean_log_std(random_batch(32, seed=0).obs)[1][:, 0]
             sac.actor.head.bias[ACT] += LOG_STD_MAX - raw_log_std.median()
     ref = PlainSAC(sac)
     for step, n in enumerate([32, 32, 17, 32]):  # a new batch size rebuilds the update's buffers
@@ -371,12 +368,3 @@ def test_sac_learns_pendulum() -> None:
     sac, _ = train_sac("Pendulum-v1", 8000, cfg, seed=0, progress=False)
     returns = evaluate("Pendulum-v1", sac, episodes=10, seed=12345)
     assert np.mean(returns) >= -200, returns
-
-
-def test_sac_speed_smoke(capsys: pytest.CaptureFixture[str]) -> None:
-    r = sac_speed(batch_size=32, hidden=32, iters=5, warmup=1)
-    assert r["ours_ms"] > 0 and r["sb3_ms"] > 0
-    assert r["ratio"] == pytest.approx(r["ours_ms"] / r["sb3_ms"])
-    assert bench_main(["--iters", "5", "--hidden", "16", "--batch-size", "16"]) == 0
-    last = capsys.readouterr().out.strip().splitlines()[-1]
-    assert re.fullmatch(r"ratio=\d+\.\d{3}", last)

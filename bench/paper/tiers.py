@@ -1,0 +1,308 @@
+"""What each tier of ``fml bench paper`` runs, as data: tasks and budgets, methods, the cells of
+every experiment (Section V: Table I/II, Figures 2-4, and a reward transfer).
+
+A *cell* is one federation run (task, clients N, trajectory length L, method, seed, M, T) or one
+reward transfer. :mod:`.cells` runs and stores them, :mod:`.cost` estimates them, :mod:`.report`
+reads them; this module imports none of those.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from pydantic import ValidationError
+
+from fmlirl.common.aggregation import AggregateMode
+from fmlirl.common.config import ConfigError
+from fmlirl.irl.config import LearnerConfig
+from fmlirl.irl.learner import is_finite as _is_finite
+from fmlirl.irl.presets import FIRL_EXPERT_RESAMPLE, preset_values
+
+CELL_VERSION = 1
+is_finite: Callable[[str], bool] = functools.cache(_is_finite)  # it builds the env to look
+TRANSFER_SEED = 500_000  # fresh SAC of a transfer: seed TRANSFER_SEED + run seed, apart from learning's
+
+# method -> (irl.method, aggregation); baselines are trained per client without communication.
+METHODS: dict[str, tuple[str, AggregateMode]] = {
+    "fmlirl": ("mlirl", AggregateMode.DUAL),
+    "mlirl_alone": ("mlirl", AggregateMode.NONE),
+    "centralized": ("mlirl", AggregateMode.CENTRALIZED),
+    "bc": ("bc", AggregateMode.NONE),
+    "gail": ("gail", AggregateMode.NONE),
+    "firl_fkl": ("fkl", AggregateMode.NONE),
+    "firl_rkl": ("rkl", AggregateMode.NONE),
+    "firl_js": ("js", AggregateMode.NONE),
+    "q_only": ("mlirl", AggregateMode.Q_ONLY),
+    "reward_only": ("mlirl", AggregateMode.REWARD_ONLY),
+}
+LABELS = {"fmlirl": "F-ML-IRL", "mlirl_alone": "ML-IRL (alone)", "centralized": "Centralized ML-IRL",
+          "bc": "BC", "gail": "GAIL", "firl_fkl": "f-IRL (FKL)", "firl_rkl": "f-IRL (RKL)",
+          "firl_js": "f-IRL (JS)", "q_only": "q_only", "reward_only": "reward_only",
+          "true_reward": "SAC on the true reward"}
+EXPERIMENTS = ("table1", "fig2", "fig3", "fig4", "transfer")
+
+
+# -- tiers ------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class TaskBudget:
+    """One task's budgets in a tier: M, T, the learner (env steps per local step, agent
+    trajectories, SAC and reward sizes, evaluation episodes), the short and long trajectory
+    lengths, how often to evaluate, and the reward transfer's SAC steps."""
+
+    env_id: str
+    rounds: int
+    local_steps: int
+    learner: LearnerConfig
+    short: int
+    long: int
+    eval_every: int = 1
+    transfer_steps: int = 0
+    seeds: tuple[int, ...] | None = None  # default: the tier's
+
+
+@dataclass(frozen=True)
+class Tier:
+    """Everything a tier runs, as data: tasks and budgets, Table I settings, seeds, methods, and
+    each figure's sweep."""
+
+    name: str
+    data_root: str  # "data" (bundled 3-level shards) or "data/paper" (level{k}_*.npz pools)
+    tasks: tuple[TaskBudget, ...]
+    seeds: tuple[int, ...]
+    clients: tuple[int, ...]  # Table I client counts, each with the short and the long length
+    methods: tuple[str, ...]
+    fig2_task: str
+    fig2_clients: tuple[int, ...]
+    fig3_length_task: str
+    fig3_lengths: tuple[int, ...]
+    fig3_t_task: str
+    fig3_ts: tuple[int, ...]
+    fig4_tasks: tuple[str, ...]
+    transfer_tasks: tuple[str, ...]
+    transfer_sources: tuple[str, ...] = ("fmlirl", "centralized", "mlirl_alone", "gail", "true_reward")
+    note: str = ""
+
+    def task(self, env_id: str) -> TaskBudget:
+        for t in self.tasks:
+            if t.env_id == env_id:
+                return t
+        raise ConfigError(f"tier {self.name} has no task {env_id!r} (it has "
+                          f"{[t.env_id for t in self.tasks]})")
+
+
+def _learner(irl: dict[str, Any], sac: dict[str, Any]) -> LearnerConfig:
+    return LearnerConfig.model_validate({"irl": irl, "sac": sac})
+
+
+def from_preset(preset: str, env_id: str, **budget: Any) -> TaskBudget:
+    """The task's budget in a preset of :mod:`fmlirl.irl.presets` (what ``fml simulate
+    --preset P`` runs), with the tier's trajectory lengths, transfer and seeds."""
+    v = preset_values(preset, env_id)
+    return TaskBudget(env_id, v["rounds"], v["local_steps"], _learner(v["irl"], v["sac"]),
+                      eval_every=v["eval_every"], **budget)
+
+
+_FINITE = LearnerConfig()  # exact gradient (10), the finite learner's defaults
+BASELINES = ("fmlirl", "mlirl_alone", "centralized", "bc", "gail", "firl_fkl")
+# Every tier's f-IRL resamples expert trajectories into its covariance (the presets' setting).
+_FIRL_NOTE = (f"f-IRL pools {FIRL_EXPERT_RESAMPLE} resampled expert trajectories into its covariance, "
+              "as the reference code does")
+
+TIERS: dict[str, Tier] = {
+    # Minutes, a CI smoke test: tiny budgets, so the numbers say that the pipeline runs, not how
+    # well the methods learn (Pendulum gets 2 local steps of 150 SAC steps per client).
+    "quick": Tier(
+        name="quick", data_root="data",
+        tasks=(
+            TaskBudget("fmlirl/Gridworld-v0", 10, 5, _FINITE, short=20, long=60),
+            TaskBudget("FrozenLake8x8-v1", 6, 5, _FINITE, short=100, long=600),
+            TaskBudget("Pendulum-v1", 2, 1, _learner(
+                {"env_steps": 150, "agent_trajectories": 2, "reward_lr": 1e-3, "eval_episodes": 1,
+                 "disc_steps": 5, "disc_batch": 64, "bc_steps": 20,
+                 "firl_expert_resample": FIRL_EXPERT_RESAMPLE},
+                {"hidden": (32, 32), "batch_size": 64, "start_steps": 100}),
+                short=50, long=200, transfer_steps=300),
+        ),
+        seeds=(0, 1), clients=(3, 5), methods=BASELINES,
+        fig2_task="fmlirl/Gridworld-v0", fig2_clients=(3, 6, 9),
+        fig3_length_task="fmlirl/Gridworld-v0", fig3_lengths=(10, 20, 40, 60),
+        fig3_t_task="fmlirl/Gridworld-v0", fig3_ts=(1, 5, 10),
+        fig4_tasks=("fmlirl/Gridworld-v0", "FrozenLake8x8-v1", "Pendulum-v1"),
+        transfer_tasks=("Pendulum-v1",),
+        note="finite MDPs learn exactly (model known, exact gradient (10), exact discounted "
+             "returns, no env steps); Pendulum-v1 runs a smoke-test budget only."),
+    # Hours of one core: three continuous tasks that learn here, HalfCheetah at a reduced budget;
+    # the cpu preset of `fml simulate` (irl/presets.py).
+    "cpu": Tier(
+        name="cpu", data_root="data/paper",
+        tasks=(
+            from_preset("cpu", "Pendulum-v1", short=50, long=200, transfer_steps=40_000),
+            from_preset("cpu", "Reacher-v5", short=20, long=50, transfer_steps=16_000),
+            from_preset("cpu", "HalfCheetah-v5", short=200, long=1000, transfer_steps=40_000,
+                        seeds=(0, 1)),
+        ),
+        seeds=(0, 1, 2), clients=(3, 5), methods=BASELINES,
+        fig2_task="Reacher-v5", fig2_clients=(3, 5, 10),
+        fig3_length_task="Reacher-v5", fig3_lengths=(10, 20, 30, 50),
+        fig3_t_task="Reacher-v5", fig3_ts=(1, 5, 10, 25),
+        fig4_tasks=("Pendulum-v1", "Reacher-v5"),
+        transfer_tasks=("Pendulum-v1", "Reacher-v5"),
+        note="64x64 SAC, lr 1e-3 reward steps, 30-50 discriminator steps per local step; "
+             "Pendulum-v1 at the budget of docs/pendulum-results.md (40k SAC steps per client), "
+             "Reacher-v5 at 16k, HalfCheetah-v5 at 40k (the paper: 5M); " + _FIRL_NOTE + "."),
+    # The paper's numbers (Section V and its Table I of hyper-parameters), the paper preset; not
+    # expected to finish on this machine (see --dry-run).
+    "paper": Tier(
+        name="paper", data_root="data/paper",
+        tasks=tuple(from_preset("paper", env, short=200, long=1000, transfer_steps=1_000_000)
+                    for env in ("Ant-v5", "HalfCheetah-v5", "Hopper-v5", "Humanoid-v5", "Walker2d-v5")),
+        seeds=(0, 1, 2), clients=(3, 5), methods=BASELINES,
+        fig2_task="Hopper-v5", fig2_clients=(3, 5, 10, 30),
+        fig3_length_task="Walker2d-v5", fig3_lengths=(200, 400, 600, 800, 1000),
+        fig3_t_task="Ant-v5", fig3_ts=(5, 10, 20, 50),
+        fig4_tasks=("Ant-v5", "Walker2d-v5"),
+        transfer_tasks=("Hopper-v5",),
+        note="M = 200, T = 5, 5,000 env steps per local step, 10 agent trajectories, 256x256 "
+             "SAC (batch 100), 64x64 reward, one trajectory of 200 or 1000 steps per client; "
+             + _FIRL_NOTE + "."),
+}
+
+
+# -- the cells of each experiment ------------------------------------------------------------
+@dataclass(frozen=True)
+class Cell:
+    """One run (``kind`` "run") or one reward transfer from that run's learned reward
+    (``kind`` "transfer"; method ``true_reward``: SAC on the true reward, the same budget)."""
+
+    task: str
+    clients: int
+    length: int
+    method: str
+    seed: int
+    rounds: int
+    local_steps: int
+    kind: str = "run"
+
+    @property
+    def name(self) -> str:
+        base = (f"n{self.clients}_L{self.length}_M{self.rounds}_T{self.local_steps}_"
+                f"{self.method}_s{self.seed}")
+        return base if self.kind == "run" else f"{base}_transfer"
+
+    def path(self, cells_dir: Path) -> Path:
+        return cells_dir / self.task.replace("/", "_") / f"{self.name}.json"
+
+    def source(self) -> Cell:
+        """The run a transfer reads its learned reward from."""
+        return replace(self, kind="run")
+
+
+def _methods_for(tier: Tier, env_id: str, methods: Sequence[str]) -> list[str]:
+    """Finite MDPs have only the ML-IRL family (no baselines)."""
+    if is_finite(env_id):
+        return [m for m in methods if METHODS[m][0] == "mlirl"]
+    return list(methods)
+
+
+def exp_cells(tier: Tier, exp: str, tasks: Sequence[str] | None = None,
+              seeds: Sequence[int] | None = None,
+              methods: Sequence[str] | None = None) -> list[Cell]:
+    """The cells ``exp`` reads, in run order (a transfer after its source run); with
+    ``methods``, only theirs (a transfer cell counts as its source's method)."""
+    def wanted(env_id: str) -> bool:
+        return not tasks or env_id in tasks
+
+    def seeds_for(env_id: str) -> tuple[int, ...]:
+        """The exact finite learner is deterministic (its seed only drives sampled gradients):
+        one seed says it all."""
+        budget = tier.task(env_id)
+        chosen = tuple(seeds) if seeds else (budget.seeds or tier.seeds)
+        exact = is_finite(env_id) and budget.learner.finite.gradient == "exact"
+        return chosen[:1] if exact else chosen
+
+    cells: list[Cell] = []
+    if exp == "table1":
+        for t in tier.tasks:
+            if not wanted(t.env_id):
+                continue
+            for n in tier.clients:
+                for length in (t.short, t.long):
+                    for m in _methods_for(tier, t.env_id, tier.methods):
+                        cells += [Cell(t.env_id, n, length, m, s, t.rounds, t.local_steps)
+                                  for s in seeds_for(t.env_id)]
+    elif exp == "fig2" and wanted(tier.fig2_task):
+        t = tier.task(tier.fig2_task)
+        cells = [Cell(t.env_id, n, t.long, m, s, t.rounds, t.local_steps)
+                 for n in tier.fig2_clients for m in ("fmlirl", "mlirl_alone")
+                 for s in seeds_for(t.env_id)]
+    elif exp == "fig3":
+        n = tier.clients[0]
+        if wanted(tier.fig3_length_task):
+            t = tier.task(tier.fig3_length_task)
+            cells += [Cell(t.env_id, n, length, "fmlirl", s, t.rounds, t.local_steps)
+                      for length in tier.fig3_lengths for s in seeds_for(t.env_id)]
+        if wanted(tier.fig3_t_task):
+            t = tier.task(tier.fig3_t_task)
+            total = t.rounds * t.local_steps  # M * T local steps held fixed across T
+            cells += [Cell(t.env_id, n, t.long, "fmlirl", s, max(1, total // k), k)
+                      for k in tier.fig3_ts for s in seeds_for(t.env_id)]
+    elif exp == "fig4":
+        for env_id in tier.fig4_tasks:
+            if wanted(env_id):
+                t = tier.task(env_id)
+                cells += [Cell(env_id, tier.clients[0], t.long, m, s, t.rounds, t.local_steps)
+                          for m in ("fmlirl", "q_only", "reward_only") for s in seeds_for(env_id)]
+    elif exp == "transfer":
+        for env_id in tier.transfer_tasks:
+            if not wanted(env_id):
+                continue
+            t = tier.task(env_id)
+            for src in tier.transfer_sources:
+                for s in seeds_for(env_id):
+                    run = Cell(env_id, tier.clients[0], t.long, src, s, t.rounds, t.local_steps)
+                    if src != "true_reward":  # the run whose learned reward is transferred
+                        cells.append(run)
+                    cells.append(replace(run, kind="transfer"))
+    elif exp not in EXPERIMENTS:
+        raise ConfigError(f"unknown experiment {exp!r}; choose from {EXPERIMENTS} or all")
+    return [c for c in cells if not methods or c.method in methods]
+
+
+def method_config(budget: TaskBudget, method: str) -> LearnerConfig:
+    """The task's learner with ``irl.method`` of ``method`` (validated afresh, so f-IRL gets its
+    state-only reward unless the tier sets reward_input)."""
+    data = budget.learner.model_dump(mode="json", exclude_unset=True)
+    data.setdefault("irl", {})["method"] = METHODS[method][0]
+    return LearnerConfig.model_validate(data)
+
+
+def with_overrides(tier: Tier, overrides: Sequence[str]) -> Tier:
+    """``tier`` with each ``KEY=VALUE`` (a dotted LearnerConfig field, the value JSON or a bare
+    string) applied to every task's learner, validated, and named in the tier's note."""
+    tasks = []
+    for t in tier.tasks:
+        data = t.learner.model_dump(mode="json", exclude_unset=True)
+        for item in overrides:
+            key, sep, raw = item.partition("=")
+            parts = key.strip().split(".")
+            if not sep or len(parts) != 2 or not all(parts):
+                raise ConfigError(f"--set {item!r}: expected SECTION.FIELD=VALUE, e.g. irl.reward_lr=1e-4")
+            try:
+                value = json.loads(raw)
+            except json.JSONDecodeError:
+                value = raw
+            data.setdefault(parts[0], {})[parts[1]] = value
+        try:
+            learner = LearnerConfig.model_validate(data)
+        except ValidationError as e:
+            raise ConfigError(f"--set {' '.join(overrides)} for {t.env_id}: {e}") from None
+        tasks.append(replace(t, learner=learner))
+    return replace(tier, tasks=tuple(tasks),
+                   note=f"{tier.note} Variant: {', '.join(overrides)} on every task.")
+
+

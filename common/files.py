@@ -1,0 +1,72 @@
+"""Atomic file writes: a crash leaves either the old file or the whole new one, never a part.
+
+Every writer of the project that replaces a file (the server's checkpoint and outputs, tensor
+maps, benchmark cells and reports) goes through :func:`replaced_atomically`: the new contents
+go to a temporary file in the same directory (``.NAME.XXXXXXXX.tmp``, so that a stale one can
+be recognised and removed), are flushed to disk, and are renamed over ``path``; the rename is
+flushed too. On any error the temporary file is removed and ``path`` is untouched.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+
+def fsync_file(path: str | Path) -> None:
+    """Flush ``path``'s data to disk."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def fsync_dir(path: str | Path) -> None:
+    """Flush the directory entry changes (renames, unlinks) of ``path`` to disk, where supported."""
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # some filesystems do not fsync directories
+        pass
+    finally:
+        os.close(fd)
+
+
+def temp_pattern(name: str) -> str:
+    """The glob of the temporary files that :func:`replaced_atomically` makes for file ``name``."""
+    return f".{name}.*.tmp"
+
+
+@contextmanager
+def replaced_atomically(path: str | Path) -> Iterator[Path]:
+    """Yield a temporary path beside ``path`` to write the new contents to; when the block ends
+    without an error, that file replaces ``path`` (data and rename flushed to disk)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    tmp = Path(name)
+    try:
+        yield tmp
+        fsync_file(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    fsync_dir(path.parent)
+
+
+def write_atomic(path: str | Path, data: str | bytes) -> None:
+    """Replace ``path`` by ``data`` (text is written as UTF-8) atomically."""
+    with replaced_atomically(path) as tmp:
+        if isinstance(data, str):
+            tmp.write_text(data, encoding="utf-8")
+        else:
+            tmp.write_bytes(data)

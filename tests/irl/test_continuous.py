@@ -1,0 +1,117 @@
+"""The continuous learner: groups, sync semantics, determinism, expert/agent alignment."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from fmlirl.common.aggregation import AggregateMode
+from fmlirl.common.shards import Shard, save_shard
+from fmlirl.irl.config import ContinuousConfig, LearnerConfig, RunSettings
+from fmlirl.irl.continuous import ContinuousLearner
+from fmlirl.irl.federation import simulate
+from fmlirl.irl.sac import SACConfig
+
+TINY = LearnerConfig(
+    irl=ContinuousConfig(env_steps=120, agent_trajectories=2, eval_episodes=1, horizon=50),
+    sac=SACConfig(hidden=(16, 16), batch_size=32, start_steps=60),
+)
+
+
+def fake_shard(seed: int, K: int = 2, L: int = 50) -> Shard:
+    rng = np.random.default_rng(seed)
+    return Shard(rng.normal(size=(K, L, 3)).astype(np.float32),
+                 rng.uniform(-2, 2, size=(K, L, 1)).astype(np.float32),
+                 np.full(K, L, dtype=np.int64), {"env_id": "Pendulum-v1"})
+
+
+def test_groups_round_trip_and_sync_resets_target() -> None:
+    a = ContinuousLearner("Pendulum-v1", [fake_shard(0)], TINY, seed=1)
+    b = ContinuousLearner("Pendulum-v1", [fake_shard(1)], TINY, seed=2)
+    a.local_step()
+    groups = a.get_groups()
+    assert set(groups) == {"reward", "critic", "actor"}
+    b.set_groups(groups)
+    for name, g in b.get_groups().items():
+        for k, v in g.items():
+            torch.testing.assert_close(v, groups[name][k], rtol=0, atol=0)
+    for p, q in zip(b.sac.critic_target.parameters(), b.sac.critic.parameters(), strict=True):
+        torch.testing.assert_close(p, q, rtol=0, atol=0)
+    with pytest.raises(KeyError):
+        b.set_groups({"buffer": {}})
+
+
+def test_same_seed_same_learning() -> None:
+    runs = []
+    for _ in range(2):
+        lr = ContinuousLearner("Pendulum-v1", [fake_shard(0)], TINY, seed=5)
+        m = [lr.local_step() for _ in range(2)]
+        runs.append((m, lr.get_groups()))
+    assert runs[0][0] == runs[1][0]
+    for name, g in runs[0][1].items():
+        for k, v in g.items():
+            torch.testing.assert_close(v, runs[1][1][name][k], rtol=0, atol=0)
+
+
+def test_expert_actions_are_normalised_and_padding_masked() -> None:
+    s = fake_shard(0)
+    s = Shard(s.observations, s.actions, np.array([50, 10]), s.meta)
+    lr = ContinuousLearner("Pendulum-v1", [s], TINY, seed=0)
+    assert lr.expert_act.abs().max() <= 1.0
+    np.testing.assert_allclose(lr.expert_act[0, :, 0].numpy(), s.actions[0, :, 0] / 2.0, atol=1e-6)
+    assert lr.expert_mask.sum(1).tolist() == [50.0, 10.0]
+
+
+def test_local_steps_count_env_steps() -> None:
+    lr = ContinuousLearner("Pendulum-v1", [fake_shard(0)], TINY, seed=0)
+    gaps = [lr.local_step()["irl/reward_gap"] for _ in range(3)]
+    assert all(np.isfinite(gaps))
+    assert lr.env_steps == 3 * (120 + 2 * 50)
+
+
+def test_simulate_writes_the_run_directory(tmp_path: Path) -> None:
+    paths = []
+    for i in range(2):
+        s = fake_shard(i)
+        paths.append(tmp_path / f"{i}.npz")
+        save_shard(paths[-1], Shard(s.observations, s.actions, s.lengths,
+                                    {"env_id": "Pendulum-v1", "mean_return": -150.0}))
+    from fmlirl.common.shards import load_shard
+
+    shards = [load_shard(p) for p in paths]
+    settings = RunSettings.of(TINY, env="Pendulum-v1", rounds=2, local_steps=1)
+    summary, history = simulate(settings, shards, tmp_path / "run", progress=False)
+    for f in ("metrics.jsonl", "summary.json", "reward.safetensors"):
+        assert (tmp_path / "run" / f).is_file()
+    assert len(history) == 2 and summary["preset"] == "none"
+    assert len(summary["true_return_per_client"]) == 2
+    assert summary["true_return_per_client"][0] == summary["true_return_per_client"][1]
+    assert summary["env_steps"] == 2 * 2 * (120 + 2 * 50)
+
+
+def test_federation_clients_share_their_initialisation() -> None:
+    from fmlirl.irl.federation import build_learners
+
+    settings = RunSettings.of(TINY, env="Pendulum-v1", rounds=1, local_steps=1,
+                              aggregate=AggregateMode.DUAL, seed=3)
+    a, b = build_learners(settings, [fake_shard(0), fake_shard(1)])
+    for name, g in a.get_groups().items():
+        for k, v in g.items():
+            torch.testing.assert_close(v, b.get_groups()[name][k], rtol=0, atol=0)
+    # ... but not their noise: the first local steps differ.
+    assert a.local_step() != b.local_step()
+
+
+def test_a_mujoco_task_runs_a_local_step() -> None:
+    """Any Box-space gymnasium env works, MuJoCo v5 included (terminations end the sums)."""
+    rng = np.random.default_rng(0)
+    shard = Shard(rng.normal(size=(1, 30, 11)).astype(np.float32),
+                  rng.uniform(-1, 1, size=(1, 30, 3)).astype(np.float32),
+                  np.array([30]), {"env_id": "Hopper-v5"})
+    lr = ContinuousLearner("Hopper-v5", [shard], TINY, seed=0)
+    m = lr.local_step()
+    assert np.isfinite(m["irl/reward_gap"]) and 1 <= m["irl/agent_length"] <= 30
+    assert set(lr.get_groups()) == {"reward", "critic", "actor"}
