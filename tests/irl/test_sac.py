@@ -11,12 +11,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from fmlirl.irl.flat import FlatAdam, FlatParameters
 from fmlirl.irl.sac import (
     LOG_STD_MAX,
     SAC,
     Actor,
     Batch,
-    FusedAdam,
     ReplayBuffer,
     SACConfig,
     TwinQ,
@@ -106,24 +106,49 @@ def test_squashed_gaussian_log_prob() -> None:
     assert torch.equal(actor.mean_action(obs), torch.tanh(mean))
 
 
-def test_fused_adam_equals_torch_adam() -> None:
+def test_flat_adam_equals_torch_adam_on_the_separate_parameters() -> None:
     torch.manual_seed(0)
-    a = [torch.randn(3, 4), torch.randn(5)]
-    b = [p.clone().requires_grad_() for p in a]
-    ours, ref = FusedAdam(a, lr=1e-2), torch.optim.Adam(b, lr=1e-2, fused=True)
-    for _ in range(4):
-        grads = [torch.randn_like(p) for p in a]
-        ours.step(grads)
-        for p, g in zip(b, grads, strict=True):
-            p.grad = g.clone()
-        ref.step()
-    for p, q in zip(a, b, strict=True):
-        assert torch.equal(p, q.detach())
+    net = nn.Sequential(nn.Linear(5, 16), nn.ReLU(), nn.Linear(16, 3))
+    copies = [copy.deepcopy(net) for _ in range(2)]
+    flat = FlatParameters(list(net.parameters()))
+    assert all(p.data_ptr() == g.data_ptr() - flat.grad.data_ptr() + flat.data.data_ptr()
+               for p, g in zip(net.parameters(), flat.grads, strict=True))  # views, same offsets
+    ours = FlatAdam(flat, lr=1e-2)
+    fused = torch.optim.Adam(copies[0].parameters(), lr=1e-2, fused=True)
+    plain = torch.optim.Adam(copies[1].parameters(), lr=1e-2)  # the for-loop implementation
+    for _ in range(5):
+        x = torch.randn(32, 5)
+        for model, opt in ((copies[0], fused), (copies[1], plain)):
+            opt.zero_grad()
+            model(x).square().mean().backward()
+            opt.step()
+        grads = torch.autograd.grad(net(x).square().mean(), list(net.parameters()))
+        with torch.no_grad():
+            for g, d in zip(flat.grads, grads, strict=True):
+                g.copy_(d)
+        ours.step()
+    for p, q, r in zip(net.parameters(), copies[0].parameters(), copies[1].parameters(), strict=True):
+        assert torch.equal(p, q)  # the same kernel, bit for bit
+        torch.testing.assert_close(p, r, rtol=1e-6, atol=1e-7)
+    assert float(ours.step_count) == 5.0
+
+
+def test_a_copy_of_an_agent_trains_its_own_flat_parameters() -> None:
+    a = SAC(OBS, ACT, -np.ones(ACT), np.ones(ACT), TINY, seed=0)
+    b = copy.deepcopy(a)
+    for s in (a, b):
+        for p, v in zip([*s.actor.parameters(), *s.critic.parameters()],
+                        [*s.actor_flat.grads, *s.critic_flat.grads], strict=True):
+            assert p.shape == v.shape
+        assert s.actor.head.bias.data_ptr() >= s.actor_flat.data.data_ptr()
+        assert s.actor_opt.flat is s.actor_flat and s.critic_opt.flat is s.critic_flat
+    assert a.actor_flat.data.data_ptr() != b.actor_flat.data.data_ptr()
 
 
 class PlainSAC:
-    """Plain SAC (Spinning Up order: critic, actor on the updated critic, polyak) with nn.Linear
-    critics, torch.optim.Adam and plain autograd, starting from copies of `sac`'s networks."""
+    """The test's oracle, independent of the package: textbook SAC (Spinning Up order: critic,
+    actor on the updated critic, polyak) with two nn.Linear critics, torch.optim.Adam and plain
+    autograd, starting from copies of `sac`'s networks."""
 
     def __init__(self, sac: SAC) -> None:
         self.cfg = sac.config
@@ -179,7 +204,22 @@ def tie_critic_members(sac: SAC) -> None:
             p[1].copy_(p[0])
 
 
-@pytest.mark.parametrize(
+def agent(hidden: tuple[int, ...], setup: str, impl: str) -> SAC:
+    sac = SAC(OBS, ACT, -np.ones(ACT), np.ones(ACT),
+              SACConfig(hidden=hidden, batch_size=32, impl=impl), seed=3)  # type: ignore[arg-type]
+    if setup == "tied":  # the actor-loss gradient of min(Q1, Q2) is then split between the members
+        tie_critic_members(sac)
+    if setup == "dominated":  # Q2 >> Q1 everywhere: the actor loss back-propagates no row of Q2
+        with torch.no_grad():
+            sac.critic.biases[-1][1] += 100.0
+    if setup == "clamped":  # about half the rows' first log_std above LOG_STD_MAX: no gradient there
+        with torch.no_grad():
+            raw_log_std = sac.actor.mean_log_std(random_batch(32, seed=0).obs)[1][:, 0]
+            sac.actor.head.bias[ACT] += LOG_STD_MAX - raw_log_std.median()
+    return sac
+
+
+SETUPS = pytest.mark.parametrize(
     ("hidden", "setup"),
     [
         ((16, 12), "plain"),
@@ -190,17 +230,12 @@ def tie_critic_members(sac: SAC) -> None:
         ((8, 9, 10), "plain"),
     ],
 )
-def test_update_equals_plain_autograd_sac(hidden: tuple[int, ...], setup: str) -> None:
-    sac = SAC(OBS, ACT, -np.ones(ACT), np.ones(ACT), SACConfig(hidden=hidden, batch_size=32), seed=3)
-    if setup == "tied":  # the actor-loss gradient of min(Q1, Q2) is then split between the members
-        tie_critic_members(sac)
-    if setup == "dominated":  # Q2 >> Q1 everywhere: the actor loss back-propagates no row of Q2
-        with torch.no_grad():
-            sac.critic.biases[-1][1] += 100.0
-    if setup == "clamped":  # about half the rows' first log_std above LOG_STD_MAX: no gradient there
-        with torch.no_grad():
-            raw_log_std = sac.actor.mean_log_std(random_batch(32, seed=0).obs)[1][:, 0]
-            sac.actor.head.bias[ACT] += LOG_STD_MAX - raw_log_std.median()
+
+
+@SETUPS
+@pytest.mark.parametrize("impl", ["fast", "reference"])
+def test_update_equals_textbook_sac(hidden: tuple[int, ...], setup: str, impl: str) -> None:
+    sac = agent(hidden, setup, impl)
     ref = PlainSAC(sac)
     for step, n in enumerate([32, 32, 17, 32]):  # a new batch size rebuilds the update's buffers
         batch = random_batch(n, seed=step)
@@ -216,6 +251,21 @@ def test_update_equals_plain_autograd_sac(hidden: tuple[int, ...], setup: str) -
         assert all(np.isfinite(v) for v in m.values())
 
 
+@SETUPS
+def test_fast_update_equals_the_reference(hidden: tuple[int, ...], setup: str) -> None:
+    """The package's two implementations, same seed and batches, over updates that rebuild the
+    fast one's buffers: equal to float rounding."""
+    fast, ref = agent(hidden, setup, "fast"), agent(hidden, setup, "reference")
+    for step, n in enumerate([32, 32, 17, 32, 32]):
+        batch = random_batch(n, seed=step)
+        fast.update(batch)
+        ref.update(batch)
+        for p, q in zip(all_params(fast), all_params(ref), strict=True):
+            torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+        assert fast.metrics() == pytest.approx(ref.metrics(), rel=1e-5, abs=1e-6)
+    assert torch.equal(fast.generator.get_state(), ref.generator.get_state())  # the same draws
+
+
 def all_params(sac: SAC) -> list[Tensor]:
     return [*sac.actor.parameters(), *sac.critic.parameters(), *sac.critic_target.parameters()]
 
@@ -228,8 +278,8 @@ def copy_sac_state(src: SAC, dst: SAC) -> None:
             p.copy_(q)
     dst.load_actor(src.actor_state())
     for opt, src_opt in ((dst.actor_opt, src.actor_opt), (dst.critic_opt, src.critic_opt)):
-        for m, n in zip(opt.exp_avg + opt.exp_avg_sq, src_opt.exp_avg + src_opt.exp_avg_sq, strict=True):
-            m.copy_(n)
+        opt.exp_avg.copy_(src_opt.exp_avg)
+        opt.exp_avg_sq.copy_(src_opt.exp_avg_sq)
         opt.step_count.copy_(src_opt.step_count)
     dst.generator.set_state(src.generator.get_state())
 
@@ -277,7 +327,7 @@ def test_load_critic_copies_into_target_and_state_round_trips() -> None:
     for i in range(3):
         a.update(random_batch(32, seed=i))
         b.update(random_batch(32, seed=10 + i))
-    moments = [m.clone() for m in b.critic_opt.exp_avg + b.actor_opt.exp_avg]
+    moments = [m.clone() for m in (b.critic_opt.exp_avg, b.actor_opt.exp_avg)]
     critic, actor = a.critic_state(), a.actor_state()
     b.load_critic(critic)
     b.load_actor(actor)
@@ -287,12 +337,12 @@ def test_load_critic_copies_into_target_and_state_round_trips() -> None:
         assert torch.equal(v, actor[k])
     for (k, _), t in zip(b.critic.named_parameters(), b.critic_target.parameters(), strict=True):
         assert torch.equal(t, critic[k])  # the target restarts from the loaded critic
-    after = b.critic_opt.exp_avg + b.actor_opt.exp_avg
+    after = (b.critic_opt.exp_avg, b.actor_opt.exp_avg)
     assert all(torch.equal(m, n) for m, n in zip(moments, after, strict=True))  # Adam untouched
     critic["weights.0"].add_(1.0)  # the states are clones, not views of the live parameters
     assert not torch.equal(b.critic.weights[0], critic["weights.0"])
     b.update(random_batch(32, seed=99))  # the loaded networks still train
-    assert b.critic_target._ws[0] is b.critic_target.weights[0]  # deepcopy kept the cached views
+    assert b.critic_target.ws[0] is b.critic_target.weights[0]  # deepcopy kept the cached views
 
 
 def test_replay_buffer_grows_wraps_and_samples() -> None:

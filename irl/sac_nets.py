@@ -1,0 +1,109 @@
+"""SAC's networks (a tanh-squashed Gaussian actor, a twin Q ensemble) and the tensors of an update.
+
+Both networks run by plain autograd here (``Actor.forward``, ``TwinQ.forward``): what acting,
+evaluation and the reference update (:mod:`fmlirl.irl.sac_reference`) use. The fast update
+(:mod:`fmlirl.irl.sac_fast`) reads the same parameters through the public ``layers`` / ``ws`` /
+``bs`` tuples and computes the same maths with hand-written gradients.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
+LOGP_CONST = 0.5 * math.log(2.0 * math.pi) + 2.0 * math.log(2.0)
+"""Per action dimension: the Gaussian's normaliser plus the constant of the tanh correction
+log(1 - tanh(u)^2) = 2 log 2 - 2 log(2 cosh u)."""
+
+
+class Batch(NamedTuple):
+    """A minibatch of transitions; `act` is normalised, `reward` and `terminal` have shape (B,)."""
+
+    obs: Tensor
+    act: Tensor
+    reward: Tensor
+    next_obs: Tensor
+    terminal: Tensor
+
+
+class UpdateResult(NamedTuple):
+    """What an update leaves for the metrics: Q - target (E, B), min_e Q_e(obs, pi) (B,),
+    Q(obs, act) (E, B) and log pi(pi | obs) (B,), all of the critic before its step except
+    ``q_pi_min`` (the updated critic's, as the actor loss sees it)."""
+
+    diff: Tensor
+    q_pi_min: Tensor
+    q: Tensor
+    logp: Tensor
+
+
+class Actor(nn.Module):
+    """Tanh-squashed diagonal Gaussian policy; one head outputs [mean | log_std]."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...]) -> None:
+        super().__init__()
+        widths = (obs_dim, *hidden)
+        self.layers = tuple(nn.Linear(i, o) for i, o in itertools.pairwise(widths))
+        """The hidden layers in order (registered as ``body``; a tuple is fast to iterate)."""
+        self.body = nn.ModuleList(self.layers)
+        self.head = nn.Linear(widths[-1], 2 * act_dim)
+
+    def mean_log_std(self, obs: Tensor) -> tuple[Tensor, Tensor]:
+        """The head's two halves: the Gaussian's mean and its (unclamped) log std."""
+        h = obs
+        for layer in self.layers:  # F.linear skips nn.Module.__call__ overhead
+            h = F.linear(h, layer.weight, layer.bias).relu_()  # addmm backward needs no output
+        mean, log_std = F.linear(h, self.head.weight, self.head.bias).chunk(2, dim=-1)
+        return mean, log_std
+
+    def mean_action(self, obs: Tensor) -> Tensor:
+        """The deterministic action tanh(mean)."""
+        return torch.tanh(self.mean_log_std(obs)[0])
+
+    def forward(self, obs: Tensor, noise: Tensor) -> tuple[Tensor, Tensor]:
+        """Reparameterised sample tanh(mean + std * noise) and its log-probability (shape (B,))."""
+        mean, log_std = self.mean_log_std(obs)
+        log_std = log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+        u = torch.addcmul(mean, log_std.exp(), noise)
+        # log p(a) = log N(u) - log(1 - tanh(u)^2), with log N(u) = -noise^2/2 - log_std - log(2pi)/2
+        # and log(1 - tanh(u)^2) = 2 log 2 - 2 log(2 cosh u), log(2 cosh u) = logaddexp(u, -u)
+        # (numerically stable for any u).
+        per_dim = 2.0 * torch.logaddexp(u, -u) - 0.5 * noise.square() - log_std
+        logp = per_dim.sum(-1) - noise.shape[-1] * LOGP_CONST
+        return torch.tanh(u), logp
+
+
+class TwinQ(nn.Module):
+    """Twin Q(s, a) as a 2-member ensemble: layer k has weight (2, in, out) and bias (2, 1, out),
+    so both Q networks run in one batched matmul per layer."""
+
+    def __init__(self, in_dim: int, hidden: tuple[int, ...], members: int = 2) -> None:
+        super().__init__()
+        widths = (in_dim, *hidden, 1)
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for i, o in itertools.pairwise(widths):
+            bound = 1.0 / math.sqrt(i)  # same distribution as nn.Linear's default init
+            self.weights.append(nn.Parameter(torch.empty(members, i, o).uniform_(-bound, bound)))
+            self.biases.append(nn.Parameter(torch.empty(members, 1, o).uniform_(-bound, bound)))
+        # Plain tuples of the same parameters: ParameterList indexing is slow in hot paths.
+        self.ws, self.bs = tuple(self.weights), tuple(self.biases)
+
+    def forward(self, obs_act: Tensor, frozen: bool = False) -> Tensor:
+        """Q values of shape (2, B) for inputs [obs | normalised act] of shape (B, in_dim), by plain
+        autograd. `frozen` treats the parameters as constants (gradients flow to the input only)."""
+        ws, bs = self.ws, self.bs
+        if frozen:
+            ws, bs = tuple(w.detach() for w in ws), tuple(b.detach() for b in bs)
+        h = obs_act
+        for k, (w, b) in enumerate(zip(ws, bs, strict=True)):
+            h = torch.matmul(h, w) + b  # (B, in) or (E, B, in) by (E, in, out): all members at once
+            if k < len(ws) - 1:
+                h = h.relu()
+        return h.squeeze(-1)
