@@ -90,11 +90,15 @@ def aggregation_weights(weighting: Weighting | str, demo_counts: Sequence[int]) 
 
 
 class RunningMean:
-    """Streaming weighted mean of one group, for a server that folds updates in as they arrive.
+    """Streaming weighted mean of one group, eq. (13) (the Q-functions) and (15) (the reward
+    parameters): sum_i w_i x_i / sum_i w_i over same-named tensors, folded in as updates arrive.
 
-    Keeps one float64 accumulator per tensor, so memory is about one model whatever the number of
-    clients. Weights are relative (``result()`` divides by their sum); with the integer weights of
-    :func:`aggregation_weights` the result is the same whatever the order of the updates.
+    Floating tensors are averaged in float64 and cast back to their dtype; integer and bool
+    tensors (counters, buffers) cannot be averaged: they must agree across clients and pass
+    through unchanged. Keeps one float64 accumulator per tensor, so memory is about one model
+    whatever the number of clients. Weights are relative (``result()`` divides by their sum);
+    with the integer weights of :func:`aggregation_weights` the result is the same whatever the
+    order of the updates.
     """
 
     def __init__(self) -> None:
@@ -140,12 +144,7 @@ class RunningMean:
 
 
 def weighted_mean(groups: Sequence[Mapping[str, torch.Tensor]], weights: Sequence[float]) -> Group:
-    """Weighted mean of same-named tensors, eq. (13) and (15), with weights w_i > 0.
-
-    Floating tensors are averaged in float64 and cast back to their dtype. Integer and bool
-    tensors (counters, buffers) cannot be averaged: they must agree across clients and pass
-    through unchanged.
-    """
+    """:class:`RunningMean` of ``groups`` at once, weights w_i > 0 (a client's error names it)."""
     if len(groups) != len(weights) or not groups:
         raise ValueError(f"{len(groups)} groups but {len(weights)} weights")
     acc = RunningMean()
@@ -336,8 +335,8 @@ def aggregate(
 ) -> Groups:
     """Aggregate the groups ``names`` over clients, one :class:`GroupAggregator` per group.
 
-    ``robust`` picks each group's rule and clipping (default: the plain weighted mean, exactly
-    :func:`weighted_mean`); ``reference`` is the previous global model (None in round 1). The
+    ``robust`` picks each group's rule and clipping (default: the plain weighted mean of eq. (13)
+    and (15), exactly :class:`RunningMean`); ``reference`` is the previous global model (None in round 1). The
     server feeds the same :class:`GroupAggregator` one update at a time.
     """
     if len(client_groups) != len(weights) or not client_groups:

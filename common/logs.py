@@ -1,4 +1,9 @@
-"""structlog, configured once: JSON lines when not on a terminal, console for people."""
+"""structlog, configured by the entry points: JSON lines when not on a terminal, console for people.
+
+``fml-server``, ``fml-client`` and ``fml`` call :func:`configure_logging` with their
+``--log-level`` before anything logs; :func:`get_logger` only hands out a logger (structlog binds
+it to the configuration at its first event), so importing a module never fixes the level.
+"""
 
 from __future__ import annotations
 
@@ -7,13 +12,20 @@ import sys
 
 import structlog
 
-_configured = False
+
+class _Stderr:
+    """``sys.stderr`` as it is at each write: a daemon or a test harness may replace it after
+    logging is configured (a file bound at configure time could be closed by then)."""
+
+    def write(self, text: str) -> int:
+        return sys.stderr.write(text)
+
+    def flush(self) -> None:
+        sys.stderr.flush()
 
 
 def configure_logging(level: str = "info", json: bool | None = None) -> None:
-    global _configured
-    if _configured:
-        return
+    """Configure structlog for this process (again, if called again)."""
     if json is None:
         json = not sys.stderr.isatty()
     renderer: structlog.typing.Processor = (
@@ -27,12 +39,12 @@ def configure_logging(level: str = "info", json: bool | None = None) -> None:
         ],
         wrapper_class=structlog.make_filtering_bound_logger(
             logging.getLevelNamesMapping()[level.upper()]),
-        logger_factory=structlog.PrintLoggerFactory(file=sys.stderr),
+        logger_factory=structlog.PrintLoggerFactory(file=_Stderr()),  # type: ignore[arg-type]
         cache_logger_on_first_use=True,
     )
-    _configured = True
 
 
 def get_logger(name: str) -> structlog.typing.FilteringBoundLogger:
-    configure_logging()
-    return structlog.get_logger(name)
+    """A logger named ``name``, configured as the process is when it first logs."""
+    logger: structlog.typing.FilteringBoundLogger = structlog.get_logger(name)
+    return logger

@@ -25,8 +25,12 @@ from fmlirl.common.shards import bundled_shards
 
 
 @pytest.fixture(autouse=True, scope="session")
-def _single_thread() -> None:
+def _single_thread_and_logging() -> None:
+    """One torch thread; in-process servers and clients log JSON to stderr, as deployed."""
+    from fmlirl.common.logs import configure_logging
+
     torch.set_num_threads(1)
+    configure_logging("info", json=True)
 
 
 @pytest.fixture(scope="session")

@@ -176,4 +176,5 @@ def test_no_test_module_imports_another(repo: Path) -> None:
 def test_tests_mirror_the_package(repo: Path) -> None:
     dirs = {p.name for p in (repo / "tests").iterdir() if p.is_dir() and p.name != "__pycache__"}
     assert {"irl", "common", "server", "client", "bench", "cli", "deploy"} <= dirs
-    assert not list((repo / "tests").glob("test_*.py"))[1:], "package-wide checks only at the top"
+    top = [p.name for p in (repo / "tests").glob("test_*.py")]
+    assert top == ["test_layering.py"], f"only package-wide checks at the top, found {top}"

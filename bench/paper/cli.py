@@ -98,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.perf_counter() - t0
     # Reports cover every cell of the tier on disk, not only this invocation's --tasks.
     report_seeds = sorted({*tier.seeds, *(args.seeds or [])})
-    written = write_reports(tier, exps, cells_dir, out, command, wall, None, report_seeds,
+    written = write_reports(tier, exps, cells_dir, out, None, report_seeds,
                             readme=not args.variant)
     print(f"{counts['ran']} cells ran, {counts['kept']} kept, {wall:.0f} s; wrote "
           + ", ".join(str(w) for w in written))

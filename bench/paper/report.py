@@ -5,7 +5,6 @@ transfer, and the claim-by-claim verdicts of docs/results/README.md."""
 from __future__ import annotations
 
 import json
-import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -14,7 +13,9 @@ import numpy as np
 
 from fmlirl.bench.paper.cells import read_cell
 from fmlirl.bench.paper.cost import estimate, hms
+from fmlirl.bench.paper.figures import fig2, fig3, fig3_data, fig4
 from fmlirl.bench.paper.tiers import EXPERIMENTS, LABELS, TIERS, Cell, Tier, exp_cells, is_finite
+from fmlirl.common.files import write_atomic
 
 SIMILAR = 0.05  # "similar" (Table II): within this fraction of (best expert - random)
 
@@ -153,115 +154,6 @@ def _reference_lines(tier: Tier, recs: dict[Cell, dict[str, Any]]) -> list[str]:
     return lines
 
 
-# -- figures ----------------------------------------------------------------------------------
-def _plt() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _curve(recs: dict[Cell, dict[str, Any]], **match: Any) -> tuple[list[int], np.ndarray] | None:
-    curves = [r["result"]["curve"] for c, r in recs.items()
-              if all(getattr(c, k) == v for k, v in match.items())]
-    if not curves:
-        return None
-    n = min(len(cv) for cv in curves)
-    xs = [p["round"] for p in curves[0][:n]]
-    return xs, np.array([[p["true_return_mean"] for p in cv[:n]] for cv in curves])
-
-
-def _band(ax: Any, xs: Sequence[float], ys: np.ndarray, label: str, **kw: Any) -> None:
-    ax.plot(xs, ys.mean(0), label=f"{label} ({ys.shape[0]} seeds)", **kw)
-    if ys.shape[0] > 1:
-        ax.fill_between(xs, ys.mean(0) - ys.std(0), ys.mean(0) + ys.std(0), alpha=0.2)
-
-
-def fig2(tier: Tier, recs: dict[Cell, dict[str, Any]], path: Path) -> bool:
-    """Convergence against rounds, one panel per client count: F-ML-IRL vs each client alone."""
-    ns = [n for n in tier.fig2_clients if _curve(recs, clients=n, method="fmlirl")]
-    if not ns:
-        return False
-    panels = [(f"{tier.fig2_task}, N = {n}", {"clients": n}) for n in ns]
-    _curve_panels(recs, panels, [(m, LABELS[m]) for m in ("fmlirl", "mlirl_alone")], path)
-    return True
-
-
-def _curve_panels(recs: dict[Cell, dict[str, Any]], panels: Sequence[tuple[str, dict[str, Any]]],
-                  series: Sequence[tuple[str, str]], path: Path) -> None:
-    """One panel per (title, cell match) with one mean +/- std band per (method, label) against
-    rounds: Figures 2 and 4."""
-    plt = _plt()
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), squeeze=False)
-    for ax, (title, match) in zip(axes[0], panels, strict=True):
-        for m, label in series:
-            cv = _curve(recs, method=m, **match)
-            if cv is not None:
-                _band(ax, cv[0], cv[1], label)
-        ax.set_title(title)
-        ax.set_xlabel("round m")
-        ax.legend(fontsize=7)
-    axes[0][0].set_ylabel("true return (mean over clients)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def _final_by(recs: dict[Cell, dict[str, Any]], attr: str, **match: Any) -> dict[int, list[float]]:
-    out: dict[int, list[float]] = {}
-    for c, r in recs.items():
-        if all(getattr(c, k) == v for k, v in match.items()):
-            out.setdefault(getattr(c, attr), []).append(r["result"]["true_return_mean"])
-    return dict(sorted(out.items()))
-
-
-def fig3_data(tier: Tier, recs: dict[Cell, dict[str, Any]]
-              ) -> tuple[dict[int, list[float]], dict[int, list[float]]]:
-    """Final F-ML-IRL returns by trajectory length, and by T (M * T fixed)."""
-    t_len, t_t = tier.task(tier.fig3_length_task), tier.task(tier.fig3_t_task)
-    by_len = _final_by(recs, "length", task=t_len.env_id, method="fmlirl", local_steps=t_len.local_steps,
-                       rounds=t_len.rounds)
-    by_len = {k: v for k, v in by_len.items() if k in tier.fig3_lengths}
-    by_t = _final_by(recs, "local_steps", task=t_t.env_id, method="fmlirl", length=t_t.long)
-    by_t = {k: v for k, v in by_t.items() if k in tier.fig3_ts}
-    return by_len, by_t
-
-
-def fig3(tier: Tier, recs: dict[Cell, dict[str, Any]], path: Path) -> bool:
-    by_len, by_t = fig3_data(tier, recs)
-    if not by_len and not by_t:
-        return False
-    plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
-    for ax, data, xlabel, task in ((axes[0], by_len, "trajectory length L", tier.fig3_length_task),
-                                   (axes[1], by_t, "local steps T (M T fixed)", tier.fig3_t_task)):
-        if data:
-            xs = list(data)
-            ax.errorbar(xs, [np.mean(v) for v in data.values()], [np.std(v) for v in data.values()],
-                        marker="o", capsize=3, label="F-ML-IRL mean ± std")
-            for x, v in data.items():
-                ax.scatter([x] * len(v), v, s=10, color="gray")
-        ax.set_xlabel(xlabel)
-        ax.set_title(task)
-        ax.legend(fontsize=7)
-    axes[0].set_ylabel("final true return (mean over clients)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return True
-
-
-def fig4(tier: Tier, recs: dict[Cell, dict[str, Any]], path: Path) -> bool:
-    tasks = [t for t in tier.fig4_tasks if _curve(recs, task=t)]
-    if not tasks:
-        return False
-    _curve_panels(recs, [(t, {"task": t}) for t in tasks],
-                  [("fmlirl", "dual"), ("q_only", "q_only"), ("reward_only", "reward_only")], path)
-    return True
-
-
 def transfer_rows(tier: Tier, recs: dict[Cell, dict[str, Any]]) -> list[str]:
     lines = ["| task | reward the fresh SAC learns from | fresh SAC's true return | the source run's own "
              "policy | SAC steps | eval episodes |", "|---|---|---|---|---|---|"]
@@ -388,23 +280,25 @@ def claims(tier: Tier, cells_dir: Path, tasks: Sequence[str] | None = None,
 
 
 # -- writing ----------------------------------------------------------------------------------
-def _header(tier: Tier, title: str, recs: dict[Cell, dict[str, Any]], command: str,
-            wall: float) -> list[str]:
+def _header(tier: Tier, title: str, recs: dict[Cell, dict[str, Any]]) -> list[str]:
+    """What a report is computed from: its cells only (the report holds nothing else, so writing
+    it again from the same cells gives the same bytes)."""
     commits = sorted({(r["commit"]["sha"][:12] + ("+dirty" if r["commit"]["dirty"] else ""))
                       for r in recs.values()})
     cell_wall = sum(r["wall_seconds"] for r in recs.values())
     steps = sum(int(r["env_steps"]) for r in recs.values())
     eval_steps = sum(int(r["eval_env_steps"]) for r in recs.values())
     return [f"# {title} ({tier.name} tier)", "",
-            f"Generated {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} by `{command}`; this "
-            f"invocation took {wall:.0f} s. {len(recs)} cells at commit(s) {', '.join(commits) or '-'}; "
-            f"their runs took {cell_wall:.0f} s in all (1 torch thread each), {steps:,d} learning env "
-            f"steps and {eval_steps:,d} evaluation env steps (counted apart).", "",
+            f"Computed from {len(recs)} cells alone (`fml bench paper --report-only` writes it again "
+            f"from them); the cells ran at commit(s) {', '.join(commits) or '-'}; their runs took "
+            f"{cell_wall:.0f} s in all (1 torch thread each), {steps:,d} learning env steps and "
+            f"{eval_steps:,d} evaluation env steps (counted apart); each cell records the command "
+            "that ran it.", "",
             f"Tier: {tier.note}", ""]
 
 
-def write_reports(tier: Tier, exps: Sequence[str], cells_dir: Path, out: Path, command: str,
-                  wall: float, tasks: Sequence[str] | None = None,
+def write_reports(tier: Tier, exps: Sequence[str], cells_dir: Path, out: Path,
+                  tasks: Sequence[str] | None = None,
                   seeds: Sequence[int] | None = None, readme: bool = True) -> list[Path]:
     """Write each experiment's report (those with cells) and the claims, and (``readme``)
     docs/results/README.md from every tier's claims; returns the paths."""
@@ -415,7 +309,7 @@ def write_reports(tier: Tier, exps: Sequence[str], cells_dir: Path, out: Path, c
         if not recs:
             continue
         if exp == "table1":
-            lines = [*_header(tier, "Table I: F-ML-IRL against the baselines", recs, command, wall),
+            lines = [*_header(tier, "Table I: F-ML-IRL against the baselines", recs),
                      "Final true return of the recovered policies, mean over clients, then mean ± "
                      "std over seeds; the best of each row in **bold**. Baselines and ML-IRL (alone) "
                      "train per client without communication (as in the paper). Finite MDPs have "
@@ -437,31 +331,30 @@ def write_reports(tier: Tier, exps: Sequence[str], cells_dir: Path, out: Path, c
                           "to the return. A state-only reward (f-IRL's r(s), GAIL's D(s)) cannot "
                           "see a control cost.", "", *comp]
             path = out / "table1.md"
-            path.write_text("\n".join(lines))
+            write_atomic(path, "\n".join(lines))
         elif exp == "transfer":
-            lines = [*_header(tier, "Reward transfer", recs, command, wall),
+            lines = [*_header(tier, "Reward transfer", recs),
                      "A fresh SAC (new seed) trained only on the learned reward (client 0's copy; "
                      "for GAIL its discriminator's 0.2 log D(s)), evaluated on the true reward; "
                      "the last row trains on the true reward with the same budget.", "",
                      *transfer_rows(tier, recs), ""]
             path = out / "transfer.md"
-            path.write_text("\n".join(lines))
+            write_atomic(path, "\n".join(lines))
         else:
             path = out / f"{exp}.png"
             drawn = {"fig2": fig2, "fig3": fig3, "fig4": fig4}[exp](tier, recs, path)
             if not drawn:
                 continue
             md = out / f"{exp}.md"
-            md.write_text("\n".join([*_header(tier, f"Figure {exp[-1]}", recs, command, wall),
-                                     f"![{exp}]({exp}.png)", ""]))
+            write_atomic(md, "\n".join([*_header(tier, f"Figure {exp[-1]}", recs),
+                                        f"![{exp}]({exp}.png)", ""]))
             written.append(md)
         written.append(path)
     verdicts = claims(tier, cells_dir, tasks, seeds)
     every = {c.path(cells_dir): r for exp in EXPERIMENTS
              for c, r in _records(tier, exp, cells_dir, tasks, seeds).items()}
-    (out / "claims.json").write_text(json.dumps({
-        "tier": tier.name, "note": tier.note, "cells": len(every), "last_command": command,
-        "last_invocation_seconds": round(wall, 1),
+    write_atomic(out / "claims.json", json.dumps({
+        "tier": tier.name, "note": tier.note, "cells": len(every),
         "cell_wall_seconds": round(sum(r["wall_seconds"] for r in every.values()), 1),
         "claims": verdicts}, indent=1) + "\n")
     written.append(out / "claims.json")
@@ -549,9 +442,7 @@ def write_readme(results: Path) -> Path:
             lines += ["Not run yet.", ""]
             continue
         data = json.loads(f.read_text())
-        lines += [f"{data['cells']} cells, {data['cell_wall_seconds']:.0f} s of runs on one core; the "
-                  f"last invocation, `{data['last_command']}`, took {data['last_invocation_seconds']:.0f} s.",
-                  ""]
+        lines += [f"{data['cells']} cells, {data['cell_wall_seconds']:.0f} s of runs on one core.", ""]
         if data["cells"] < len(cells):
             lines += [f"**Partial: {data['cells']} of the tier's {len(cells)} cells are present.** "
                       "Each verdict below uses only the cells present (a setting with fewer seeds "
@@ -566,6 +457,6 @@ def write_readme(results: Path) -> Path:
         if findings.is_file():  # the analysis, written by hand from the cells (not generated)
             lines += [findings.read_text().strip(), ""]
     path = results / "README.md"
-    path.write_text("\n".join(lines))
+    write_atomic(path, "\n".join(lines))
     return path
 

@@ -35,11 +35,6 @@ from fmlirl.irl.config import LearnerConfig
 QUICK = TIERS["quick"]
 
 
-def _body(path: Path) -> str:
-    """A report without its header (the header holds this invocation's time)."""
-    return path.read_text().split("\nTier: ", 1)[1]
-
-
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     """The quick tier, every experiment, seed 0, into a temporary cells dir and output dir."""
@@ -93,7 +88,8 @@ def test_rerun_does_no_work_and_redoes_a_partial_cell(quick_run: tuple[Path, Pat
                                                       monkeypatch: pytest.MonkeyPatch,
                                                       capsys: pytest.CaptureFixture[str]) -> None:
     cells, out = quick_run
-    before = {n: _body(out / n) for n in ("table1.md", "transfer.md")}
+    names = ("table1.md", "transfer.md", "fig2.png", "fig4.png", "claims.json")
+    before = {n: (out / n).read_bytes() for n in names}
     args = ["--tier", "quick", "--seeds", "0", "--cells-dir", str(cells), "--out", str(out), "--no-progress"]
 
     def refuse(*_: Any, **__: Any) -> dict[str, Any]:
@@ -104,11 +100,11 @@ def test_rerun_does_no_work_and_redoes_a_partial_cell(quick_run: tuple[Path, Pat
         m.setattr(cells_mod, "run_transfer", refuse)
         assert main(args) == 0
         assert "0 cells ran" in capsys.readouterr().out
-        assert {n: _body(out / n) for n in before} == before
+        assert {n: (out / n).read_bytes() for n in before} == before
         (out / "table1.md").unlink()
         assert main([*args, "--report-only"]) == 0  # runs nothing, rewrites the reports
     assert "0 cells ran" in capsys.readouterr().out
-    assert {n: _body(out / n) for n in before} == before
+    assert {n: (out / n).read_bytes() for n in before} == before  # the same bytes: cells only
     # A cell cut short (a crash mid-write of a non-atomic writer) is not a finished cell: redone.
     t = QUICK.task("fmlirl/Gridworld-v0")
     path = Cell(t.env_id, 3, t.short, "fmlirl", 0, t.rounds, t.local_steps).path(cells)

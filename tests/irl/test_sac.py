@@ -214,8 +214,10 @@ def agent(hidden: tuple[int, ...], setup: str, impl: str) -> SAC:
             sac.critic.biases[-1][1] += 100.0
     if setup == "clamped":  # about half the rows' first log_std above LOG_STD_MAX: no gradient there
         with torch.no_grad():
-            raw_log_std = sac.actor.mean_log_std(random_batch(32, seed=0).obs)[1][:, 0]
-            sac.actor.head.bias[ACT] += LOG_STD_MAX - raw_log_std.median()
+            raw = sac.actor.mean_log_std(random_batch(32, seed=0).obs)[1][:, 0].sort().values
+            # The bound between the two middle rows, not on one: a row exactly at the bound would
+            # pass its gradient or not by the last bit of its matmul, which differs by kernel.
+            sac.actor.head.bias[ACT] += LOG_STD_MAX - (raw[15] + raw[16]) / 2
     return sac
 
 
