@@ -7,15 +7,10 @@ computed differs. docs/sac-speed.md has the measurements against stable-baseline
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import torch
 from torch import Tensor
 
-from fmlirl.irl.sac_nets import LOG_STD_MAX, LOG_STD_MIN, LOGP_CONST, Batch, TwinQ, UpdateResult
-
-if TYPE_CHECKING:
-    from fmlirl.irl.sac import SAC
+from fmlirl.irl.sac_nets import LOG_STD_MAX, LOG_STD_MIN, LOGP_CONST, Agent, Batch, TwinQ, UpdateResult
 
 # `FastUpdate` computes every gradient by hand, into tensors allocated once, and reads the
 # parameters through views made once. Why: at 256x256 / batch 256 the matmuls already run near
@@ -89,7 +84,7 @@ def _twin_q_into(x: Tensor, net: _CriticViews, acts: _CriticActs) -> Tensor:
 class _UpdateBuffers:
     """Everything `SAC.update` writes, allocated once per batch size, and the views it reads."""
 
-    def __init__(self, sac: SAC, batch: int) -> None:
+    def __init__(self, sac: Agent, batch: int) -> None:
         o, a, hidden = sac.obs_dim, sac.act_dim, sac.config.hidden
         members = sac.critic.ws[0].shape[0]
         self.batch = batch
@@ -227,7 +222,7 @@ class FastUpdate:
     """SAC's update by the hand-written kernels above, into buffers allocated once per batch size
     (rebuilt by a copy of the agent: they hold views of its parameters)."""
 
-    def __init__(self, sac: SAC) -> None:
+    def __init__(self, sac: Agent) -> None:
         self.sac = sac
         self._buffers: _UpdateBuffers | None = None
 

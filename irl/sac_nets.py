@@ -10,11 +10,14 @@ from __future__ import annotations
 
 import itertools
 import math
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+if TYPE_CHECKING:
+    from fmlirl.irl.flat import FlatAdam, FlatParameters
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 LOGP_CONST = 0.5 * math.log(2.0 * math.pi) + 2.0 * math.log(2.0)
@@ -41,6 +44,39 @@ class UpdateResult(NamedTuple):
     q_pi_min: Tensor
     q: Tensor
     logp: Tensor
+
+
+class Hyper(Protocol):
+    """The hyper-parameters an update reads (:class:`fmlirl.irl.sac.SACConfig` has them)."""
+
+    @property
+    def hidden(self) -> tuple[int, ...]: ...
+    @property
+    def alpha(self) -> float: ...
+    @property
+    def gamma(self) -> float: ...
+
+
+class Agent(Protocol):
+    """What an update works on (:class:`fmlirl.irl.sac.SAC` is one): the networks, their flat
+    parameter vectors and optimisers, and the target's average."""
+
+    obs_dim: int
+    act_dim: int
+    actor: Actor
+    critic: TwinQ
+    critic_target: TwinQ
+    actor_flat: FlatParameters
+    critic_flat: FlatParameters
+    actor_opt: FlatAdam
+    critic_opt: FlatAdam
+
+    @property
+    def config(self) -> Hyper: ...
+
+    def polyak(self) -> None:
+        """Q_targ <- Q_targ + tau (Q - Q_targ)."""
+        ...
 
 
 class Actor(nn.Module):

@@ -10,21 +10,16 @@ gradients, and the tests check one against the other.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import torch
 from torch import Tensor
 
-from fmlirl.irl.sac_nets import Batch, UpdateResult
-
-if TYPE_CHECKING:
-    from fmlirl.irl.sac import SAC
+from fmlirl.irl.sac_nets import Agent, Batch, UpdateResult
 
 
 class ReferenceUpdate:
     """One SAC update by autograd."""
 
-    def __init__(self, sac: SAC) -> None:
+    def __init__(self, sac: Agent) -> None:
         self.sac = sac
 
     def __call__(self, batch: Batch, noise: Tensor) -> UpdateResult:

@@ -138,6 +138,21 @@ def cluster(tmp_path: Path) -> Iterator[Cluster]:
         c.kill_all()
 
 
+def poll_until(cond: Callable[[], Any], timeout_s: float, what: str) -> Any:
+    """``cond()``'s first truthy value, polled every 50 ms; fails after ``timeout_s``."""
+    end = time.monotonic() + timeout_s
+    while not (got := cond()):
+        assert time.monotonic() < end, f"timed out after {timeout_s} s waiting for {what}"
+        time.sleep(0.05)
+    return got
+
+
+@pytest.fixture(scope="session")
+def wait_for() -> Callable[[Callable[[], Any], float, str], Any]:
+    """``wait_for(cond, timeout_s, what)``: poll ``cond`` until it holds (tests never sleep)."""
+    return poll_until
+
+
 @pytest.fixture(scope="session")
 def read_rows() -> Callable[[Path], list[dict[str, Any]]]:
     """``read_rows(run_dir)``: the rows of a run's metrics.jsonl."""

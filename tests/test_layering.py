@@ -3,7 +3,8 @@ functions and under TYPE_CHECKING included, and its transitive closure over our 
 
 - ``irl`` (the learning core) never reaches ``bench``, ``proto``, ``server``, ``client``, ``cli``,
   gRPC or protobuf; ``common`` never reaches ``irl``, ``bench``, ``server``, ``client`` or ``cli``;
-  ``server`` and ``client`` never reach each other; nothing imports ``cli``;
+  ``server`` and ``client`` never reach each other or ``bench``; nothing imports ``cli``; no
+  import cycle anywhere;
 - no module uses another module's private name (``x._name`` on anything but ``self``/``cls``,
   ``from m import _name``), and nothing uses torch's private or operator namespaces
   (``torch._*``, ``torch.ops``);
@@ -109,13 +110,41 @@ def test_the_graph_sees_imports_inside_functions(graph: dict[str, set[str]]) -> 
     ("irl", ("fmlirl.bench", "fmlirl.proto", "fmlirl.server", "fmlirl.client", "fmlirl.cli", "grpc",
              "grpc_health", "google.protobuf")),
     ("common", ("fmlirl.irl", "fmlirl.bench", "fmlirl.server", "fmlirl.client", "fmlirl.cli")),
-    ("server", ("fmlirl.client", "fmlirl.cli")),
-    ("client", ("fmlirl.server", "fmlirl.cli")),
+    ("server", ("fmlirl.client", "fmlirl.bench", "fmlirl.cli")),
+    ("client", ("fmlirl.server", "fmlirl.bench", "fmlirl.cli")),
     ("bench", ("fmlirl.cli",)),
     ("proto", ("fmlirl.irl", "fmlirl.bench", "fmlirl.server", "fmlirl.client", "fmlirl.cli")),
 ])
 def test_layers(graph: dict[str, set[str]], layer: str, forbidden: tuple[str, ...]) -> None:
     assert violations(graph, layer, forbidden) == []
+
+
+def cycles_of(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Import cycles among the graph's own modules (each as the path that closes it)."""
+    ours = {m: {d for d in deps if d in graph and d != m} for m, deps in graph.items()}
+    cycles: list[list[str]] = []
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
+
+    def visit(m: str, path: list[str]) -> None:
+        state[m] = 1
+        for d in sorted(ours[m]):
+            if state.get(d) == 1:
+                cycles.append([*path[path.index(d):], d])
+            elif d not in state:
+                visit(d, [*path, d])
+        state[m] = 2
+
+    for m in sorted(ours):
+        if m not in state:
+            visit(m, [m])
+    return cycles
+
+
+def test_no_import_cycle_anywhere(graph: dict[str, set[str]]) -> None:
+    """Not even through imports inside functions or for type checking: every module depends
+    only on modules below it (bench/paper: tiers <- cells <- cost, figures <- report <- cli)."""
+    assert cycles_of(graph) == []
+    assert cycles_of({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == [["a", "b", "c", "a"]]
 
 
 def test_the_check_would_catch_a_violation(graph: dict[str, set[str]]) -> None:

@@ -64,6 +64,7 @@ from fmlirl.common.wire import chunk_groups
 from fmlirl.irl.config import LearnerConfig
 from fmlirl.irl.learner import make_learner, space_spec
 from fmlirl.irl.mdp import GRIDWORLD_ID
+from fmlirl.server.checkpoint import RunState, read_state
 from fmlirl.server.coordinator import Coordinator
 from fmlirl.server.rounds import PushResult
 from fmlirl.server.settings import ServerSettings
@@ -403,14 +404,6 @@ class Relay:
             c.server.close()
 
 
-def wait_for(cond: Callable[[], Any], timeout_s: float, what: str) -> Any:
-    end = time.monotonic() + timeout_s
-    while not (got := cond()):
-        assert time.monotonic() < end, f"timed out after {timeout_s} s waiting for {what}"
-        time.sleep(0.05)
-    return got
-
-
 class Net:
     """Server and clients of one test in the namespaces of a :class:`Lab`."""
 
@@ -419,8 +412,9 @@ class Net:
     host_ip = staticmethod(host_ip)
     router_ip = staticmethod(router_ip)
 
-    def __init__(self, lab: Lab, tmp: Path, shards: Sequence[Path]) -> None:
-        self.lab, self.tmp, self.shards = lab, tmp, list(shards)
+    def __init__(self, lab: Lab, tmp: Path, shards: Sequence[Path],
+                 wait_for: Callable[[Callable[[], Any], float, str], Any]) -> None:
+        self.lab, self.tmp, self.shards, self.wait_for = lab, tmp, list(shards), wait_for
         self.run_dir = tmp / "run"
         self.run_dir.mkdir()
         env = {k: v for k, v in os.environ.items() if not k.startswith("FMLIRL_")}
@@ -431,7 +425,7 @@ class Net:
                                SERVER_IP, "--port", str(self.port), "--run-dir", str(self.run_dir),
                                "--log-level", "debug", *flags],
                            self.tmp / "server.out", self.tmp / "server.err", self.tmp, self.env)
-        wait_for(lambda: (self.run_dir / "port").is_file() or p.poll() is not None, 60, "server")
+        self.wait_for(lambda: (self.run_dir / "port").is_file() or p.poll() is not None, 60, "server")
         assert p.poll() is None, self.log("server")
         return p
 
@@ -469,11 +463,9 @@ class Net:
     def heartbeats(self, client_id: str) -> list[dict[str, Any]]:
         return [e for e in self.events("server", "heartbeat") if e.get("client_id") == client_id]
 
-    def state(self) -> dict[str, Any]:
-        try:
-            return dict(json.loads((self.run_dir / "state.json").read_text()))
-        except (OSError, ValueError):
-            return {}
+    def state(self) -> RunState | None:
+        """The server's last checkpoint (None before the first)."""
+        return read_state(self.run_dir)
 
     def rows(self) -> list[dict[str, Any]]:
         path = self.run_dir / "metrics.jsonl"
@@ -495,7 +487,8 @@ class Net:
 
 
 @pytest.fixture
-def net(tmp_path: Path, bundled: Callable[[str], list[Path]]) -> Iterator[Net]:
+def net(tmp_path: Path, bundled: Callable[[str], list[Path]],
+        wait_for: Callable[[Callable[[], Any], float, str], Any]) -> Iterator[Net]:
     """Three client hosts and a server host behind a router, torn down with every process."""
     why = probe()
     if why is not None:
@@ -503,7 +496,7 @@ def net(tmp_path: Path, bundled: Callable[[str], list[Path]]) -> Iterator[Net]:
     lab = Lab(3)
     try:
         lab.up()
-        yield Net(lab, tmp_path, bundled(GRIDWORLD_ID))
+        yield Net(lab, tmp_path, bundled(GRIDWORLD_ID), wait_for)
     finally:
         lab.close()
         left = [ns for ns in our_namespaces() if lab.tag in ns]

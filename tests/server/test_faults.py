@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import signal
 import threading
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -33,13 +32,7 @@ if TYPE_CHECKING:
 
 Rows = Callable[[Path], list[dict[str, Any]]]
 Shards = Callable[[str], list[Path]]
-
-
-def wait_for(cond: Callable[[], bool], timeout_s: float, what: str) -> None:
-    end = time.monotonic() + timeout_s
-    while not cond():
-        assert time.monotonic() < end, f"timed out waiting for {what}"
-        time.sleep(0.05)
+Wait = Callable[[Callable[[], Any], float, str], Any]
 
 
 def round_done(run_dir: Path) -> int:
@@ -59,7 +52,7 @@ def training_in(log: Path, round_: int) -> bool:
 
 @pytest.mark.multiprocess
 def test_client_killed_mid_round_then_rejoins(tmp_path: Path, cluster: Cluster, bundled: Shards,
-                                              read_rows: Rows) -> None:
+                                              read_rows: Rows, wait_for: Wait) -> None:
     c = cluster
     run_dir = tmp_path / "run"
     run_dir.mkdir()
@@ -87,7 +80,7 @@ def test_client_killed_mid_round_then_rejoins(tmp_path: Path, cluster: Cluster, 
 
 @pytest.mark.multiprocess
 def test_server_killed_and_resumed(tmp_path: Path, cluster: Cluster, bundled: Shards,
-                                   read_rows: Rows) -> None:
+                                   read_rows: Rows, wait_for: Wait) -> None:
     c = cluster
     run_dir = tmp_path / "run"
     run_dir.mkdir()

@@ -56,6 +56,7 @@ from fmlirl.common.grpc_options import KEEPALIVE_TIMEOUT_MS
 if TYPE_CHECKING:
     from tests.server.conftest import Net
 
+Wait = Callable[[Callable[[], Any], float, str], Any]
 RELAY_PORT = 40000
 RPC_TIMEOUT_S = 30.0
 """Session.rpc_timeout_s: the deadline of a Join, Heartbeat or PushUpdate attempt."""
@@ -63,14 +64,6 @@ PUSH_BYTES = 2000
 """A gridworld update (2.7 kB of groups) is larger than any other request a client sends."""
 
 pytestmark = [pytest.mark.slow, pytest.mark.multiprocess]
-
-
-def wait_for(cond: Callable[[], Any], timeout_s: float, what: str) -> Any:
-    end = time.monotonic() + timeout_s
-    while not (got := cond()):
-        assert time.monotonic() < end, f"timed out after {timeout_s} s waiting for {what}"
-        time.sleep(0.05)
-    return got
 
 
 def ts(event: dict[str, Any]) -> float:
@@ -108,7 +101,7 @@ def check_delayed_client(net: Net, rows: dict[int, dict[str, Any]], delay_s: flo
     return median
 
 
-def test_cut_and_blackholed_clients_miss_rounds_then_rejoin(net: Net) -> None:
+def test_cut_and_blackholed_clients_miss_rounds_then_rejoin(net: Net, wait_for: Wait) -> None:
     deadline, liveness, delay_s, rounds = 3.0, 7.0, 0.02, 40
     server = net.server(["--rounds", str(rounds), "--local-steps", "30", "--min-clients", "1",
                          "--round-deadline-s", str(deadline), "--liveness-timeout-s", str(liveness),
@@ -189,7 +182,7 @@ def test_cut_and_blackholed_clients_miss_rounds_then_rejoin(net: Net) -> None:
 # ---------------------------------------------------------------------------------------------
 # (b) Short faults within the deadline: retries succeed, nothing is missing or counted twice.
 
-def test_short_faults_retried_nothing_missing_nothing_counted_twice(net: Net) -> None:
+def test_short_faults_retried_nothing_missing_nothing_counted_twice(net: Net, wait_for: Wait) -> None:
     deadline, rounds, cut_s = 10.0, 5, 2.0
     server = net.server(["--rounds", str(rounds), "--local-steps", "30", "--min-clients", "3",
                          "--round-deadline-s", str(deadline), "--liveness-timeout-s", "30",
@@ -203,7 +196,8 @@ def test_short_faults_retried_nothing_missing_nothing_counted_twice(net: Net) ->
     #    in WaitRound (the long poll for round 3), or already training round 3.
     wait_for(lambda: any(e["round"] == 2 for e in net.counted(1)), 60, "client 1's round 2 update")
     net.lab.cut(2)
-    t_cut, done_at_cut = time.time(), net.state().get("round_done", 0)
+    state = net.state()
+    t_cut, done_at_cut = time.time(), state.round_done if state is not None else 0
     wait_for(lambda: time.time() >= t_cut + cut_s, cut_s + 1, "the end of the cut")
     net.lab.restore(2)
     t_restore = time.time()
@@ -221,7 +215,9 @@ def test_short_faults_retried_nothing_missing_nothing_counted_twice(net: Net) ->
     counted = net.events("server", "update counted")
     assert sorted((e["round"], e["index"]) for e in counted) == [(r, i) for r in range(1, rounds + 1)
                                                                  for i in range(3)]
-    nonces = net.state()["nonces"]
+    final = net.state()
+    assert final is not None
+    nonces = final.nonces
     assert len(nonces) == len(set(nonces)) == 3 * rounds
     # The cut: client 1 stalled and then went on within the same round.
     after = [ts(e) for e in net.heartbeats("client1") if ts(e) > t_cut]
@@ -261,7 +257,7 @@ def check_one_line(err: str) -> str:
     return errors[0]
 
 
-def test_server_unreachable_clients_exit_1_after_give_up(net: Net) -> None:
+def test_server_unreachable_clients_exit_1_after_give_up(net: Net, wait_for: Wait) -> None:
     give_up = 4.0
     net.server(["--rounds", "1", "--local-steps", "1000000", "--min-clients", "2",
                 "--round-deadline-s", "600"])
@@ -299,7 +295,7 @@ def tcp_conns(net: Net, on: int, peer: str) -> list[list[str]]:
     return [line.split() for line in res.stdout.splitlines() if line.strip()]
 
 
-def test_client_cut_while_waiting_is_back_soon_after_restore(net: Net) -> None:
+def test_client_cut_while_waiting_is_back_soon_after_restore(net: Net, wait_for: Wait) -> None:
     server = net.server(["--rounds", "1", "--local-steps", "5", "--min-clients", "2",
                          "--round-deadline-s", "120", "--final-grace-s", "5"])
     c0 = net.client(0)
