@@ -17,9 +17,6 @@ services:
       - "./deploy/secrets:/secrets"
     restart: "no"
   server:
-    build:
-      context: .
-      dockerfile: deploy/Dockerfile
     image: "fmlirl:latest"
     init: true
     command: ["fml-server"]
@@ -46,9 +43,6 @@ services:
       start_period: 30s
     restart: "on-failure:5"
   client0:
-    build:
-      context: .
-      dockerfile: deploy/Dockerfile
     image: "fmlirl:latest"
     init: true
     command: ["fml-client", "--data", "/data/shard.npz", "--server", "server:50051", "--client-id", "client0", "--index", "0", "--credentials", "/secrets"]
@@ -60,9 +54,6 @@ services:
         condition: service_healthy
     restart: "on-failure:5"
   client1:
-    build:
-      context: .
-      dockerfile: deploy/Dockerfile
     image: "fmlirl:latest"
     init: true
     command: ["fml-client", "--data", "/data/shard.npz", "--server", "server:50051", "--client-id", "client1", "--index", "1", "--credentials", "/secrets"]
@@ -74,9 +65,6 @@ services:
         condition: service_healthy
     restart: "on-failure:5"
   client2:
-    build:
-      context: .
-      dockerfile: deploy/Dockerfile
     image: "fmlirl:latest"
     init: true
     command: ["fml-client", "--data", "/data/shard.npz", "--server", "server:50051", "--client-id", "client2", "--index", "2", "--credentials", "/secrets"]

@@ -37,6 +37,8 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from fmlirl.common.files import write_atomic
+
 CLIENT_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 """What a client id may be: it names a directory, a certificate CN and a registry key."""
 HEALTH_CN = "fml-healthcheck"
@@ -173,12 +175,8 @@ def render_registry(reg: Registry) -> str:
 
 # -- certificates ---------------------------------------------------------------------------
 def _write(path: Path, data: bytes, private: bool) -> None:
-    """Write through a temporary file; private files are created 0600."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600 if private else 0o644)
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
+    """Write atomically; private files are created 0600."""
+    write_atomic(path, data, 0o600 if private else 0o644)
 
 
 def _new_key() -> object:

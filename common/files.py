@@ -10,7 +10,7 @@ flushed too. On any error the temporary file is removed and ``path`` is untouche
 from __future__ import annotations
 
 import os
-import tempfile
+import secrets
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -45,14 +45,19 @@ def temp_pattern(name: str) -> str:
 
 
 @contextmanager
-def replaced_atomically(path: str | Path) -> Iterator[Path]:
+def replaced_atomically(path: str | Path, mode: int = 0o666) -> Iterator[Path]:
     """Yield a temporary path beside ``path`` to write the new contents to; when the block ends
-    without an error, that file replaces ``path`` (data and rename flushed to disk)."""
+    without an error, that file replaces ``path`` (data and rename flushed to disk). The file is
+    created with ``mode`` less the umask (0o600 for a private one)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    tmp = Path(name)
+    while True:
+        tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+        try:
+            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode))
+            break
+        except FileExistsError:  # another writer's temporary file: draw another name
+            continue
     try:
         yield tmp
         fsync_file(tmp)
@@ -63,9 +68,9 @@ def replaced_atomically(path: str | Path) -> Iterator[Path]:
     fsync_dir(path.parent)
 
 
-def write_atomic(path: str | Path, data: str | bytes) -> None:
+def write_atomic(path: str | Path, data: str | bytes, mode: int = 0o666) -> None:
     """Replace ``path`` by ``data`` (text is written as UTF-8) atomically."""
-    with replaced_atomically(path) as tmp:
+    with replaced_atomically(path, mode) as tmp:
         if isinstance(data, str):
             tmp.write_text(data, encoding="utf-8")
         else:

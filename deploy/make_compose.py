@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Write a compose file for one fml-server and N fml-client containers, to stdout.
+"""Write a compose file (or, with ``--format k8s``, Kubernetes manifests) for one fml-server and
+N fml-client containers, to stdout.
 
 The deployment is the secure one (docs/security.md): a one-shot ``credentials`` service runs
 ``fml credentials init`` into ./deploy/secrets on the host (only what is missing: restarts keep
@@ -8,6 +9,13 @@ client registry, and each container mounts only its own credentials directory, r
 
     python deploy/make_compose.py N SHARD_GLOB [--env ENV] [--rounds M] [--local-steps T]
                                   [--min-clients K] [--set KEY=VALUE ...] > docker-compose.N.yml
+    python deploy/make_compose.py N SHARD_GLOB --format k8s ... > deploy/k8s/fmlirl.yaml
+
+Kubernetes (``deploy/k8s/README.md``): the server as a Deployment (one replica, recreated, never
+two) with a PersistentVolumeClaim for its run directory and a Service, probed by the gRPC health
+check over mutual TLS; client site i as a Job pinned to nodes labelled ``fmlirl/site=clientI``,
+its shard from the PersistentVolumeClaim ``fmlirl-clientI-shard``, its credentials from the
+Secret ``fmlirl-clientI-credentials``; every pod non-root with a read-only root filesystem.
 
 Run it from anywhere; write the file into the repository root (next to docker-compose.yml): the
 build context and the shard paths in it are relative to the repository root. SHARD_GLOB is
@@ -85,8 +93,11 @@ def run_name(env_id: str) -> str:
 
 def render(n: int, shards: list[Path], env_id: str, rounds: int, local_steps: int,
            min_clients: int, settings: dict[str, str], argv: list[str]) -> str:
+    # One service builds the image (the first to start: every other one depends on it), the
+    # others run it: one build context sent, not five.
     build = ["    build:", "      context: .", "      dockerfile: deploy/Dockerfile",
              f"    image: {q(IMAGE)}", "    init: true"]
+    image = [f"    image: {q(IMAGE)}", "    init: true"]
     env = {
         "FMLIRL_HOST": "0.0.0.0",
         "FMLIRL_PORT": str(PORT),
@@ -120,7 +131,7 @@ def render(n: int, shards: list[Path], env_id: str, rounds: int, local_steps: in
         f"      - {q(SECRETS + ':/secrets')}",
         '    restart: "no"',
         "  server:",
-        *build,
+        *image,
         '    command: ["fml-server"]',
         "    environment:",
         *(f"      {k}: {q(v)}" for k, v in env.items()),
@@ -144,7 +155,7 @@ def render(n: int, shards: list[Path], env_id: str, rounds: int, local_steps: in
                    "--client-id", name, "--index", str(i), "--credentials", "/secrets"]
         lines += [
             f"  {name}:",
-            *build,
+            *image,
             "    command: [" + ", ".join(q(c) for c in command) + "]",
             "    volumes:",
             f"      - {q(shown(shards[i % len(shards)]) + ':/data/shard.npz:ro')}",
@@ -158,6 +169,126 @@ def render(n: int, shards: list[Path], env_id: str, rounds: int, local_steps: in
     return "\n".join(lines)
 
 
+def yaml_lines(value: object, indent: int = 0) -> list[str]:
+    """A JSON-like value as block YAML (mappings, sequences; scalars JSON-quoted, which YAML
+    reads as the same value)."""
+    pad = " " * indent
+    if isinstance(value, dict):
+        out = []
+        for k, v in value.items():
+            if isinstance(v, (dict, list)) and v:
+                out += [f"{pad}{k}:", *yaml_lines(v, indent + 2)]
+            else:
+                out.append(f"{pad}{k}: {json.dumps(v)}")
+        return out
+    if isinstance(value, list):
+        out = []
+        for item in value:
+            sub = yaml_lines(item, indent + 2)
+            out.append(f"{pad}- {sub[0].lstrip()}" if sub else f"{pad}- {json.dumps(item)}")
+            out += sub[1:]
+        return out
+    return [f"{pad}{json.dumps(value)}"]
+
+
+def _pod_security() -> dict[str, object]:
+    return {"runAsNonRoot": True, "runAsUser": APP_UID, "runAsGroup": APP_UID, "fsGroup": APP_UID,
+            "seccompProfile": {"type": "RuntimeDefault"}}
+
+
+def _container_security() -> dict[str, object]:
+    return {"readOnlyRootFilesystem": True, "allowPrivilegeEscalation": False,
+            "capabilities": {"drop": ["ALL"]}}
+
+
+def _tmp_volume() -> tuple[dict[str, object], dict[str, object]]:
+    """A writable /tmp (the root filesystem is read-only) and the working directory there."""
+    return {"name": "tmp", "emptyDir": {}}, {"name": "tmp", "mountPath": "/tmp"}
+
+
+def render_k8s(n: int, env_id: str, rounds: int, local_steps: int, min_clients: int,
+               settings: dict[str, str], argv: list[str]) -> str:
+    """The Kubernetes manifests of the same run (multi-document YAML)."""
+    labels = {"app.kubernetes.io/name": "fmlirl", "app.kubernetes.io/component": "server"}
+    run_dir = f"/runs/{run_name(env_id)}-r{rounds}-t{local_steps}"
+    env = {"FMLIRL_HOST": "0.0.0.0", "FMLIRL_PORT": str(PORT), "FMLIRL_ENV": env_id,
+           "FMLIRL_ROUNDS": str(rounds), "FMLIRL_LOCAL_STEPS": str(local_steps),
+           "FMLIRL_MIN_CLIENTS": str(min_clients), "FMLIRL_CREDENTIALS_DIR": "/secrets",
+           "FMLIRL_RUN_DIR": run_dir, "MPLCONFIGDIR": "/tmp",
+           **{env_var(k): v for k, v in sorted(settings.items())}}
+    probe = {"exec": {"command": ["fml-healthcheck", f"127.0.0.1:{PORT}", "--credentials", "/secrets"]},
+             "periodSeconds": 10, "timeoutSeconds": 5}
+    tmp_volume, tmp_mount = _tmp_volume()
+    docs: list[dict[str, object]] = [
+        {"apiVersion": "v1", "kind": "PersistentVolumeClaim",
+         "metadata": {"name": "fmlirl-runs", "labels": labels},
+         "spec": {"accessModes": ["ReadWriteOnce"], "resources": {"requests": {"storage": "1Gi"}}}},
+        {"apiVersion": "v1", "kind": "Service", "metadata": {"name": "fmlirl-server", "labels": labels},
+         "spec": {"selector": labels, "ports": [{"name": "grpc", "port": PORT, "targetPort": PORT,
+                                                 "protocol": "TCP"}]}},
+        {"apiVersion": "apps/v1", "kind": "Deployment",
+         "metadata": {"name": "fmlirl-server", "labels": labels},
+         "spec": {"replicas": 1, "strategy": {"type": "Recreate"},  # one writer of the run dir
+                  "selector": {"matchLabels": labels},
+                  "template": {"metadata": {"labels": labels}, "spec": {
+                      "securityContext": _pod_security(),
+                      "containers": [{
+                          "name": "server", "image": IMAGE, "imagePullPolicy": "IfNotPresent",
+                          "command": ["fml-server"], "workingDir": "/tmp",
+                          "env": [{"name": k, "value": v} for k, v in env.items()],
+                          "ports": [{"name": "grpc", "containerPort": PORT}],
+                          "startupProbe": {**probe, "failureThreshold": 30},
+                          "readinessProbe": probe, "livenessProbe": {**probe, "failureThreshold": 6},
+                          "resources": {"requests": {"cpu": "500m", "memory": "1Gi"},
+                                        "limits": {"memory": "4Gi"}},
+                          "securityContext": _container_security(),
+                          "volumeMounts": [{"name": "runs", "mountPath": "/runs"},
+                                           {"name": "credentials", "mountPath": "/secrets",
+                                            "readOnly": True}, tmp_mount]}],
+                      "volumes": [{"name": "runs", "persistentVolumeClaim": {"claimName": "fmlirl-runs"}},
+                                  {"name": "credentials", "secret": {
+                                      "secretName": "fmlirl-server-credentials", "defaultMode": 0o440}},
+                                  tmp_volume]}}}},
+    ]
+    for i in range(n):
+        name = f"client{i}"
+        site = {"app.kubernetes.io/name": "fmlirl", "app.kubernetes.io/component": "client",
+                "fmlirl/site": name}
+        docs += [
+            {"apiVersion": "v1", "kind": "PersistentVolumeClaim",
+             "metadata": {"name": f"fmlirl-{name}-shard", "labels": site},
+             "spec": {"accessModes": ["ReadWriteOnce"], "resources": {"requests": {"storage": "1Gi"}}}},
+            {"apiVersion": "batch/v1", "kind": "Job", "metadata": {"name": f"fmlirl-{name}", "labels": site},
+             "spec": {"backoffLimit": 5, "template": {"metadata": {"labels": site}, "spec": {
+                 "restartPolicy": "OnFailure", "nodeSelector": {"fmlirl/site": name},
+                 "securityContext": _pod_security(),
+                 "containers": [{
+                     "name": "client", "image": IMAGE, "imagePullPolicy": "IfNotPresent",
+                     "command": ["fml-client", "--data", "/data/shard.npz", "--server",
+                                 f"fmlirl-server:{PORT}", "--client-id", name, "--index", str(i),
+                                 "--credentials", "/secrets"],
+                     "workingDir": "/tmp", "env": [{"name": "MPLCONFIGDIR", "value": "/tmp"}],
+                     "resources": {"requests": {"cpu": "1", "memory": "2Gi"},
+                                   "limits": {"memory": "4Gi"}},
+                     "securityContext": _container_security(),
+                     "volumeMounts": [{"name": "shard", "mountPath": "/data", "readOnly": True},
+                                      {"name": "credentials", "mountPath": "/secrets", "readOnly": True},
+                                      tmp_mount]}],
+                 "volumes": [{"name": "shard", "persistentVolumeClaim": {
+                                 "claimName": f"fmlirl-{name}-shard", "readOnly": True}},
+                             {"name": "credentials", "secret": {
+                                 "secretName": f"fmlirl-{name}-credentials", "defaultMode": 0o440}},
+                             tmp_volume]}}}},
+        ]
+    head = ["# Generated by deploy/make_compose.py; regenerate rather than edit:",
+            "#   python deploy/make_compose.py " + shlex.join(argv),
+            "# How to apply it to a cluster: deploy/k8s/README.md (no cluster runs it here)."]
+    body: list[str] = []
+    for doc in docs:
+        body += ["---", *yaml_lines(doc)]
+    return "\n".join([*head, *body, ""])
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     p = argparse.ArgumentParser(prog="make_compose.py", description=__doc__.splitlines()[0])
@@ -169,6 +300,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--min-clients", type=int, help="clients needed before a round opens (default N)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="extra server setting, e.g. sac.batch_size=64 (repeatable)")
+    p.add_argument("--format", choices=("compose", "k8s"), default="compose",
+                   help="a compose file (default) or Kubernetes manifests")
     args = p.parse_args(argv)
 
     def fail(msg: str) -> int:
@@ -204,8 +337,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.n > len(shards):
         print(f"make_compose.py: note: {len(shards)} shards for {args.n} clients: client i mounts "
               f"shard i mod {len(shards)}", file=sys.stderr)
-    sys.stdout.write(render(args.n, shards, env_id, rounds, local_steps, min_clients, settings,
-                            argv))
+    if args.format == "k8s":
+        sys.stdout.write(render_k8s(args.n, env_id, rounds, local_steps, min_clients, settings, argv))
+    else:
+        sys.stdout.write(render(args.n, shards, env_id, rounds, local_steps, min_clients, settings,
+                                argv))
     return 0
 
 

@@ -2,7 +2,9 @@
 # One entry point that also does all the set-up on a fresh machine:
 #   bash scripts/run.sh demo [fml demo flags]           the main job: server + clients over gRPC
 #   bash scripts/run.sh simulate [fml simulate flags]   Algorithm 1 in one process
-#   bash scripts/run.sh test [pytest args]               lint, types, packaging, tests
+#   bash scripts/run.sh test [pytest args]               lint, types, packaging, tests (with the
+#                                                        container tests: a Docker engine is
+#                                                        started when none answers, as root)
 #   bash scripts/run.sh fml ARGS...                      any fml command
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -49,6 +51,63 @@ PYEOF
     rm -rf "$dir"
 }
 
+STARTED_DOCKERD=""
+stop_docker() {
+    # Stop the Docker engine this script started (by its PID), none other.
+    if [ -n "$STARTED_DOCKERD" ]; then
+        kill "$STARTED_DOCKERD" 2>/dev/null || true
+        wait "$STARTED_DOCKERD" 2>/dev/null || true
+        echo "containers: stopped the Docker engine started for the tests (pid $STARTED_DOCKERD)"
+    fi
+}
+
+prepare_containers() {
+    # What tests/deploy/test_containers.py needs: a Docker engine (started here when none
+    # answers), docker-compose, a base image (no image registry is reachable on these machines:
+    # a Debian one made with mmdebstrap) and deploy/wheelhouse/ (an offline build). As root
+    # with apt, what is missing is installed and a failure stops the tests; otherwise the
+    # container tests skip, saying why.
+    local as_root=0 missing=()
+    [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null && as_root=1
+    command -v dockerd >/dev/null || missing+=(docker.io)
+    command -v docker-compose >/dev/null || missing+=(docker-compose)
+    command -v mmdebstrap >/dev/null || missing+=(mmdebstrap)
+    if [ ${#missing[@]} -gt 0 ]; then
+        if [ "$as_root" = 0 ]; then
+            echo "containers: ${missing[*]} missing (install them as root): the container tests skip"
+            return
+        fi
+        apt-get update -qq
+        DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+    fi
+    if ! docker info >/dev/null 2>&1; then
+        if [ "$as_root" = 0 ]; then
+            echo "containers: no Docker engine answers and this is not root: the container tests skip"
+            return
+        fi
+        mkdir -p build
+        # No iptables rules and no bridge: every test container uses the host's network (loopback).
+        dockerd --iptables=false --bridge=none >build/dockerd.log 2>&1 &
+        STARTED_DOCKERD=$!
+        trap stop_docker EXIT
+        for _ in $(seq 120); do docker info >/dev/null 2>&1 && break; sleep 0.5; done
+        docker info >/dev/null 2>&1 || { echo "containers: dockerd did not answer (build/dockerd.log)" >&2; exit 1; }
+        echo "containers: started a Docker engine for the tests (pid $STARTED_DOCKERD)"
+    fi
+    local base=fmlirl-base:bookworm
+    if ! docker image inspect "$base" >/dev/null 2>&1; then
+        local tar
+        tar=$(mktemp --suffix=.tar)
+        mmdebstrap --quiet --variant=minbase --include=python3,python3-venv,ca-certificates \
+            bookworm "$tar"
+        docker import "$tar" "$base" >/dev/null
+        rm -f "$tar"
+        echo "containers: base image $base made with mmdebstrap"
+    fi
+    bash scripts/wheelhouse.sh
+    export FMLTEST_BASE_IMAGE=$base FMLTEST_REQUIRE_DOCKER=1
+}
+
 cmd=${1:-demo}
 shift || true
 case "$cmd" in
@@ -62,7 +121,10 @@ case "$cmd" in
         "$VENV/bin/mypy" -p fmlirl
         check_wheel
         bash scripts/check_proto.sh
-        exec "$PY" -m pytest "$@"
+        prepare_containers
+        status=0
+        "$PY" -m pytest "$@" || status=$?
+        exit "$status"
         ;;
     fml)
         bootstrap

@@ -1,9 +1,7 @@
-"""The container deployment: docker-compose.yml, deploy/Dockerfile, the generator, the probe.
-
-Without a Docker engine (these machines, CI) the compose files are validated by Debian's
-``docker-compose`` 1.29 (``docker-compose config`` needs no engine) and the Dockerfile by the
-checks below; the end-to-end ``docker compose up`` runs only where ``docker info`` answers.
-"""
+"""The container deployment's files: docker-compose.yml, deploy/Dockerfile, the generator, the
+probe. The compose files are validated by Debian's ``docker-compose`` 1.29 (``docker-compose
+config`` needs no engine) and the Dockerfile by the checks below; ``test_containers.py`` builds
+the image and runs the compose file for real."""
 
 from __future__ import annotations
 
@@ -16,7 +14,7 @@ import signal
 import subprocess
 import sys
 import time
-import uuid
+import tomllib
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -283,8 +281,10 @@ def test_dockerfile_instructions(d: Deploy) -> None:
     words = [w for w, _ in steps]
     assert set(words) <= KNOWN_INSTRUCTIONS, f"unknown: {set(words) - KNOWN_INSTRUCTIONS}"
     assert all(w == w.upper() for w in words)
-    build, image = stages(steps)  # the wheel, then the image
-    assert build[0][1] == "python:3.11-slim AS wheel" and image[0][1] == "python:3.11-slim"
+    args = [arg for w, arg in steps[: words.index("FROM")] if w == "ARG"]
+    assert "BASE_IMAGE=python:3.11-slim" in args, "the base image is a build argument"
+    froms = [arg for w, arg in steps if w == "FROM"]
+    assert froms == ["${BASE_IMAGE} AS base", "base AS deps", "deps AS wheel", "base"]
     for word, arg in steps:
         if word in ("CMD", "ENTRYPOINT") or (word == "RUN" and arg.startswith("[")):
             assert isinstance(json.loads(arg), list), f"{word} {arg}: exec form must be JSON"
@@ -295,21 +295,33 @@ def test_dockerfile_instructions(d: Deploy) -> None:
                 assert (d.root / src).exists(), f"COPY {src}: not in the repository"
 
 
-def test_dockerfile_pins_cpu_torch_before_the_project(d: Deploy) -> None:
-    _, image = stages(dockerfile_instructions(d.dockerfile.read_text()))
-    runs = [(i, arg) for i, (w, arg) in enumerate(image) if w == "RUN"]
-    torch_steps = [i for i, arg in runs if re.search(r"torch==\d", arg)
-                   and "--index-url https://download.pytorch.org/whl/cpu" in arg]
-    deps_steps = [i for i, arg in runs if "pip install -r /tmp/requirements.txt" in arg]
-    project_steps = [i for i, arg in runs if "pip install --no-deps /wheels/" in arg]
-    assert torch_steps and deps_steps and project_steps, \
-        "expected the CPU torch pin, the dependencies, then the project's wheel"
-    assert torch_steps[0] < deps_steps[0] < project_steps[0], "torch, then the deps, then the code"
-    assert not any("[dev]" in arg or "-e " in arg for _, arg in runs), "no dev extras, no editable"
-    # Only the wheel and the probe come into the image (the context's files stay in stage 1).
-    copies = [arg for w, arg in image if w == "COPY"]
-    assert sorted(copies) == sorted(["pyproject.toml /tmp/pyproject.toml", "--from=wheel /wheels /wheels",
-                                     "deploy/healthcheck.py /usr/local/bin/fml-healthcheck"])
+def test_dockerfile_installs_torch_then_deps_then_the_code_from_a_wheelhouse_or_the_index(
+        d: Deploy) -> None:
+    steps = dockerfile_instructions(d.dockerfile.read_text())
+    _, deps, wheel, image = stages(steps[[w for w, _ in steps].index("FROM"):])
+    torch_arg = next(a for w, a in steps if w == "ARG" and a.startswith("TORCH="))
+    pin = torch_arg.split("=", 1)[1]
+    from packaging.requirements import Requirement
+
+    torch_req = next(Requirement(r) for r in tomllib.loads((d.root / "pyproject.toml").read_text())
+                     ["project"]["dependencies"] if r.startswith("torch"))
+    assert torch_req.specifier.contains(pin.split("==")[1]), (pin, str(torch_req))
+    # The deps stage sees only pyproject.toml and the wheelhouse: a code change never reaches it.
+    copies = [a for w, a in deps if w == "COPY"]
+    assert copies == ["deploy/wheelhouse/ /wheelhouse/", "pyproject.toml /tmp/pyproject.toml"]
+    (run,) = [a for w, a in deps if w == "RUN"]
+    assert "--no-index --find-links /wheelhouse" in run  # offline, from the wheelhouse ...
+    assert "--index-url https://download.pytorch.org/whl/cpu" in run  # ... or torch's CPU index
+    assert run.index('"$TORCH"') < run.rindex("-r /tmp/requirements.txt")
+    assert ["COPY", ". /src"] in [list(s) for s in wheel]
+    # Only the deps' virtual environment, the wheel and the probe reach the image.
+    assert sorted(a for w, a in image if w == "COPY") == sorted([
+        "--from=deps /opt/fmlirl /opt/fmlirl", "--from=wheel /dist /dist",
+        "deploy/healthcheck.py /usr/local/bin/fml-healthcheck"])
+    runs = [a for w, a in steps if w == "RUN"]
+    assert not any("[dev]" in a or " -e " in a for a in runs), "no dev extras, no editable"
+    assert (d.root / "deploy" / "wheelhouse" / "README.md").is_file()
+    assert "deploy/wheelhouse/*" in (d.root / ".gitignore").read_text().split()
 
 
 def test_dockerfile_runs_unprivileged_without_secrets(d: Deploy) -> None:
@@ -392,58 +404,75 @@ def test_health_probe_against_a_live_server(d: Deploy, tmp_path: Path) -> None:
     assert down.returncode == 1 and "UNAVAILABLE" in down.stderr
 
 
-# --- end to end, only with a Docker engine ----------------------------------------------------
+# --- the Kubernetes manifests -----------------------------------------------------------------
 
-def _engine_answers() -> bool:
-    if shutil.which("docker") is None:
-        return False
-    try:
-        return subprocess.run(["docker", "info"], capture_output=True, timeout=30).returncode == 0
-    except (OSError, subprocess.TimeoutExpired):
-        return False
+K8S_VERSIONS = ("1.30.0", "1.37.0")  # the oldest supported minor we aim at, and the newest schema
 
 
-def _compose_cli() -> list[str] | None:
-    for cli in (["docker", "compose"], ["docker-compose"]):
-        if shutil.which(cli[0]) and subprocess.run([*cli, "version"], capture_output=True,
-                                                   timeout=30).returncode == 0:
-            return cli
-    return None
+def k8s_docs(text: str) -> list[dict[str, Any]]:
+    import yaml  # kubernetes-validate's dependency (dev extra)
+
+    return [doc for doc in yaml.safe_load_all(text) if doc is not None]
 
 
-@pytest.mark.slow
-@pytest.mark.skipif(not _engine_answers(), reason="no Docker engine")
-@pytest.mark.multiprocess
-def test_compose_up_end_to_end(d: Deploy) -> None:
-    cli = _compose_cli()
-    if cli is None:
-        pytest.skip("a Docker engine but neither `docker compose` nor `docker-compose`")
-    project = f"fmlirl-e2e-{uuid.uuid4().hex[:8]}"
-    base = [*cli, "-p", project, "-f", str(d.compose)]
-    env = {**_clean_env(), "FML_ROUNDS": "3"}
+def test_committed_k8s_manifests_are_the_generator_output(d: Deploy) -> None:
+    proc = generate(d, "3", GRIDWORLD_GLOB, "--format", "k8s")
+    assert proc.returncode == 0, proc.stderr
+    committed = d.root / "deploy" / "k8s" / "fmlirl.yaml"
+    assert proc.stdout == committed.read_text(), (
+        f"deploy/k8s/fmlirl.yaml is stale: python deploy/make_compose.py 3 '{GRIDWORLD_GLOB}' "
+        "--format k8s > deploy/k8s/fmlirl.yaml")
 
-    def compose(*args: str, timeout: float = 600) -> subprocess.CompletedProcess[str]:
-        return subprocess.run([*base, *args], cwd=d.root, env=env, capture_output=True, text=True,
-                              timeout=timeout)
 
-    try:
-        build = compose("build", timeout=3600)  # the first build downloads torch
-        assert build.returncode == 0, build.stdout[-3000:] + build.stderr[-3000:]
-        up = compose("up", "--no-build", timeout=900)  # returns when every container has exited
-        logs = up.stdout[-4000:] + up.stderr[-4000:]
-        assert up.returncode == 0, logs
-        ids = compose("ps", "-a", "-q").stdout.split()
-        assert len(ids) == 5, logs  # credentials, server, 3 clients
-        for cid in ids:
-            state = subprocess.run(["docker", "inspect", "-f", "{{.Name}} {{.State.ExitCode}}", cid],
-                                   capture_output=True, text=True, timeout=30).stdout.split()
-            assert state[1] == "0", f"{state[0]} exited with {state[1]}\n{logs}"
-        run_dir = "/runs/fmlirl_Gridworld-v0-r3-t5"
-        cat = compose("run", "--rm", "--no-deps", "server", "cat", f"{run_dir}/summary.json")
-        assert cat.returncode == 0, cat.stderr
-        summary = json.loads(cat.stdout[cat.stdout.index("{"):])
-        assert summary["rounds"] == 3 and len(summary["true_return_per_client"]) == 3
-        ls = compose("run", "--rm", "--no-deps", "server", "ls", run_dir)
-        assert {"metrics.jsonl", "summary.json", "reward.safetensors"} <= set(ls.stdout.split())
-    finally:
-        compose("down", "-v", "--remove-orphans", timeout=300)
+@pytest.mark.parametrize("n", [3, 5])
+def test_k8s_manifests_validate_against_the_kubernetes_schemas(d: Deploy, n: int) -> None:
+    import kubernetes_validate
+
+    proc = generate(d, str(n), GRIDWORLD_GLOB, "--format", "k8s")
+    assert proc.returncode == 0, proc.stderr
+    docs = k8s_docs(proc.stdout)
+    for version in K8S_VERSIONS:
+        for doc in docs:
+            kubernetes_validate.validate(doc, version, strict=True)  # raises on any error
+    kinds = [(doc["kind"], doc["metadata"]["name"]) for doc in docs]
+    assert ("Deployment", "fmlirl-server") in kinds and ("Service", "fmlirl-server") in kinds
+    assert ("PersistentVolumeClaim", "fmlirl-runs") in kinds
+    jobs = [doc for doc in docs if doc["kind"] == "Job"]
+    assert [j["metadata"]["name"] for j in jobs] == [f"fmlirl-client{i}" for i in range(n)]
+    bad = {**docs[0], "spec": {**docs[0]["spec"], "accesModes": ["ReadWriteOnce"]}}
+    with pytest.raises(kubernetes_validate.ValidationError):  # the check is not vacuous
+        kubernetes_validate.validate(bad, K8S_VERSIONS[0], strict=True)
+
+
+def test_k8s_pods_are_unprivileged_probed_and_get_their_data_from_volumes(d: Deploy) -> None:
+    docs = k8s_docs((d.root / "deploy" / "k8s" / "fmlirl.yaml").read_text())
+    pods = [doc["spec"]["template"]["spec"] for doc in docs if doc["kind"] in ("Deployment", "Job")]
+    assert len(pods) == 4
+    for pod in pods:
+        assert pod["securityContext"]["runAsNonRoot"] and pod["securityContext"]["runAsUser"] == 10001
+        (c,) = pod["containers"]
+        sec = c["securityContext"]
+        assert sec["readOnlyRootFilesystem"] and not sec["allowPrivilegeEscalation"]
+        assert sec["capabilities"]["drop"] == ["ALL"] and "requests" in c["resources"]
+        mounts = {m["mountPath"]: m for m in c["volumeMounts"]}
+        assert mounts["/secrets"]["readOnly"] and "/tmp" in mounts
+        secrets = [v for v in pod["volumes"] if "secret" in v]
+        assert len(secrets) == 1, "credentials come from a Secret"
+    server = next(doc for doc in docs if doc["kind"] == "Deployment")
+    assert server["spec"]["replicas"] == 1 and server["spec"]["strategy"]["type"] == "Recreate"
+    (c,) = server["spec"]["template"]["spec"]["containers"]
+    for probe in ("startupProbe", "readinessProbe", "livenessProbe"):
+        assert c[probe]["exec"]["command"][0] == "fml-healthcheck", probe  # gRPC health, mTLS
+    env = {e["name"]: e["value"] for e in c["env"]}
+    settings = load_settings(ServerSettings, environ={k: v for k, v in env.items()
+                                                      if k.startswith("FMLIRL_")})
+    assert settings.min_clients == 3 and settings.run_dir.startswith("/runs/")
+    for i, job in enumerate(doc for doc in docs if doc["kind"] == "Job"):
+        pod = job["spec"]["template"]["spec"]
+        assert pod["nodeSelector"] == {"fmlirl/site": f"client{i}"}
+        args = pod["containers"][0]["command"]
+        assert args[args.index("--server") + 1] == "fmlirl-server:50051"
+        assert args[args.index("--data") + 1] == "/data/shard.npz"
+        shard = next(v for v in pod["volumes"] if v["name"] == "shard")
+        assert shard["persistentVolumeClaim"] == {"claimName": f"fmlirl-client{i}-shard",
+                                                  "readOnly": True}
