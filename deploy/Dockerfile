@@ -57,7 +57,10 @@ RUN pip wheel --no-deps --no-build-isolation --wheel-dir /dist /src
 FROM base
 COPY --from=deps /opt/fmlirl /opt/fmlirl
 COPY --from=wheel /dist /dist
-RUN pip install --no-deps /dist/*.whl && rm -rf /dist
+# No shard in the image, not even the package's bundled samples (for `fml demo` on a laptop):
+# the image runs the server and the clients, whose shards are mounted.
+RUN pip install --no-deps /dist/*.whl && rm -rf /dist \
+    && find /opt/fmlirl/lib/python3*/site-packages/fmlirl/data -mindepth 1 -type d -prune -exec rm -rf {} +
 # gRPC health probe for the server's compose healthcheck (the image itself declares none: the
 # clients run from it too).
 COPY deploy/healthcheck.py /usr/local/bin/fml-healthcheck

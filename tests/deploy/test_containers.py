@@ -228,11 +228,13 @@ def stack_of(compose_cli: list[str], repo: Path, base_image: str, built: float,
 
 def test_image_runs_as_an_unprivileged_user_without_data(built: float, repo: Path) -> None:
     res = subprocess.run(["docker", "run", "--rm", "--network", "none", "fmlirl:latest", "sh", "-c",
-                          "id -u; ls -A /data /runs /app; python -c 'import fmlirl; print(1)'"],
+                          "id -u; ls -A /data /runs /app | grep -v -e ':$' -e '^$'; "
+                          "find / -xdev -name '*.npz' -path '*/site-packages/fmlirl/*'; "
+                          "python -c 'import fmlirl; print(1)'"],
                          capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
-    lines = res.stdout.split()
-    assert lines[0] == "10001" and lines[-1] == "1", res.stdout  # nothing in /data, /runs, /app
+    # Nothing in /data, /runs or /app, and no shard of the package's either.
+    assert res.stdout.split() == ["10001", "1"], res.stdout
     hist = subprocess.run(["docker", "history", "--no-trunc", "--format", "{{.CreatedBy}}",
                            "fmlirl:latest"], capture_output=True, text=True, timeout=60).stdout
     assert "wheelhouse" not in hist and "secrets" not in hist, "only the deps venv leaves stage 2"
