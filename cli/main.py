@@ -7,7 +7,7 @@
     fml inspect FILE [--check-env]
     fml demo [--env Pendulum-v1]
     fml credentials init|revoke|show --out DIR
-    fml bench sac-speed | finite | pendulum | poison | paper
+    fml bench sac-speed | finite | pendulum | poison | paper | theorem1
 """
 
 from __future__ import annotations
@@ -150,6 +150,10 @@ def _bench(args: argparse.Namespace) -> int:
         from fmlirl.bench.poison import main as poison_main
 
         return poison_main(args.rest)
+    if args.what == "theorem1":
+        from fmlirl.bench.theorem1.cli import main as theorem1_main
+
+        return theorem1_main(args.rest)
     raise ConfigError(f"unknown benchmark {args.what!r}")
 
 
@@ -209,7 +213,8 @@ def build_parser() -> argparse.ArgumentParser:
     credentials.add_arguments(c)
 
     b = sub.add_parser("bench", help="benchmarks")
-    b.add_argument("what", choices=["sac-speed", "finite", "pendulum", "poison", "paper"])
+    b.add_argument("what", choices=["sac-speed", "finite", "pendulum", "poison", "paper",
+                                         "theorem1"])
     b.add_argument("rest", nargs=argparse.REMAINDER)
     b.set_defaults(func=_bench)
     return parser

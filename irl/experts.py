@@ -21,14 +21,15 @@ import numpy as np
 from fmlirl.common.shards import Shard, save_shard
 from fmlirl.irl import soft
 from fmlirl.irl.finite import default_gamma
-from fmlirl.irl.mdp import GRIDWORLD_ID, make_mdp
+from fmlirl.irl.mdp import GRIDWORLD_ID, TINY_GRIDWORLD_ID, FiniteMDP, make_mdp
 
 # Expertise levels per finite env: (name, beta), best first; trajectory length per env.
 FINITE_LEVELS: dict[str, tuple[tuple[str, float], ...]] = {
     GRIDWORLD_ID: (("expert", 50.0), ("medium", 8.0), ("novice", 3.0)),
+    TINY_GRIDWORLD_ID: (("expert", 50.0), ("medium", 8.0), ("novice", 3.0)),
     "FrozenLake8x8-v1": (("expert", 1000.0), ("medium", 300.0), ("novice", 100.0)),
 }
-FINITE_LENGTH = {GRIDWORLD_ID: 60, "FrozenLake8x8-v1": 600}
+FINITE_LENGTH = {GRIDWORLD_ID: 60, TINY_GRIDWORLD_ID: 60, "FrozenLake8x8-v1": 600}
 
 
 def finite_expert_shards(env_id: str, out_dir: Path, trajectories: int = 5,
@@ -38,27 +39,40 @@ def finite_expert_shards(env_id: str, out_dir: Path, trajectories: int = 5,
     mdp = make_mdp(env_id)
     gamma = default_gamma(env_id)
     length = length or FINITE_LENGTH.get(env_id, 100)
-    levels = levels or FINITE_LEVELS.get(env_id) or (("expert", 100.0), ("medium", 20.0),
-                                                     ("novice", 5.0))
+    levels = levels or finite_levels(env_id)
     rng = np.random.default_rng(seed)
     paths = []
     for i, (name, beta) in enumerate(levels):
-        policy = soft.boltzmann_policy(soft.soft_optimal_q(mdp.P, beta * mdp.R, gamma))
-        states, actions = mdp.sample_trajectories(policy, trajectories, length, rng)
-        meta: dict[str, Any] = {
-            "env_id": env_id, "expertise": name, "level": i, "beta": beta, "gamma": gamma,
-            "mean_return": soft.policy_return(mdp.P, mdp.R, policy, mdp.eta, gamma),
-            "return_kind": "exact discounted return of the expert policy",
-            "source": f"soft-optimal policy of {beta} x true reward, seed {seed}",
-        }
-        shard = Shard(states, actions, np.full(trajectories, length, dtype=np.int64), meta,
-                      rewards=mdp.R[states, actions].astype(np.float32))
+        shard = finite_level_shard(mdp, i, name, beta, gamma, trajectories, length, rng,
+                                   f"seed {seed}")
         path = out_dir / f"{i}_{name}.npz"
         save_shard(path, shard)
         paths.append(path)
     (out_dir / "experts.json").write_text(json.dumps(
         [json.loads(json.dumps(_meta(p))) for p in paths], indent=2) + "\n")
     return paths
+
+
+def finite_levels(env_id: str) -> tuple[tuple[str, float], ...]:
+    """The expertise levels (name, beta) of a finite env, best first."""
+    return FINITE_LEVELS.get(env_id) or (("expert", 100.0), ("medium", 20.0), ("novice", 5.0))
+
+
+def finite_level_shard(mdp: FiniteMDP, level: int, name: str, beta: float, gamma: float,
+                       trajectories: int, length: int, rng: np.random.Generator,
+                       source: str) -> Shard:
+    """``trajectories`` demonstrations of ``length`` steps by the expert of level ``beta``: the
+    soft-optimal policy of beta x the true reward under discount ``gamma``."""
+    policy = soft.boltzmann_policy(soft.soft_optimal_q(mdp.P, beta * mdp.R, gamma))
+    states, actions = mdp.sample_trajectories(policy, trajectories, length, rng)
+    meta: dict[str, Any] = {
+        "env_id": mdp.env_id, "expertise": name, "level": level, "beta": beta, "gamma": gamma,
+        "mean_return": soft.policy_return(mdp.P, mdp.R, policy, mdp.eta, gamma),
+        "return_kind": "exact discounted return of the expert policy",
+        "source": f"soft-optimal policy of {beta} x true reward, {source}",
+    }
+    return Shard(states, actions, np.full(trajectories, length, dtype=np.int64), meta,
+                 rewards=mdp.R[states, actions].astype(np.float32))
 
 
 def _meta(path: Path) -> dict[str, Any]:

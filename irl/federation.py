@@ -30,6 +30,7 @@ from fmlirl.common.aggregation import (
 from fmlirl.common.config import ConfigError
 from fmlirl.common.shards import Shard
 from fmlirl.common.tensors import save_tensors
+from fmlirl.irl import soft
 from fmlirl.irl.config import RunSettings
 from fmlirl.irl.finite import FiniteLearner
 from fmlirl.irl.learner import Learner, federated_learner, run_local_steps
@@ -73,17 +74,23 @@ def build_learners(settings: RunSettings, shards: Sequence[Shard]) -> list[Learn
 
 
 def run_round(learners: Sequence[Learner], settings: RunSettings, reference: Groups | None = None,
-              round_: int = 1, tamper: Tamper | None = None) -> list[dict[str, float]]:
+              round_: int = 1, tamper: Tamper | None = None,
+              before_aggregation: Callable[[Sequence[Learner]], None] | None = None,
+              ) -> list[dict[str, float]]:
     """T local steps on every client, then the mode's aggregation; per-client mean metrics.
 
     ``reference`` is the previous round's global model (None in round 1), against which robust
     aggregation clips updates. ``tamper`` changes its clients' updates before aggregation.
+    ``before_aggregation`` sees the learners after their local steps and before any
+    synchronisation (every mode, also when nothing is aggregated).
     """
     names = groups_for_mode(settings.aggregate, learners[0].group_names)
     federated = bool(names) and len(learners) > 1
     tampered = sorted(i for i in tamper.clients if federated) if tamper is not None else []
     start = {i: learners[i].get_groups(names) for i in tampered}
     means = [run_local_steps(learner, settings.local_steps) for learner in learners]
+    if before_aggregation is not None:
+        before_aggregation(learners)
     if federated:
         weights = aggregation_weights(settings.weighting, [lr.num_demos for lr in learners])
         updates = [lr.get_groups(names) for lr in learners]
@@ -96,27 +103,80 @@ def run_round(learners: Sequence[Learner], settings: RunSettings, reference: Gro
     return means
 
 
-class _FiniteDiagnostics:
-    """Theorem 1's quantities: ||grad L(theta)||, L the weighted mean of every client's
-    likelihood (privileged: the harness sees all shards, also for a centralized learner), and the
-    log-policy distance to the soft-optimal policy of theta."""
+class FiniteDiagnostics:
+    """Theorem 1's quantities on a finite MDP, exactly, from the harness's privileged view (it
+    holds every client's shard; no client could compute them):
+
+    - ``fed/local_policy_gap``: the summand of eq. (27), ||log pi_bar - log pi_theta^i||_inf
+      with pi_bar the Boltzmann policy of the round's aggregated Q (14), theta^i client i's
+      reward parameters after its T local steps and before the aggregation (15), and pi_theta
+      the soft-optimal policy of r(theta); the mean over clients (``..._max``: the largest).
+      Without aggregation (``none``, ``centralized``) pi_bar is each learner's own policy.
+    - ``fed/grad_L_norm``: ||grad L(theta)|| of the global likelihood L = sum_i w_i l_i (the
+      run's client weights, over every client's shard, also for a centralized learner), at
+      pi_theta (Theorem 1 (ii)); its square is the summand of eq. (28). The mean over learners
+      (one theta_bar after a dual aggregation).
+    - ``fed/log_policy_distance``: ||log pi - log pi_theta||_inf of each learner's own policy
+      and reward after the round (the lag of the synchronised policy behind its reward); mean.
+
+    Call :meth:`before_aggregation` in the round (``run_round``'s hook), then the object.
+    """
 
     def __init__(self, settings: RunSettings, shards: Sequence[Shard]) -> None:
-        self.judges = [FiniteLearner(settings.env, [s], settings.finite, 0) for s in shards]
-        self.weights = client_weights(settings.weighting, [j.num_demos for j in self.judges])
+        judges = [FiniteLearner(settings.env, [s], settings.finite, 0) for s in shards]
+        weights = client_weights(settings.weighting, [j.num_demos for j in judges])
+        # grad L is linear in the clients' expert terms: one occupancy per horizon, not per client.
+        self._expert: dict[int, tuple[float, np.ndarray]] = {}
+        for w, j in zip(weights, judges, strict=True):
+            total, features = self._expert.get(j.horizon, (0.0, np.zeros_like(j.theta)))
+            self._expert[j.horizon] = (total + w, features + w * j.expert_features)
+        self._judge = judges[0]
+        self._local: list[np.ndarray] = []
+
+    def before_aggregation(self, learners: Sequence[Learner]) -> None:
+        """Record log pi_theta^i of every client's local reward parameters."""
+        self._local = [lr.log_soft_optimal_policy() for lr in _finite(learners)]
+
+    def likelihood_gradient(self, theta: np.ndarray, policy: np.ndarray) -> np.ndarray:
+        """grad L(theta) = sum_i w_i grad l_i(theta), eq. (10), with ``policy`` = pi_theta."""
+        j = self._judge
+        grad = -j.config.l2 * theta
+        for horizon, (w, expert) in self._expert.items():
+            d = soft.state_action_occupancy(j.mdp.P, policy, j.mdp.eta, j.gamma, horizon)
+            grad = grad + soft.reward_gradient(j.phi, expert, w * d)
+        return grad
 
     def __call__(self, learners: Sequence[Learner]) -> dict[str, float]:
-        fl = [lr for lr in learners if isinstance(lr, FiniteLearner)]
-        w, judges = self.weights, self.judges
-        norms = []
+        fl = _finite(learners)
+        seen: dict[bytes, tuple[np.ndarray, float, float]] = {}
+        logs, norms, lags = [], [], []
         for lr in fl:
-            pi_theta = lr.soft_optimal_policy()
-            grad = np.sum([wi * j.likelihood_gradient(lr.theta, pi_theta)
-                           for wi, j in zip(w, judges, strict=True)], axis=0)
-            norms.append(float(np.linalg.norm(grad)))
-        return {"fed/grad_L_norm": float(np.mean(norms)),
-                "fed/log_policy_distance": float(np.mean([lr.log_policy_distance()
-                                                          for lr in fl]))}
+            key = lr.theta.tobytes() + lr.q.tobytes()
+            if key not in seen:  # after a dual aggregation every learner holds the same model
+                log_pi = soft.log_boltzmann_policy(lr.q)
+                log_star = lr.log_soft_optimal_policy()
+                grad = self.likelihood_gradient(lr.theta, np.exp(log_star))
+                seen[key] = (log_pi, float(np.linalg.norm(grad)),
+                             float(np.max(np.abs(log_pi - log_star))))
+            log_pi, norm, lag = seen[key]
+            logs.append(log_pi)
+            norms.append(norm)
+            lags.append(lag)
+        row = {"fed/grad_L_norm": float(np.mean(norms)),
+               "fed/log_policy_distance": float(np.mean(lags))}
+        if len(self._local) == len(fl):
+            # pi_bar of client i is the policy it holds after the round (the aggregate's, or
+            # its own without aggregation)
+            gaps = [float(np.max(np.abs(log_pi - local)))
+                    for log_pi, local in zip(logs, self._local, strict=True)]
+            row["fed/local_policy_gap"] = float(np.mean(gaps))
+            row["fed/local_policy_gap_max"] = float(np.max(gaps))
+        self._local = []
+        return row
+
+
+def _finite(learners: Sequence[Learner]) -> list[FiniteLearner]:
+    return [lr for lr in learners if isinstance(lr, FiniteLearner)]
 
 
 def _check_tamper(tamper: Tamper, settings: RunSettings, learners: Sequence[Learner]) -> None:
@@ -139,7 +199,7 @@ def simulate(settings: RunSettings, shards: Sequence[Shard], out: Path | None = 
     if tamper is not None:
         _check_tamper(tamper, settings, learners)
     random_return = learners[0].random_return()
-    diagnostics = (_FiniteDiagnostics(settings, shards) if isinstance(learners[0], FiniteLearner)
+    diagnostics = (FiniteDiagnostics(settings, shards) if isinstance(learners[0], FiniteLearner)
                    else None)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
@@ -151,11 +211,13 @@ def simulate(settings: RunSettings, shards: Sequence[Shard], out: Path | None = 
     reference: Groups | None = None
     for m in bar:
         r = m + 1
-        training = run_round(learners, settings, reference, r, tamper)
+        evaluated = r % settings.eval_every == 0 or r == settings.rounds
+        hook = diagnostics.before_aggregation if diagnostics is not None and evaluated else None
+        training = run_round(learners, settings, reference, r, tamper, hook)
         if names and len(learners) > 1:
             reference = learners[0].get_groups(names)  # the global model every client now holds
         row = round_row(r, settings.local_steps, dict(enumerate(training)))
-        if r % settings.eval_every == 0 or r == settings.rounds:
+        if evaluated:
             add_evaluations(row, {i: lr.evaluate() for i, lr in enumerate(learners)})
             if diagnostics is not None:
                 row.update(diagnostics(learners))

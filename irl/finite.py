@@ -18,15 +18,15 @@ from fmlirl.common.aggregation import Groups
 from fmlirl.common.shards import Shard, SpaceSpec
 from fmlirl.irl import soft
 from fmlirl.irl.config import FiniteConfig
-from fmlirl.irl.mdp import GRIDWORLD_ID, FiniteMDP, make_mdp
+from fmlirl.irl.mdp import FiniteMDP, is_gridworld, make_mdp
 
 
 def default_gamma(env_id: str) -> float:
-    return 0.9 if env_id == GRIDWORLD_ID else 0.99
+    return 0.9 if is_gridworld(env_id) else 0.99
 
 
 def default_reward(env_id: str) -> str:
-    return "linear" if env_id == GRIDWORLD_ID else "state"
+    return "linear" if is_gridworld(env_id) else "state"
 
 
 def finite_spec(mdp: FiniteMDP) -> SpaceSpec:
@@ -111,7 +111,11 @@ class FiniteLearner:
 
     def soft_optimal_policy(self, theta: np.ndarray | None = None) -> np.ndarray:
         """pi_theta: the Boltzmann policy of the soft-optimal Q* under r(theta)."""
-        return soft.boltzmann_policy(
+        return np.exp(self.log_soft_optimal_policy(theta))
+
+    def log_soft_optimal_policy(self, theta: np.ndarray | None = None) -> np.ndarray:
+        """log pi_theta (default: this learner's theta), from Q* warm-started at its Q."""
+        return soft.log_boltzmann_policy(
             soft.soft_optimal_q(self.mdp.P, self.reward(theta), self.gamma, q0=self.q))
 
     def likelihood_gradient(self, theta: np.ndarray,
@@ -126,9 +130,8 @@ class FiniteLearner:
 
     def log_policy_distance(self) -> float:
         """||log pi - log pi_theta||_inf against the soft-optimal policy of theta (Theorem 1 (i))."""
-        q_star = soft.soft_optimal_q(self.mdp.P, self.reward(), self.gamma, q0=self.q)
         return float(np.max(np.abs(soft.log_boltzmann_policy(self.q)
-                                   - soft.log_boltzmann_policy(q_star))))
+                                   - self.log_soft_optimal_policy())))
 
     def true_return(self) -> float:
         """Exact discounted true-reward return of the current (Boltzmann) policy."""

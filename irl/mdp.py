@@ -15,6 +15,10 @@ import gymnasium as gym
 import numpy as np
 
 GRIDWORLD_ID = "fmlirl/Gridworld-v0"
+TINY_GRIDWORLD_ID = "fmlirl/TinyGridworld-v0"
+GRIDWORLD_SIZES = {GRIDWORLD_ID: 8, TINY_GRIDWORLD_ID: 3}
+"""The project's own gridworlds: the 8x8 one of the benchmarks and a 3x3 one (9 states, grass,
+one mud and one lava cell between the start and the goal) small enough to check by hand."""
 
 # Gridworld terrain: (name, true reward). Features are the one-hot terrain type of the cell.
 TERRAIN = (("grass", 0.0), ("mud", -0.3), ("lava", -1.0), ("goal", 1.0))
@@ -71,7 +75,8 @@ class FiniteMDP:
         return states, actions
 
 
-def gridworld(size: int = 8, slip: float = 0.2, seed: int = 0) -> FiniteMDP:
+def gridworld(size: int = 8, slip: float = 0.2, seed: int = 0,
+              env_id: str = GRIDWORLD_ID) -> FiniteMDP:
     """A size x size grid with terrain-typed cells and a linear true reward in those features.
 
     Five actions (stay, up, down, left, right); with probability ``slip`` the move goes in a
@@ -102,7 +107,7 @@ def gridworld(size: int = 8, slip: float = 0.2, seed: int = 0) -> FiniteMDP:
     eta = np.zeros(S)
     eta[starts] = 1.0 / len(starts)
     features = np.repeat(onehot[:, None, :], A, axis=1)
-    return FiniteMDP(GRIDWORLD_ID, P, R, eta, features, np.zeros(S, dtype=bool))
+    return FiniteMDP(env_id, P, R, eta, features, np.zeros(S, dtype=bool))
 
 
 def from_toy_text(env_id: str, **kwargs: Any) -> FiniteMDP:
@@ -145,16 +150,21 @@ def from_toy_text(env_id: str, **kwargs: Any) -> FiniteMDP:
         env.close()
 
 
+def is_gridworld(env_id: str) -> bool:
+    """Whether ``env_id`` is one of the project's gridworlds (linear terrain features)."""
+    return env_id in GRIDWORLD_SIZES
+
+
 def make_mdp(env_id: str) -> FiniteMDP:
-    """The finite MDP for an id: the project's gridworld or a gymnasium toy-text env."""
-    if env_id == GRIDWORLD_ID:
-        return gridworld()
+    """The finite MDP for an id: one of the project's gridworlds or a gymnasium toy-text env."""
+    if is_gridworld(env_id):
+        return gridworld(size=GRIDWORLD_SIZES[env_id], env_id=env_id)
     return from_toy_text(env_id)
 
 
 def is_finite_env(env_id: str) -> bool:
     """Whether ``env_id`` names a finite MDP (Discrete observations and actions)."""
-    if env_id == GRIDWORLD_ID:
+    if is_gridworld(env_id):
         return True
     env = gym.make(env_id)
     try:

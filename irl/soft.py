@@ -77,17 +77,16 @@ def state_action_occupancy(
     ``horizon=None`` sums to infinity (a linear solve); otherwise over t < horizon, to match
     demonstrations of that length.
     """
+    P_pi = np.einsum("sa,sat->st", policy, P)  # the state chain under the policy
     if horizon is None:
-        P_pi = np.einsum("sa,sat->st", policy, P)
         d_s = np.linalg.solve(np.eye(P.shape[0]) - gamma * P_pi.T, eta)
-        return d_s[:, None] * policy
-    d = np.zeros_like(policy)
-    mu = eta.astype(np.float64)
-    for t in range(horizon):
-        sa = mu[:, None] * policy
-        d += gamma**t * sa
-        mu = np.einsum("sa,sat->t", sa, P)
-    return d
+    else:
+        d_s = np.zeros(P.shape[0])
+        mu = eta.astype(np.float64)
+        for t in range(horizon):
+            d_s += gamma**t * mu
+            mu = mu @ P_pi
+    return d_s[:, None] * policy
 
 
 def discounted_feature_sums(

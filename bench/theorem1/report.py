@@ -1,0 +1,374 @@
+"""docs/theorem1.md and its plots, computed from the cells alone."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from fmlirl.bench.theorem1.analysis import (
+    TOLERANCE,
+    BoundFit,
+    RateRow,
+    Records,
+    a27,
+    a28,
+    bench_rows,
+    bound_fits,
+    bound_funcs,
+    draws,
+    frozen_rows,
+    rate_rows,
+    sweep,
+    sweet_spots,
+    verdict,
+)
+from fmlirl.bench.theorem1.plan import FROZEN_LAKE, Plan, horizon, sweep_settings
+from fmlirl.common.files import write_atomic
+from fmlirl.irl.config import FiniteConfig
+from fmlirl.irl.experts import finite_levels
+
+DOC = "theorem1.md"
+
+
+def _png(fig: Any, path: Path) -> None:
+    fig.tight_layout()
+    fig.savefig(path, dpi=100, metadata={"Software": None})
+    plt.close(fig)
+
+
+def rate_plot(records: Records, plan: Plan, path: Path) -> None:
+    fig, axes = plt.subplots(2, len(plan.sigmas), figsize=(4.3 * len(plan.sigmas), 7.2),
+                             squeeze=False)
+    ms = np.arange(1, plan.rate_rounds + 1)
+    for j, s in enumerate(plan.sigmas):
+        for i, (quantity, series) in enumerate((("(27) A27(M)", a27), ("(28) A28(M)", a28))):
+            ax = axes[i][j]
+            anchor = None
+            for n in plan.clients:
+                for mode, ls in (("dual", "-"), ("centralized", ":")):
+                    rs = draws(records, env=plan.env, clients=n, mode=mode, sigma=s,
+                               local_steps=plan.rate_t, gamma=plan.gamma)
+                    ys = np.array([series(r)[: plan.rate_rounds] for r in rs])
+                    line, = ax.loglog(ms, ys.mean(0), ls=ls, label=f"{mode}, N={n}")
+                    ax.fill_between(ms, ys.min(0), ys.max(0), color=line.get_color(), alpha=0.15)
+                    if anchor is None:
+                        anchor = ys.mean(0)[plan.fit_from - 1]
+            assert anchor is not None
+            ref = anchor * (ms / plan.fit_from) ** -s
+            ax.loglog(ms, ref, "k--", lw=0.9, label=f"theorem: M^-{s:g}")
+            if i == 1 and s != 0.5:
+                ax.loglog(ms, anchor * (ms / plan.fit_from) ** -min(s, 1 - s), color="gray",
+                          ls="-.", lw=0.9, label=f"M^-{min(s, 1 - s):g} (eq. 66, decaying step)")
+            ax.axvline(plan.fit_from, color="gray", lw=0.5)
+            ax.set_title(f"{quantity}, σ = {s:g}, T = {plan.rate_t}", fontsize=9)
+            ax.set_xlabel("rounds M")
+            ax.legend(fontsize=6)
+    _png(fig, path)
+
+
+def t_plot(records: Records, plan: Plan, fits: Mapping[tuple[float, float], Mapping[str, BoundFit]],
+           path: Path) -> None:
+    fig, axes = plt.subplots(2, len(plan.sigmas), figsize=(4.3 * len(plan.sigmas), 7.2),
+                             squeeze=False)
+    tt = np.geomspace(1, max(plan.ts), 200)
+    for j, s in enumerate(plan.sigmas):
+        pts = sweep(records, plan, s, plan.gamma, "budget")
+        t = np.array([p.t for p in pts])
+        for i, (name, key, fitnames) in enumerate((("A27", "a27", ("27",)),
+                                                   ("A28", "a28", ("28", "28d")))):
+            ax = axes[i][j]
+            vals = [getattr(p, key) for p in pts]
+            mean = np.array([v.mean for v in vals])
+            err = np.array([[v.mean - v.lo for v in vals], [v.hi - v.mean for v in vals]])
+            ax.errorbar(t, mean, yerr=err, fmt="o-", ms=4, label="measured (mean, draws' range)")
+            for fn in fitnames:
+                fit = fits[(s, plan.gamma)][fn]
+                pred = fit.predict(bound_funcs(fn, s, plan.gamma), plan.budget / tt, tt)
+                ax.loglog(tt, pred, "--" if fn != "28d" else ":", lw=1,
+                          label="bound (27), fitted" if fn == "27" else
+                          ("bound (28), fitted" if fn == "28" else "(28) + decaying-step term"))
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            ax.set_title(f"{name} at M·T = {plan.budget}, σ = {s:g}", fontsize=9)
+            ax.set_xlabel("local steps T")
+            ax.legend(fontsize=6)
+    _png(fig, path)
+
+
+def sweet_spot_plot(records: Records, plan: Plan, path: Path) -> None:
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7.2))
+    for j, fixed in enumerate(("rounds", "budget")):
+        for s, g in sweep_settings(plan):
+            pts = sweep(records, plan, s, g, fixed)
+            t = [p.t for p in pts]
+            axes[0][j].semilogx(t, [p.ret.mean for p in pts], "o-", ms=3, label=f"σ={s:g}, γ={g:g}")
+            axes[1][j].loglog(t, [p.grad_sq.mean for p in pts], "o-", ms=3, label=f"σ={s:g}, γ={g:g}")
+        what = f"M = {plan.fixed_rounds}" if fixed == "rounds" else f"M·T = {plan.budget}"
+        axes[0][j].set_title(f"return after the last round, {what}", fontsize=9)
+        axes[1][j].set_title(f"||∇L(θ̄)||² after the last round, {what}", fontsize=9)
+        for i in range(2):
+            axes[i][j].set_xlabel("local steps T")
+            axes[i][j].legend(fontsize=6)
+        axes[0][j].set_ylabel("normalised return (1 = best client's expert)")
+    _png(fig, path)
+
+
+def frozen_plot(records: Records, plan: Plan, path: Path) -> None:
+    fig, ax = plt.subplots(figsize=(6, 4.2))
+    for env, gamma, rounds in ((plan.env, plan.gamma, plan.frozen_rounds),
+                               (FROZEN_LAKE, 0.99, plan.frozen_rounds)):
+        for mode, ls in (("dual", "-"), ("centralized", ":")):
+            rs = draws(records, env=env, clients=3, mode=mode, sigma=0.5,
+                       local_steps=plan.rate_t, gamma=gamma)
+            ys = np.array([r["series"]["grad_norm"][:rounds] for r in rs])
+            ax.loglog(np.arange(1, rounds + 1), ys.mean(0), ls=ls, label=f"{env}, {mode}")
+    ax.set_xlabel("round m")
+    ax.set_ylabel("||∇L(θ̄)||")
+    ax.set_title(f"σ = 0.5, T = {plan.rate_t}, 3 clients", fontsize=9)
+    ax.legend(fontsize=7)
+    _png(fig, path)
+
+
+def _rate_table(rows: Sequence[RateRow], decaying: bool) -> list[str]:
+    head = ("| clients | mode | σ | slope of A27 | theorem | verdict | slope of A28 | theorem | verdict |"
+            + (" −min(σ, 1−σ) | verdict |" if decaying else "")
+            + " last-iterate slopes: gap, ‖∇L‖² | A27(M) | A28(M) |")
+    sep = "|---" * (head.count("|") - 1) + "|"
+    lines = [head, sep]
+    for r in rows:
+        cells = [str(r.clients), r.mode, f"{r.sigma:g}", r.slope27.fmt(), f"{r.predicted:g}",
+                 verdict(r.slope27, r.predicted), r.slope28.fmt(), f"{r.predicted:g}",
+                 verdict(r.slope28, r.predicted)]
+        if decaying:
+            cells += [f"{r.predicted28_decaying:g}", verdict(r.slope28, r.predicted28_decaying)]
+        cells += [f"{r.last27.fmt()}; {r.last28.fmt()}", r.end27.fmt_g(), r.end28.fmt_g()]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def _summary_of_rates(rows: Sequence[RateRow]) -> list[str]:
+    fed = [r for r in rows if r.mode == "dual"]
+    out = []
+    v27 = sorted({verdict(r.slope27, r.predicted) for r in fed})
+    out.append("- **(27), the policy:** federated runs' A27 slopes against −σ: "
+               + "; ".join(f"N={r.clients}, σ={r.sigma:g}: {r.slope27.fmt()} "
+                           f"({verdict(r.slope27, r.predicted)})" for r in fed)
+               + f". Verdicts: {', '.join(v27)}.")
+    slow = [r for r in fed if verdict(r.slope28, r.predicted) == "slower"]
+    out.append("- **(28), the reward gradient:** federated A28 slopes against −σ: "
+               + "; ".join(f"N={r.clients}, σ={r.sigma:g}: {r.slope28.fmt()} "
+                           f"({verdict(r.slope28, r.predicted)})" for r in fed) + ".")
+    if slow:
+        held = all(verdict(r.slope28, r.predicted28_decaying) != "slower" for r in fed)
+        out.append(
+            f"- **(28) falls slower than M^-σ at σ = {', '.join(sorted({f'{r.sigma:g}' for r in slow}))}.** "
+            "The proof divides eq. (66) by α(T−1)M as if α were constant; with the decaying step "
+            "its second term, E[L(θ̄_M) − L(θ̄_0)] / (α_M (T−1) M), is of order (MT)^σ / (MT) = "
+            "M^-(1−σ) T^-(1−σ), the usual non-convex rate 1 / Σ_k α_k. Then (28) reads "
+            "O(M^-1) + O(M^-σ T^-σ) + O(M^-(1−σ) T^-(1−σ)) + O(M^(−1−σ) T^(1−σ)), a rate of "
+            "M^-min(σ, 1−σ), and σ = 1/2 is the best exponent the bound allows. The measured "
+            + ("slopes respect that corrected rate in every federated row."
+               if held else "slopes do not all respect even that corrected rate (see the table)."))
+    central = {(r.clients, r.sigma): r for r in rows if r.mode == "centralized"}
+    pairs = [(r, central[(r.clients, r.sigma)]) for r in fed if (r.clients, r.sigma) in central]
+    if pairs:
+        out.append("- **Centralized (one learner on the pooled shards) beside federated:** A27 slopes "
+                   + "; ".join(f"N={f.clients}, σ={f.sigma:g}: {c.slope27.fmt()} vs {f.slope27.fmt()}"
+                               for f, c in pairs)
+                   + "; A28 slopes " + "; ".join(f"{c.slope28.fmt()} vs {f.slope28.fmt()}"
+                                                  for f, c in pairs)
+                   + ". The paper's centralized rate is M^-σ for both.")
+    return out
+
+
+def _sweep_table(records: Records, plan: Plan, sigma: float, gamma: float,
+                 fits: Mapping[tuple[float, float], Mapping[str, BoundFit]] | None) -> list[str]:
+    lines = ["| T | M | A27 | A28 | return after round M | ‖∇L(θ̄_M)‖² |"
+             + (" bound (27) fitted | bound (28) fitted |" if fits else ""),
+             "|---|---|---|---|---|---|" + ("---|---|" if fits else "")]
+    for fixed in ("budget", "rounds"):
+        pts = sweep(records, plan, sigma, gamma, fixed)
+        for p in pts:
+            row = [str(p.t), str(p.m), p.a27.fmt_g(), p.a28.fmt_g(), p.ret.fmt(3), p.grad_sq.fmt_g()]
+            if fits:
+                f27, f28 = fits[(sigma, gamma)]["27"], fits[(sigma, gamma)]["28"]
+                m, t = np.array([float(p.m)]), np.array([float(p.t)])
+                row += [f"{f27.predict(bound_funcs('27', sigma, gamma), m, t)[0]:.3g}",
+                        f"{f28.predict(bound_funcs('28', sigma, gamma), m, t)[0]:.3g}"]
+            lines.append("| " + " | ".join(row) + " |")
+        if fixed == "budget":
+            lines.append("| | | | | | |" + (" | |" if fits else ""))
+    return lines
+
+
+def _trend(values: Sequence[float]) -> str:
+    d = np.diff(values)
+    if np.all(d > 0):
+        return "rises"
+    if np.all(d < 0):
+        return "falls"
+    return f"is lowest at index {int(np.argmin(values))}"
+
+
+def write_report(records: Records, plan: Plan, docs: Path, command: str, commit: str,
+                 wall_seconds: float | None) -> Path:
+    """Write the plan's page (docs/theorem1.md for the full plan) and its PNGs; ``wall_seconds``
+    is the invocation's wall time when it ran cells (None: report only)."""
+    docs.mkdir(parents=True, exist_ok=True)
+    prefix = "theorem1" if plan.name == "full" else f"theorem1-{plan.name}"
+    fits = {(s, g): bound_fits(records, plan, s, g) for s, g in sweep_settings(plan)}
+    rate_plot(records, plan, docs / f"{prefix}-rate.png")
+    t_plot(records, plan, fits, docs / f"{prefix}-T.png")
+    sweet_spot_plot(records, plan, docs / f"{prefix}-sweet-spot.png")
+    rows = rate_rows(records, plan)
+    levels = finite_levels(plan.env)
+    run_seconds = sum(r["wall_seconds"] for r in records.values())
+    alpha0 = FiniteConfig().step_size
+    lines = [
+        "# Theorem 1, measured", "",
+        f"Produced by `{command}` at commit `{commit}` on {time.strftime('%Y-%m-%d')}, 2 CPU "
+        f"cores: {len(records)} cells, {run_seconds:.0f} s of single-process run time"
+        + (f", {wall_seconds:.0f} s wall. " if wall_seconds is not None else ". ") +
+        "Every number below comes from the cell files (`--report-only` rewrites this page "
+        "from them).", "",
+        "## What is measured", "",
+        f"- **Task:** `{plan.env}` (linear reward in its 4 terrain features, a finite maximiser "
+        f"of the likelihood), γ = {plan.gamma:g}, the finite learner of `irl/finite.py`: exact "
+        "soft policy evaluation (7)-(8), Boltzmann improvement (9), the exact gradient (10), "
+        f"the reward step (12) with α = α₀(1 − γ)/(mT + k + 1)^σ, α₀ = {alpha0:g} (the default; "
+        "the +1 makes the first step finite, docs/finite-mdp.md), dual aggregation (13)-(15) "
+        "with 1/N weights.",
+        f"- **Clients (non-iid):** client i holds {plan.trajectories} demonstrations of the "
+        f"expert of level i mod {len(levels)} ("
+        + ", ".join(f"{n}: soft-optimal for {b:g} × the true reward" for n, b in levels)
+        + f"), each {horizon(plan.gamma)} steps long (γ^L ≤ 0.002). A **data draw** samples "
+        f"every client's demonstrations afresh; each setting runs {plan.draws} draws "
+        "(everything else is exact and deterministic). Slopes are given as mean [95% "
+        "t-interval] over the draws, magnitudes (round averages, returns, gradient norms) as "
+        "mean [smallest, largest draw].",
+        "- **(27)**, per round m: gap(m) = (1/N) Σ_i ‖log π̄_m − log π_θᵢ‖_∞, π̄_m the Boltzmann "
+        "policy of the aggregated Q (14), θᵢ client i's reward parameters after its T local "
+        "steps, before the aggregation (15), π_θ the soft-optimal policy of r_θ (soft policy "
+        "iteration to 1e-10). **A27(M)** = (1/M) Σ_{m≤M} gap(m).",
+        "- **(28)**, per round: ‖∇L(θ̄_m)‖², L = (1/N) Σ_i l_i the global likelihood over every "
+        "client's shard, its gradient (10) taken at π_θ̄ exactly. **A28(M)** = (1/M) Σ_{m≤M} "
+        "‖∇L(θ̄_m)‖².",
+        "- Both summands are `fed/local_policy_gap` and `fed/grad_L_norm` of every finite run "
+        "(`irl.federation.FiniteDiagnostics`); a test recomputes them by hand on a 3×3 "
+        "gridworld (tests/bench/test_theorem1.py). The step size does not depend on M, so a run "
+        "of M rounds is the first M rounds of a longer one: one run per setting gives A(M) for "
+        "every M up to its length.",
+        f"- **Slopes** are least-squares fits of log A against log M on {25} log-spaced M in "
+        f"[{plan.fit_from}, {plan.rate_rounds}], one per draw. Verdicts: *matches* when the "
+        f"interval comes within {TOLERANCE:g} of the theorem's exponent, *faster* when it lies "
+        "wholly below (the O(·) bound holds, not tightly), *slower* when wholly above (the bound "
+        "fails over this range).", "",
+        f"## Rates in M (T = {plan.rate_t}, M = 1 … {plan.rate_rounds})", "",
+        *_rate_table(rows, decaying=True), "",
+        *_summary_of_rates(rows), "",
+        f"![rates in M]({prefix}-rate.png)", "",
+        f"## T at a fixed budget M·T = {plan.budget} and at a fixed M = {plan.fixed_rounds}", "",
+        f"Federated, N = {plan.clients[0]}, γ = {plan.gamma:g}. Upper block: M = {plan.budget}/T; "
+        f"lower block: M = {plan.fixed_rounds}. Return: normalised, 0 = uniform policy, 1 = "
+        "the best client's expert. The bound columns evaluate the bound's terms with the "
+        "constants fitted below.", ""]
+    for s in plan.sigmas:
+        lines += [f"### σ = {s:g}", "", *_sweep_table(records, plan, s, plan.gamma, fits), ""]
+    shape = []
+    for s in plan.sigmas:
+        pts = sweep(records, plan, s, plan.gamma, "budget")
+        shape.append(f"σ = {s:g}: A27 {_trend([p.a27.mean for p in pts])}, "
+                     f"A28 {_trend([p.a28.mean for p in pts])} with T")
+    lines += ["At a fixed budget the bound grows with T: (27) as T (its M^-σ T^(1−σ) term is "
+              "B^-σ T), (28)'s terms as T, T⁰ and T² (B = M·T). Measured over T = "
+              + ", ".join(str(t) for t in plan.ts) + ": " + "; ".join(shape) + ".", "",
+              f"![T at a fixed budget]({prefix}-T.png)", "",
+              "## The bound's constants", "",
+              "Non-negative constants of each bound's terms, fitted to the mean round averages at "
+              "every T of the sweep and M on a log grid up to each run's length (relative "
+              "least squares); the errors say how well the bound's shape in (M, T) describes "
+              "the measurements.", "",
+              "| σ | γ | quantity | terms | constants | median / max relative error | points |",
+              "|---|---|---|---|---|---|---|"]
+    for (s, g), fs in fits.items():
+        for f in fs.values():
+            label = {"27": "(27)", "28": "(28)", "28d": "(28) + decaying-step term"}[f.quantity]
+            lines.append(f"| {s:g} | {g:g} | {label} | {', '.join(f.terms)} | "
+                         f"{', '.join(f'{c:.3g}' for c in f.constants)} | "
+                         f"{f.median_error:.2f} / {f.max_error:.2f} | {f.points} |")
+    spots = sweet_spots(records, plan, fits)
+    lines += ["", "## The sweet spot in T", "",
+              "The T that does best, per setting, at a fixed number of rounds and at a fixed "
+              "budget of local steps; the last column is the T that minimises the fitted (27) "
+              f"bound at M = {plan.fixed_rounds} (its γ^(T−1)/M term falls with T, its "
+              "M^-σ T^(1−σ) term rises).", "",
+              "| σ | γ | fixed | best T for the return | for ‖∇L(θ̄_M)‖² | for A27 | for A28 "
+              "| fitted (27) bound's T* |",
+              "|---|---|---|---|---|---|---|---|"]
+    for sp in spots:
+        what = f"M = {plan.fixed_rounds}" if sp.fixed == "rounds" else f"M·T = {plan.budget}"
+        pred = f"{sp.predicted27:.1f}" if sp.predicted27 is not None else "-"
+        lines.append(f"| {sp.sigma:g} | {sp.gamma:g} | {what} | {sp.best_return} | {sp.best_grad} | "
+                     f"{sp.best_a27} | {sp.best_a28} | {pred} |")
+    for s, g in sweep_settings(plan):
+        if g != plan.gamma:
+            lines += ["", f"### γ = {g:g}, σ = {s:g}", "", *_sweep_table(records, plan, s, g, None)]
+    lines += ["", f"![sweet spot]({prefix}-sweet-spot.png)", ""]
+    if plan.frozen_rounds:
+        frozen_plot(records, plan, docs / f"{prefix}-frozenlake.png")
+        fr = frozen_rows(records, plan)
+        grads = {}
+        for mode in ("dual", "centralized"):
+            rs = draws(records, env=FROZEN_LAKE, clients=3, mode=mode, sigma=0.5,
+                       local_steps=plan.rate_t, gamma=0.99)
+            grads[mode] = [float(np.mean([r["series"]["grad_norm"][m - 1] for r in rs]))
+                           for m in (1, 10, plan.frozen_rounds)]
+        lines += ["## FrozenLake8x8-v1: no finite maximiser", "",
+                  "A per-state reward (64 parameters), γ = 0.99, demonstrations of 619 steps, "
+                  f"3 clients, {plan.frozen_draws} draws, M = 1 … {plan.frozen_rounds}. No reward "
+                  "makes a slippery lake's occupancy equal a few sampled trajectories', so the "
+                  "likelihood has no finite maximiser: θ grows along the mismatch and ‖∇L‖ "
+                  "tends to its size instead of 0 (docs/finite-mdp.md). The theorem's "
+                  "assumptions (a stationary point, bounded rewards) fail there.", "",
+                  *_rate_table(fr, decaying=False), "",
+                  "‖∇L(θ̄_m)‖ at m = 1, 10, " + str(plan.frozen_rounds) + ": "
+                  + "; ".join(f"{mode}: {', '.join(f'{v:.3g}' for v in vs)}" for mode, vs in grads.items())
+                  + ".", "", f"![FrozenLake]({prefix}-frozenlake.png)", ""]
+    if plan.bench_sigmas:
+        brs = bench_rows(records, plan)
+        lines += ["## σ in the other benchmarks", "",
+                  "`fml bench finite`, the `cpu` preset of `fml simulate` and the finite cells of "
+                  "`fml bench paper` all run `finite.step_decay` = σ = "
+                  f"{FiniteConfig().step_decay:g} (a constant step, outside the theorem's "
+                  "σ ∈ (0, 1)). The continuous backend's reward step is Adam at a constant "
+                  "learning rate (`irl.reward_lr`), which has no σ. The dual runs of `fml bench "
+                  "finite` (bundled shards, T = 5) at each σ:", "",
+                  "| env | M | σ | return after round M | ‖∇L(θ̄_M)‖ |", "|---|---|---|---|---|"]
+        for b in brs:
+            lines.append(f"| {b.env} | {b.rounds} | {b.sigma:g} | {b.ret:.3f} | {b.grad_norm:.3g} |")
+        lines.append("")
+        for env in sorted({b.env for b in brs}):
+            env_rows = [b for b in brs if b.env == env]
+            best = max(env_rows, key=lambda b: b.ret)
+            zero = next((b for b in env_rows if b.sigma == 0), None)
+            if zero is None:
+                continue
+            if best.sigma != 0 and best.ret - zero.ret > 0.005:
+                lines.append(f"- {env}: σ = {best.sigma:g} serves it better than σ = 0 "
+                             f"({best.ret:.3f} vs {zero.ret:.3f}).")
+            else:
+                lines.append(f"- {env}: σ = 0 does as well as any σ > 0 here ({zero.ret:.3f}; the "
+                             f"best σ > 0 reaches {max(b.ret for b in env_rows if b.sigma > 0):.3f}): "
+                             "a decaying step only slows a run this short.")
+        lines.append("")
+    path = docs / (DOC if plan.name == "full" else f"theorem1-{plan.name}.md")
+    write_atomic(path, "\n".join(lines) + "\n")
+    return path
