@@ -23,6 +23,14 @@ from fmlirl.irl.federation import simulate
 from fmlirl.irl.learner import space_spec
 
 MODES = ("centralized", "dual", "q_only", "reward_only", "none")
+SIGMA_NOTE = {
+    "finite": "Reward step: α₀ = 2 (× (1 − γ)) and σ = `finite.step_decay` = 0, a constant step "
+              "(Theorem 1 assumes σ ∈ (0, 1); docs/theorem1.md measures σ > 0 at these "
+              "settings: none does better here).",
+    "pendulum": "Reward step: Adam at a constant learning rate (`irl.reward_lr`); Theorem 1's "
+                "decaying step σ (`finite.step_decay`) belongs to the finite learner only.",
+}
+"""How each benchmark's reward step is sized, against Theorem 1's alpha_0 / (mT + k)^sigma."""
 
 
 def run_modes(settings: RunSettings, modes: Sequence[str], seeds: Sequence[int],
@@ -151,7 +159,7 @@ def main(argv: list[str] | None = None, which: str = "finite") -> int:
         doc = docs / "pendulum-results.md"
     header = [f"# {which} federation benchmark", "",
               f"Measured {time.strftime('%Y-%m-%d')} at commit `{short_commit()}` by `{command.strip()}` "
-              f"on 2 CPU cores; {time.perf_counter() - t0:.0f} s in all.", ""]
+              f"on 2 CPU cores; {time.perf_counter() - t0:.0f} s in all.", "", SIGMA_NOTE[which], ""]
     doc.write_text("\n".join(header + lines))
     print("\n".join(lines))
     print(f"wrote {doc}")

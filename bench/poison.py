@@ -114,7 +114,8 @@ and the server call the same code (`fmlirl.common.aggregation.GroupAggregator`),
 
 Five non-iid clients on each finite MDP: shards of 3 demonstrations from soft-optimal experts of
 decreasing skill (the bundled expert / medium / novice levels plus two between), dual
-aggregation, exact gradient (10), T = 5. One client is poisoned: every round it trains honestly
+aggregation, exact gradient (10), T = 5, a constant reward step (σ = 0: docs/theorem1.md
+compares σ > 0). One client is poisoned: every round it trains honestly
 and then sends, for every group, a transform of its honest update delta relative to the model it
 started the round from (`fml simulate --attack.kind KIND --attack.clients I --attack.strength S`):
 

@@ -17,7 +17,10 @@ UPDATE_MS = {64: 1.0, 128: 1.8, 256: 3.0}  # SAC update by hidden width (batch 1
 STEP_MS = {"Pendulum-v1": 0.10, "Reacher-v5": 0.19, "HalfCheetah-v5": 0.16, "Hopper-v5": 0.22,
            "Walker2d-v5": 0.29, "Ant-v5": 0.34, "Humanoid-v5": 0.49}
 DISC_MS = {"firl": 6.0, "gail": 3.5}  # residual f-IRL disc (batch 800), GAIL (batch 256, penalty)
-FINITE_STEP_MS = {"fmlirl/Gridworld-v0": 2.5, "FrozenLake8x8-v1": 8.5}  # one exact local step
+# One exact local step with its share of the round's evaluation (fml simulate of the bundled
+# shards, M = 40 / 25, T = 5), measured 2026-12-15 after the occupancy sums the state chain:
+# gridworld 0.5-0.75 ms, FrozenLake8x8 1.5-2.3 ms (dual, none, centralized).
+FINITE_STEP_MS = {"fmlirl/Gridworld-v0": 0.7, "FrozenLake8x8-v1": 2.0}
 SETUP_S = 0.1  # per learner: envs, networks
 RANDOM_EPISODES = 30  # simulate scores a random policy once per cell (not counted as eval steps)
 # Relabelling, buffer sampling, Python per SAC step: 1.0 reproduces docs/pendulum-results.md's

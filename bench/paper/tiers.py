@@ -135,7 +135,8 @@ TIERS: dict[str, Tier] = {
         fig4_tasks=("fmlirl/Gridworld-v0", "FrozenLake8x8-v1", "Pendulum-v1"),
         transfer_tasks=("Pendulum-v1",),
         note="finite MDPs learn exactly (model known, exact gradient (10), exact discounted "
-             "returns, no env steps); Pendulum-v1 runs a smoke-test budget only."),
+             "returns, no env steps) with a constant reward step (σ = 0: docs/theorem1.md); "
+             "Pendulum-v1 runs a smoke-test budget only."),
     # Hours of one core: three continuous tasks that learn here, HalfCheetah at a reduced budget;
     # the cpu preset of `fml simulate` (irl/presets.py).
     "cpu": Tier(
@@ -152,7 +153,8 @@ TIERS: dict[str, Tier] = {
         fig3_t_task="Reacher-v5", fig3_ts=(1, 5, 10, 25),
         fig4_tasks=("Pendulum-v1", "Reacher-v5"),
         transfer_tasks=("Pendulum-v1", "Reacher-v5"),
-        note="64x64 SAC, lr 1e-3 reward steps, 30-50 discriminator steps per local step; "
+        note="64x64 SAC, Adam reward steps at a constant lr 1e-3 (no σ), 30-50 discriminator "
+             "steps per local step; "
              "Pendulum-v1 at the budget of docs/pendulum-results.md (40k SAC steps per client), "
              "Reacher-v5 at 16k, HalfCheetah-v5 at 40k (the paper: 5M); " + _FIRL_NOTE + "."),
     # The paper's numbers (Section V and its Table I of hyper-parameters), the paper preset; not
@@ -168,7 +170,8 @@ TIERS: dict[str, Tier] = {
         fig4_tasks=("Ant-v5", "Walker2d-v5"),
         transfer_tasks=("Hopper-v5",),
         note="M = 200, T = 5, 5,000 env steps per local step, 10 agent trajectories, 256x256 "
-             "SAC (batch 100), 64x64 reward, one trajectory of 200 or 1000 steps per client; "
+             "SAC (batch 100), 64x64 reward (Adam at the reference's constant lr 1e-4, no σ), "
+             "one trajectory of 200 or 1000 steps per client; "
              + _FIRL_NOTE + "."),
 }
 

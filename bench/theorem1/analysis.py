@@ -19,6 +19,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from fmlirl.bench.theorem1.plan import (
+    BUNDLED,
     FROZEN_LAKE,
     Cell,
     Plan,
@@ -105,6 +106,15 @@ def loglog_slope(x: ArrayLike, y: ArrayLike) -> float:
     return float(np.polyfit(np.log(np.asarray(x, float)), np.log(np.asarray(y, float)), 1)[0])
 
 
+def window_slope(exponent: float, lo: int, hi: int) -> float:
+    """What a rate M^-exponent looks like through the fit window: the fitted slope of the round
+    average of a summand that falls exactly as m^-exponent. It is not -exponent at finite M:
+    sum_{m<=M} m^-p = M^(1-p) / (1-p) + zeta(p) + ..., and zeta(p) < 0 for 0 < p < 1 flattens
+    the average (p = 0.75 over M in [10, 1000]: -0.65)."""
+    grid = m_grid(lo, hi)
+    return loglog_slope(grid, running_mean(np.arange(1, hi + 1, dtype=np.float64) ** -exponent)[grid - 1])
+
+
 def verdict(slope: Interval, predicted: float) -> str:
     """``matches`` when the interval comes within TOLERANCE of the prediction, ``faster`` when
     it lies wholly below it (the O(.) bound holds and is not tight), ``slower`` when wholly above
@@ -168,9 +178,10 @@ def normalised_return(record: Mapping[str, Any], m: int) -> float:
 
 
 def draws(records: Records, **fixed: Any) -> list[Mapping[str, Any]]:
-    """The records of one setting (every field of Cell but ``draw`` given), by draw."""
-    out = [r for c, r in sorted(records.items()) if all(getattr(c, k) == v for k, v in fixed.items())]
-    return out
+    """The records of one setting (every field of Cell but ``draw`` given) over its data draws
+    (not the bundled shards' cell of the same setting)."""
+    return [r for c, r in sorted(records.items())
+            if c.draw != BUNDLED and all(getattr(c, k) == v for k, v in fixed.items())]
 
 
 # --- the experiments ------------------------------------------------------------------------------
@@ -189,16 +200,12 @@ class RateRow:
     end27: Interval
     end28: Interval
     """A27 and A28 at the largest M (mean, smallest and largest draw)."""
-
-    @property
-    def predicted(self) -> float:
-        """The theorem's rate in M for both (27) and (28): M^-sigma."""
-        return -self.sigma
-
-    @property
-    def predicted28_decaying(self) -> float:
-        """(28) with the decaying step kept in eq. (66)'s second term: M^-min(sigma, 1-sigma)."""
-        return -min(self.sigma, 1 - self.sigma)
+    predicted: float
+    """The theorem's rate M^-sigma of (27) and (28) through the fit window
+    (:func:`window_slope`)."""
+    predicted28_decaying: float
+    """(28) with the decaying step kept in eq. (66)'s second term, M^-min(sigma, 1-sigma),
+    through the fit window."""
 
 
 def slopes(records: Sequence[Mapping[str, Any]], series: Callable[[Mapping[str, Any]], np.ndarray],
@@ -226,7 +233,9 @@ def rate_rows(records: Records, plan: Plan, env: str | None = None, rounds: int 
                     n, mode, s,
                     slopes(rs, a27, plan.fit_from, hi), slopes(rs, a28, plan.fit_from, hi),
                     slopes(rs, gap, plan.fit_from, hi), slopes(rs, grad_sq, plan.fit_from, hi),
-                    spread([a27(r)[hi - 1] for r in rs]), spread([a28(r)[hi - 1] for r in rs])))
+                    spread([a27(r)[hi - 1] for r in rs]), spread([a28(r)[hi - 1] for r in rs]),
+                    window_slope(s, plan.fit_from, hi),
+                    window_slope(min(s, 1 - s), plan.fit_from, hi)))
     return rows
 
 
@@ -338,10 +347,21 @@ def bound_funcs(name: str, sigma: float, gamma: float) -> list[Term]:
             "28d": bound28(sigma, decaying=True)}[name]
 
 
-def argbest(points: Sequence[SweepPoint], key: Callable[[SweepPoint], float], highest: bool) -> int:
-    values = [key(p) for p in points]
-    i = int(np.argmax(values) if highest else np.argmin(values))
-    return points[i].t
+RETURN_TIE = 0.005
+"""Normalised returns this close to the best count as equally good."""
+MAGNITUDE_TIE = 0.02
+"""Magnitudes (round averages, squared gradient norms) within this fraction of the best count
+as equally good."""
+
+
+def best_ts(points: Sequence[SweepPoint], key: Callable[[SweepPoint], float], highest: bool
+            ) -> tuple[int, ...]:
+    """The T whose value is the best or ties with it (returns: within RETURN_TIE; magnitudes,
+    lowest best: within MAGNITUDE_TIE of it)."""
+    values = np.array([key(p) for p in points])
+    keep = (values >= values.max() - RETURN_TIE if highest
+            else values <= values.min() * (1 + MAGNITUDE_TIE))
+    return tuple(p.t for p, k in zip(points, keep, strict=True) if k)
 
 
 @dataclass(frozen=True)
@@ -349,12 +369,14 @@ class SweetSpot:
     sigma: float
     gamma: float
     fixed: str
-    best_return: int
-    best_grad: int
-    best_a27: int
-    best_a28: int
+    best_return: tuple[int, ...]
+    best_grad: tuple[int, ...]
+    best_a27: tuple[int, ...]
+    best_a28: tuple[int, ...]
     predicted27: float | None
-    """The T minimising the fitted (27) bound at that M (fixed rounds only)."""
+    """The T in [1, max T] minimising the fitted (27) bound at that M (fixed rounds only)."""
+    predicted28: float | None
+    """The same for the fitted (28) bound with the decaying-step term."""
 
 
 def sweet_spots(records: Records, plan: Plan,
@@ -363,17 +385,18 @@ def sweet_spots(records: Records, plan: Plan,
     for sigma, gamma in sweep_settings(plan):
         for fixed in ("rounds", "budget"):
             pts = sweep(records, plan, sigma, gamma, fixed)
-            predicted = None
+            predicted: dict[str, float | None] = {"27": None, "28d": None}
             if fixed == "rounds" and (sigma, gamma) in fits:
                 grid = np.linspace(1, max(plan.ts), 2000)
-                fit = fits[(sigma, gamma)]["27"]
-                values = fit.predict(bound27(sigma, gamma), np.full_like(grid, plan.fixed_rounds), grid)
-                predicted = float(grid[int(np.argmin(values))])
+                m = np.full_like(grid, plan.fixed_rounds)
+                for name in predicted:
+                    values = fits[(sigma, gamma)][name].predict(bound_funcs(name, sigma, gamma), m, grid)
+                    predicted[name] = float(grid[int(np.argmin(values))])
             out.append(SweetSpot(
-                sigma, gamma, fixed, argbest(pts, lambda p: p.ret.mean, True),
-                argbest(pts, lambda p: p.grad_sq.mean, False),
-                argbest(pts, lambda p: p.a27.mean, False), argbest(pts, lambda p: p.a28.mean, False),
-                predicted))
+                sigma, gamma, fixed, best_ts(pts, lambda p: p.ret.mean, True),
+                best_ts(pts, lambda p: p.grad_sq.mean, False),
+                best_ts(pts, lambda p: p.a27.mean, False), best_ts(pts, lambda p: p.a28.mean, False),
+                predicted["27"], predicted["28d"]))
     return out
 
 
@@ -395,8 +418,33 @@ def bench_rows(records: Records, plan: Plan) -> list[BenchRow]:
     return rows
 
 
-def frozen_rows(records: Records, plan: Plan) -> list[RateRow]:
+@dataclass(frozen=True)
+class FloorRow:
+    """Whether ||grad L|| goes to 0 or to a floor: its value at a few rounds and the slope of
+    ||grad L||^2 over the last half of the run, beside the round average's slope."""
+
+    env: str
+    mode: str
+    norms: tuple[tuple[int, Interval], ...]
+    slope_a28: Interval
+    last_half: Interval
+
+
+def floor_rows(records: Records, plan: Plan) -> list[FloorRow]:
+    """FrozenLake8x8 beside the gridworld at sigma = 0.5, T = rate_t, 3 clients, over the
+    FrozenLake run's rounds."""
     if not plan.frozen_rounds:
         return []
-    return rate_rows(records, plan, env=FROZEN_LAKE, rounds=plan.frozen_rounds, clients=(3,),
-                     sigmas=(0.5,), gamma=0.99)
+    m = plan.frozen_rounds
+    at = sorted({1, 10, m // 4, m // 2, m})
+    rows = []
+    for env, gamma in ((plan.env, plan.gamma), (FROZEN_LAKE, 0.99)):
+        for mode in ("dual", "centralized"):
+            rs = draws(records, env=env, clients=3, mode=mode, sigma=0.5, local_steps=plan.rate_t,
+                       gamma=gamma)[: plan.frozen_draws]
+            half = np.arange(m // 2, m + 1)
+            rows.append(FloorRow(
+                env, mode, tuple((k, spread([r["series"]["grad_norm"][k - 1] for r in rs])) for k in at),
+                slopes(rs, a28, plan.fit_from, m),
+                interval([loglog_slope(half, grad_sq(r)[half - 1]) for r in rs])))
+    return rows

@@ -11,17 +11,23 @@ cell files. The full plan takes about 8 minutes on 2 cores.
 from __future__ import annotations
 
 import argparse
+import json
 import shlex
 import sys
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from fmlirl.bench.provenance import short_commit
 from fmlirl.bench.theorem1.cells import load_cell, run_cells
-from fmlirl.bench.theorem1.plan import PLANS, all_cells
+from fmlirl.bench.theorem1.plan import PLANS, Cell, all_cells
 from fmlirl.bench.theorem1.report import write_report
 from fmlirl.common.config import ConfigError
+from fmlirl.common.files import write_atomic
+
+LAST_RUN = "last-run.json"
+"""In the cells directory: the command, commit and wall time of the last run that ran cells."""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -47,22 +53,26 @@ def main(argv: list[str] | None = None) -> int:
     cells_dir = Path(args.cells_dir or f"runs/theorem1/{plan.name}")
     cells = all_cells(plan)
     t0 = time.perf_counter()
+    records: dict[Cell, dict[str, Any]] = {}
     log = None if args.quiet else (lambda s: print(s, flush=True))
     if args.report_only:
-        records = {}
         for cell, rounds in cells.items():
             record = load_cell(cells_dir, cell, rounds, plan.trajectories)
             if record is None:
                 raise ConfigError(f"--report-only: cell {cell.name} is not stored in {cells_dir} "
                                   "(run without --report-only first)")
             records[cell] = record
-    else:
+    command = ("fml bench theorem1 " + shlex.join(argv if argv is not None else sys.argv[3:])).strip()
+    if not args.report_only:
+        stored = sum(load_cell(cells_dir, c, m, plan.trajectories) is not None for c, m in cells.items())
         records = run_cells(cells, cells_dir, plan.trajectories, args.jobs, log)
-    command = "fml bench theorem1 " + shlex.join(argv if argv is not None else sys.argv[3:])
-    commits = sorted({r["commit"][:7] + ("+dirty" if r["dirty"] else "") for r in records.values()})
-    path = write_report(records, plan, Path(args.docs), command.strip(),
-                        ", ".join(commits) or short_commit(),
-                        None if args.report_only else time.perf_counter() - t0)
+        if stored < len(cells):
+            write_atomic(cells_dir / LAST_RUN, json.dumps({
+                "command": command, "commit": short_commit(), "jobs": args.jobs,
+                "cells_run": len(cells) - stored, "wall_seconds": round(time.perf_counter() - t0, 1),
+                "date": time.strftime("%Y-%m-%d")}, indent=1) + "\n")
+    last_run = json.loads((cells_dir / LAST_RUN).read_text()) if (cells_dir / LAST_RUN).exists() else None
+    path = write_report(records, plan, Path(args.docs), command, short_commit(), last_run)
     if log is not None:
         log(f"wrote {path}")
     return 0
