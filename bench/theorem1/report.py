@@ -444,14 +444,25 @@ def write_report(records: Records, plan: Plan, docs: Path, command: str, commit:
             zero = next((b for b in env_rows if b.sigma == 0), None)
             if zero is None:
                 continue
-            if best.sigma != 0 and best.ret - zero.ret > 0.005:
+            if best.sigma != 0 and best.ret - zero.ret > RETURN_TIE:
                 lines.append(f"- {env}: σ = {best.sigma:g} serves it better than σ = 0 "
                              f"({best.ret:.3f} vs {zero.ret:.3f}).")
             else:
                 lines.append(f"- {env}: σ = 0 does as well as any σ > 0 here ({zero.ret:.3f}; the "
                              f"best σ > 0 reaches {max(b.ret for b in env_rows if b.sigma > 0):.3f}): "
                              "a decaying step only slows a run this short.")
-        lines.append("")
+        improved = []
+        for env in sorted({b.env for b in brs}):
+            env_rows = [b for b in brs if b.env == env]
+            best = max(env_rows, key=lambda b: b.ret)
+            zero_ret = next((b.ret for b in env_rows if b.sigma == 0), None)
+            if zero_ret is not None and best.sigma != 0 and best.ret - zero_ret > RETURN_TIE:
+                improved.append(env)
+        lines += ["", "**The default stays σ = 0**: no benchmark run is better with σ > 0 at its "
+                  "budget; Theorem 1's σ is for its guarantee, and this page measures it."
+                  if not improved else
+                  f"**σ > 0 serves {', '.join(improved)} better at its budget**: the default "
+                  "`finite.step_decay` should follow.", ""]
     path = docs / (DOC if plan.name == "full" else f"theorem1-{plan.name}.md")
     write_atomic(path, "\n".join(lines) + "\n")
     return path
