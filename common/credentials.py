@@ -99,12 +99,16 @@ class Registry:
     """The clients admitted to a run, by id and by token digest."""
 
     clients: dict[str, ClientRecord] = field(default_factory=dict)
+    _by_digest: dict[str, ClientRecord] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        # A lookup by the token's SHA-256 (one hash and one dict probe per call, whatever the
+        # registry's size): what is compared is a digest, which tells nothing about a token.
+        object.__setattr__(self, "_by_digest", {c.token_sha256: c for c in self.clients.values()
+                                                if c.token_sha256 is not None})
 
     def by_token(self, token: str) -> ClientRecord | None:
-        digest = hash_token(token)
-        return next((c for c in self.clients.values()
-                     if c.token_sha256 is not None and secrets.compare_digest(c.token_sha256, digest)),
-                    None)
+        return self._by_digest.get(hash_token(token))
 
 
 def parse_registry(text: str, source: str) -> Registry:

@@ -91,7 +91,7 @@ class WireLimits:
                 raise ValueError(f"WireLimits.{field} must be a positive int, got {value!r}")
 
 
-def _show(name: str) -> str:
+def show(name: str) -> str:
     """A name quoted for an error message, cut short if a peer sent something huge."""
     return repr(name if len(name) <= _NAME_IN_ERRORS else name[:_NAME_IN_ERRORS] + "...")
 
@@ -100,7 +100,7 @@ def _check_name(name: str, what: str, limits: WireLimits) -> None:
     if not name:
         raise WireError(f"{what} has an empty name")
     if len(name) > limits.max_name_length:
-        raise WireError(f"{what} {_show(name)}: name is {len(name)} characters, "
+        raise WireError(f"{what} {show(name)}: name is {len(name)} characters, "
                         f"limit {limits.max_name_length}")
 
 
@@ -121,15 +121,15 @@ def dtype_name(dtype: str | torch.dtype) -> str:
 def encode_tensor(name: str, t: torch.Tensor) -> pb.Tensor:
     """``t`` as a ``Tensor`` message: wire dtype name, shape and little-endian raw bytes."""
     if not isinstance(t, torch.Tensor):
-        raise WireError(f"tensor {_show(name)}: expected a torch.Tensor, got {type(t).__name__}")
+        raise WireError(f"tensor {show(name)}: expected a torch.Tensor, got {type(t).__name__}")
     if not name:
         raise WireError("cannot encode a tensor with an empty name")
     try:
         wire_dtype = dtype_name(t.dtype)
     except WireError as exc:
-        raise WireError(f"tensor {_show(name)}: {exc}") from None
+        raise WireError(f"tensor {show(name)}: {exc}") from None
     if t.layout != torch.strided or t.is_quantized or t.device.type == "meta":
-        raise WireError(f"tensor {_show(name)}: only dense tensors with data can be encoded "
+        raise WireError(f"tensor {show(name)}: only dense tensors with data can be encoded "
                         f"(layout {t.layout}, device {t.device})")
     dense = t.detach().cpu().contiguous()
     raw = dense.reshape(-1).view(torch.uint8)
@@ -143,7 +143,7 @@ def _check_tensor_header(msg: pb.Tensor, label: str,
                          limits: WireLimits) -> tuple[torch.dtype, list[int], int, bytes]:
     """Validate dtype, shape and byte count of ``msg`` without allocating; return them and the data."""
     if msg.dtype not in DTYPES:
-        raise WireError(f"{label}: dtype {_show(msg.dtype)} is not allowed "
+        raise WireError(f"{label}: dtype {show(msg.dtype)} is not allowed "
                         f"(allowed: {', '.join(DTYPES)})")
     dtype = DTYPES[msg.dtype]
     if len(msg.shape) > limits.max_ndim:
@@ -185,7 +185,7 @@ def decode_tensor(msg: pb.Tensor, limits: WireLimits) -> torch.Tensor:
     Raises :class:`WireError` for an empty or overlong name, a dtype outside the allow-list, a
     negative dimension, too many dimensions or elements, or a byte count that does not match.
     """
-    label = f"tensor {_show(msg.name)}"
+    label = f"tensor {show(msg.name)}"
     _check_name(msg.name, "tensor", limits)
     dtype, shape, numel, data = _check_tensor_header(msg, label, limits)
     return _decode_checked(data, dtype, shape, numel)
@@ -235,7 +235,7 @@ def decode_groups(msgs: Iterable[pb.Group], limits: WireLimits, expected: Groups
     for gmsg in msgs:
         gname = gmsg.name
         _check_name(gname, "group", limits)
-        glabel = f"group {_show(gname)}"
+        glabel = f"group {show(gname)}"
         if gname in out:
             raise WireError(f"{glabel} appears twice")
         if len(out) >= limits.max_groups:
@@ -252,7 +252,7 @@ def decode_groups(msgs: Iterable[pb.Group], limits: WireLimits, expected: Groups
             if n_tensors > limits.max_tensors:
                 raise WireError(f"more than {limits.max_tensors} tensors")
             _check_name(tmsg.name, f"{glabel}: tensor", limits)
-            label = f"{glabel}, tensor {_show(tmsg.name)}"
+            label = f"{glabel}, tensor {show(tmsg.name)}"
             if tmsg.name in decoded:
                 raise WireError(f"{label} appears twice")
             if want is not None and tmsg.name not in want:

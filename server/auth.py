@@ -35,6 +35,7 @@ from fmlirl.common.credentials import (
     read_credential,
 )
 from fmlirl.common.logs import get_logger
+from fmlirl.common.wire import show
 from fmlirl.server.settings import ServerSettings
 
 log = get_logger("fmlirl.server")
@@ -187,10 +188,10 @@ class Authenticator:
             found = reg.clients.get(cert_id)
             if found is None:
                 raise AuthError(grpc.StatusCode.UNAUTHENTICATED,
-                                f"client {cert_id[:40]!r} is not in the registry")
+                                f"client {show(cert_id)} is not in the registry")
             if found.token_sha256 is not None:
                 raise AuthError(grpc.StatusCode.UNAUTHENTICATED,
-                                f"client {cert_id[:40]!r} must also send its token")
+                                f"client {show(cert_id)} must also send its token")
             rec = found
         else:
             raise AuthError(grpc.StatusCode.UNAUTHENTICATED, "no credentials: send "

@@ -9,15 +9,17 @@ the global model untouched. Reply objects only describe successes.
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 import uuid
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from fmlirl.common.aggregation import (
     AggregateMode,
@@ -29,6 +31,7 @@ from fmlirl.common.aggregation import (
 from fmlirl.common.logs import get_logger
 from fmlirl.common.shards import Shard, SpaceSpec
 from fmlirl.common.wire import (
+    DTYPES,
     PROTOCOL_VERSION,
     GroupsSpec,
     Reassembler,
@@ -37,6 +40,7 @@ from fmlirl.common.wire import (
     chunk_payload,
     group_spec,
     serialize_groups,
+    show,
 )
 from fmlirl.irl.config import LearnerConfig
 from fmlirl.irl.learner import make_learner, space_spec
@@ -53,8 +57,10 @@ from fmlirl.server.rounds import (
 )
 from fmlirl.server.settings import ServerSettings, run_identity
 
-__all__ = ["Code", "Coordinator", "JoinResult", "RefusedError", "expected_groups"]
+__all__ = ["NOT_OPEN", "Code", "Coordinator", "JoinResult", "RefusedError", "expected_groups"]
 log = get_logger("fmlirl.server")
+NOT_OPEN = "round not open yet"
+"""The reason of a WaitRound answer that is only early (the caller polls again)."""
 
 
 def expected_groups(env_id: str, config: LearnerConfig) -> GroupsSpec:
@@ -73,6 +79,17 @@ def expected_groups(env_id: str, config: LearnerConfig) -> GroupsSpec:
                         path="<placeholder>")
     learner = make_learner(env_id, [placeholder], config, seed=0)
     return group_spec(learner.get_groups(learner.group_names))
+
+
+def update_bytes_bound(spec: GroupsSpec, names: Sequence[str]) -> int:
+    """The most bytes a valid update of groups ``names`` can serialize to: the groups of ``spec``
+    as zeros, serialized (an update of the same names, dtypes and shapes has the same size), with
+    room to spare for the varints of the header."""
+    def zeros(dtype: str | torch.dtype, shape: Sequence[int]) -> torch.Tensor:
+        return torch.zeros(tuple(shape), dtype=DTYPES[dtype] if isinstance(dtype, str) else dtype)
+
+    groups = {g: {n: zeros(d, sh) for n, (d, sh) in spec[g].items()} for g in names}
+    return len(serialize_groups(groups)) + 4096
 
 
 @dataclass
@@ -102,13 +119,20 @@ class Coordinator:
             raise ValueError("aggregate=centralized pools every shard in one learner: it is not a "
                              "federation; run it with `fml simulate --aggregate centralized`")
         self.settings, self.space, self.clock = settings, space, clock
-        self.limits = limits or WireLimits()
         # What every update must look like comes from the learner the settings describe, not
         # from the first update that arrives (which could otherwise impose its shapes on a run).
         self.spec = expected_groups(settings.env, settings.learner())
         self.names = groups_for_mode(settings.aggregate, tuple(self.spec))
+        # An upload chunk is at most the chunk size announced at join, and a whole update at most
+        # the run's groups serialized (plus room for names and headers): both checked before
+        # anything is buffered.
+        self.limits = limits or WireLimits(max_chunk_bytes=settings.chunk_size,
+                                           max_payload_bytes=update_bytes_bound(self.spec, self.names))
         self.run_dir = Path(settings.run_dir)
         self.cond = threading.Condition()
+        self.listeners: list[Callable[[], None]] = []
+        """Called (from whichever thread made the change) when a round opens or closes and when
+        the run finishes; the asyncio servicer wakes its waiting long polls with it."""
         self.epoch = uuid.uuid4().hex[:8]
         self.sessions: dict[str, Session] = {}
         self.evals: dict[int, dict[int, dict[str, float]]] = {}
@@ -143,10 +167,14 @@ class Coordinator:
             raise RefusedError(Code.INVALID_ARGUMENT, "client_id must have 1..128 characters")
         if shard_size <= 0:
             raise RefusedError(Code.INVALID_ARGUMENT, f"shard_size must be positive, got {shard_size}")
+        if expert_return is not None and not math.isfinite(expert_return):
+            raise RefusedError(Code.INVALID_ARGUMENT, f"expert_return is {expert_return}; it must be "
+                               "finite")
         sp = self.space
         if env_id != sp.env_id or space != (sp.kind, sp.obs_dim, sp.act_dim):
-            raise RefusedError(Code.FAILED_PRECONDITION, f"client has {env_id} {space}; the run is "
-                          f"{sp.env_id} {(sp.kind, sp.obs_dim, sp.act_dim)}")
+            got = (show(space[0]), space[1], space[2])
+            raise RefusedError(Code.FAILED_PRECONDITION, f"client has {show(env_id)} {got}; the run "
+                               f"is {sp.env_id} {(sp.kind, sp.obs_dim, sp.act_dim)}")
         with self.cond:
             entry = self.state.roster.get(client_id)
             taken = {e.index: e.client_id for e in self.state.roster.values()}
@@ -172,7 +200,7 @@ class Coordinator:
                 self.sessions[session.session_id] = session
             session.last_seen = self.clock()
             log.info("join", client_id=client_id, index=entry.index, session=session.session_id)
-            self.cond.notify_all()
+            self._changed()
             nxt = self.round.number if self.round is not None else self.state.round_done + 1
             return JoinResult(session.session_id, entry.index, nxt)
 
@@ -185,7 +213,7 @@ class Coordinator:
     def _session(self, session_id: str) -> Session:
         s = self.sessions.get(session_id)
         if s is None or s.left:
-            raise RefusedError(Code.NOT_FOUND, f"unknown session {session_id[:40]!r}: join again")
+            raise RefusedError(Code.NOT_FOUND, f"unknown session {show(session_id)}: join again")
         s.last_seen = self.clock()
         return s
 
@@ -205,7 +233,7 @@ class Coordinator:
             final = {k: float(v) for k, v in metrics.items() if k.startswith("final/")}
             if final:
                 self.state.final[str(s.index)] = final
-            self.cond.notify_all()
+            self._changed()
             return self.current_round(), self.state.finished
 
     def leave(self, session_id: str) -> None:
@@ -214,7 +242,17 @@ class Coordinator:
             if s is not None:
                 s.left = True
                 log.info("leave", client_id=s.client_id)
-            self.cond.notify_all()
+            self._changed()
+
+    def _changed(self, rounds: bool = False) -> None:
+        """Wake the threads waiting on the condition, and with ``rounds`` (a round opened or
+        closed, the run finished: what a WaitRound answer depends on) the listeners too; the
+        caller holds the lock. Joins, heartbeats and uploads do not wake the long polls, which
+        would cost N wake-ups per call with N clients waiting."""
+        self.cond.notify_all()
+        if rounds:
+            for fn in self.listeners:
+                fn()
 
     def current_round(self) -> int:
         return self.round.number if self.round is not None else self.state.round_done
@@ -252,7 +290,7 @@ class Coordinator:
                                                          self.global_groups.get(g))
                                       for g in self.names})
             log.info("round open", round=r, selected=active)
-            self.cond.notify_all()
+            self._changed(rounds=True)
             return r
 
     def round_complete(self) -> bool:
@@ -290,7 +328,7 @@ class Coordinator:
             self.training_done = rnd.number >= self.settings.rounds
             self._checkpoint()
             blog.info("round closed", updates=len(rnd.arrived))
-            self.cond.notify_all()
+            self._changed(rounds=True)
             return row
 
     def _finalize_pending(self) -> None:
@@ -327,7 +365,7 @@ class Coordinator:
                           {"env_id": self.settings.env, "aggregate": self.settings.aggregate.value})
             self._checkpoint()
             log.info("run finished", true_return_mean=summary["true_return_mean"])
-            self.cond.notify_all()
+            self._changed(rounds=True)
             return summary
 
     def final_evals_in(self) -> bool:
@@ -379,7 +417,7 @@ class Coordinator:
                     break
                 left = end - self.clock()
                 if left <= 0:
-                    return RoundView(False, round_, reason="round not open yet")
+                    return RoundView(False, round_, reason=NOT_OPEN)
                 self.cond.wait(min(left, 0.5))
             if chunk_index > 0 and r != round_:
                 return RoundView(False, r, finished, reason=f"round {round_} is over; fetch "
@@ -411,25 +449,50 @@ class Coordinator:
             if s.index in rnd.arrived:
                 raise RefusedError(Code.FAILED_PRECONDITION, f"round {round_} already counted an update "
                               f"of client {s.index}")
+            t = self.clock()
             if nonce not in rnd.uploads:  # one upload in flight per client: drop an abandoned one
                 for other in [n for n, (i, _) in rnd.uploads.items() if i == s.index]:
-                    del rnd.uploads[other]
+                    self._drop_upload(rnd, other)
+                self._make_room(rnd, t)
             owner, asm = rnd.uploads.setdefault(nonce, (s.index, Reassembler(self.limits)))
+            rnd.touched[nonce] = t
             if owner != s.index:
                 raise RefusedError(Code.INVALID_ARGUMENT, "nonce belongs to another client's upload")
             try:
                 done = asm.add(chunk)
             except WireError as e:
+                if asm.next_index == 0:  # nothing buffered: the refused upload takes no slot
+                    self._drop_upload(rnd, nonce)
                 raise RefusedError(Code.INVALID_ARGUMENT, f"chunk {chunk.index}: {e}") from None
             if not done:
                 return PushResult(asm.next_index, False)
-            del rnd.uploads[nonce]
+            self._drop_upload(rnd, nonce)
             rnd.fold(s.index, asm.result(), metrics, num_local_steps, self.names,
                               self.settings.local_steps, self._expected(), self.limits)
             log.info("update counted", round=rnd.number, client_id=s.client_id, index=s.index)
             self.state.nonces.append(nonce)
-            self.cond.notify_all()
+            self._changed()
             return PushResult(asm.next_index, True)
+
+    @staticmethod
+    def _drop_upload(rnd: OpenRound, nonce: str) -> None:
+        rnd.uploads.pop(nonce, None)
+        rnd.touched.pop(nonce, None)
+
+    def _make_room(self, rnd: OpenRound, now: float) -> None:
+        """Room for one more partial upload: at most ``max_uploads_in_flight`` are buffered (each
+        at most one update's bytes), those idle past ``upload_idle_s`` are dropped to make room,
+        and when none is, the caller is told to retry (RESOURCE_EXHAUSTED)."""
+        limit = self.settings.max_uploads_in_flight
+        if len(rnd.uploads) < limit:
+            return
+        for n in [n for n, t in rnd.touched.items() if now - t > self.settings.upload_idle_s]:
+            log.warning("partial upload dropped: idle", index=rnd.uploads[n][0],
+                        idle_s=round(now - rnd.touched[n], 1))
+            self._drop_upload(rnd, n)
+        if len(rnd.uploads) >= limit:
+            raise RefusedError(Code.RESOURCE_EXHAUSTED, f"{limit} uploads are in flight (the "
+                               "server's max_uploads_in_flight); retry shortly")
 
     def _expected(self) -> GroupsSpec:
         return {g: self.spec[g] for g in self.names}

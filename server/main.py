@@ -67,8 +67,8 @@ def serve(settings: ServerSettings) -> int:
     if coordinator.state.finished:
         print(f"fml-server: the run in {settings.run_dir} is already finished")
         return 0
-    server, port, _ = start_server(coordinator, settings.learner_json(), settings.host, settings.port,
-                                   settings.grpc_workers, security)
+    server, port = start_server(coordinator, settings.learner_json(), settings.host, settings.port,
+                                security=security)
     try:
         run_dir = Path(settings.run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)

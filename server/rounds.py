@@ -14,7 +14,14 @@ import torch
 from google.protobuf.message import DecodeError
 
 from fmlirl.common.aggregation import GroupAggregator, Groups
-from fmlirl.common.wire import GroupsSpec, Reassembler, WireError, WireLimits, decode_groups
+from fmlirl.common.wire import (
+    GroupsSpec,
+    Reassembler,
+    WireError,
+    WireLimits,
+    decode_groups,
+    show,
+)
 from fmlirl.proto.v1 import federation_pb2 as pb
 
 MAX_METRICS = 128
@@ -29,6 +36,8 @@ class Code(StrEnum):
     INVALID_ARGUMENT = "INVALID_ARGUMENT"
     FAILED_PRECONDITION = "FAILED_PRECONDITION"
     NOT_FOUND = "NOT_FOUND"
+    RESOURCE_EXHAUSTED = "RESOURCE_EXHAUSTED"
+    """The server is at a bound (uploads buffered at once); the caller retries later."""
 
 
 def check_metrics(metrics: Mapping[str, float]) -> None:
@@ -41,7 +50,7 @@ def check_metrics(metrics: Mapping[str, float]) -> None:
             raise RefusedError(Code.INVALID_ARGUMENT, f"metric name of {len(k)} characters "
                                f"(1..{MAX_METRIC_KEY})")
         if not math.isfinite(v):
-            raise RefusedError(Code.INVALID_ARGUMENT, f"metric {k[:40]!r} is {v}")
+            raise RefusedError(Code.INVALID_ARGUMENT, f"metric {show(k)} is {v}")
 
 
 class RefusedError(Exception):
@@ -93,6 +102,8 @@ class OpenRound:
     bytes_in: dict[str, int] = field(default_factory=dict)
     fetches: int = 0
     uploads: dict[str, tuple[int, Reassembler]] = field(default_factory=dict)
+    touched: dict[str, float] = field(default_factory=dict)
+    """When each partial upload last received a chunk."""
     received: dict[str, list[str]] = field(default_factory=dict)
     metric_keys: set[str] = field(default_factory=set)
     ints: Groups = field(default_factory=dict)

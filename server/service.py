@@ -1,137 +1,377 @@
-"""The thin gRPC layer: each RPC delegates to the :class:`Coordinator`, refusals become statuses."""
+"""The gRPC layer, on grpc's asyncio server: admission, decoding and refusals; the rounds are the
+:class:`Coordinator`'s.
+
+Every call passes one gate, in this order, before anything per call is committed to it:
+
+1. **who** (:class:`~fmlirl.server.auth.Authenticator`): the TLS certificate and the bearer token
+   are checked as the call starts, before its request message is read, so a peer without valid
+   credentials is refused at once and holds nothing;
+2. **how many**: one client (one address when authentication is off) may have
+   ``max_calls_per_peer`` calls open at once, and one connection ``max_streams_per_connection``
+   HTTP/2 streams; more are refused with RESOURCE_EXHAUSTED;
+3. **the request**: it must arrive within ``first_message_timeout_s`` (DEADLINE_EXCEEDED
+   otherwise), and it is decoded here: bytes that are not the method's message are refused with
+   INVALID_ARGUMENT;
+4. **the coordinator**, which validates the fields and refuses with its own codes.
+
+Every refusal is logged once, with its peer, and its reason is cut to :data:`MAX_DETAIL`
+characters in the status and the log alike. No call holds a thread while it waits: a long poll
+awaits a round's opening or closing (:attr:`Coordinator.listeners`), and at most
+``max_payload_sends`` replies carrying a chunk of the global model are being sent at once (so N
+clients fetching a round cost the server one model, not N). Every call runs on the one event
+loop: an uploaded chunk is validated and folded there too (a few milliseconds for a Hopper-sized
+update; measured faster than handing it to threads, whose GIL hand-offs starve the loop).
+
+The handlers are registered raw (bytes in, bytes out) for the service in ``federation.proto``;
+the generated client stubs call them unchanged.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from concurrent import futures
-from typing import Any, NoReturn, TypeVar
+import asyncio
+import contextlib
+import threading
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+from typing import Any
 
 import grpc
-from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from google.protobuf.message import DecodeError, Message
+from grpc_health.v1 import health as grpc_health
+from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from fmlirl.common.grpc_options import channel_options
 from fmlirl.common.logs import get_logger
 from fmlirl.proto.v1 import federation_pb2 as pb
-from fmlirl.proto.v1 import federation_pb2_grpc as pb_grpc
 from fmlirl.server.auth import Authenticator, AuthError, ServerSecurity
-from fmlirl.server.coordinator import Coordinator, RefusedError
+from fmlirl.server.coordinator import NOT_OPEN, Coordinator, RefusedError
+from fmlirl.server.settings import ServerSettings
 
 log = get_logger("fmlirl.server")
 MAX_WAIT_S = 10.0
 """Longest a WaitRound call is held."""
+MAX_DETAIL = 512
+"""Characters of a refusal's reason in its status and its log line (a reason may quote what a
+peer sent; gRPC's metadata limit is 8 KiB)."""
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Federation"].full_name
-R = TypeVar("R")
 
 
-def _abort(context: grpc.ServicerContext, code: grpc.StatusCode, reason: str,
-           identity: str | None = None) -> NoReturn:
-    # Every refusal is logged with its peer: a malformed, replayed or unauthenticated call must
-    # leave a trace.
-    log.warning("refused", code=code.name, reason=reason, peer=context.peer(), identity=identity)
-    context.abort(code, reason)
-    raise AssertionError("unreachable")
+def bounded(text: str, limit: int = MAX_DETAIL) -> str:
+    """``text`` cut to ``limit`` characters (marked), for a status or a log line."""
+    return text if len(text) <= limit else text[: limit - 14] + " ...(cut here)"
 
 
-class FederationServicer(pb_grpc.FederationServicer):
-    """Federation service over a :class:`Coordinator`."""
+class GateError(Exception):
+    """A call the gate refuses; becomes the status ``code`` with ``reason``."""
+
+    def __init__(self, code: grpc.StatusCode, reason: str) -> None:
+        super().__init__(reason)
+        self.code, self.reason = code, reason
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What one peer and the whole server may hold (from :class:`ServerSettings`)."""
+
+    calls_per_peer: int = 16
+    streams_per_connection: int = 32
+    first_message_s: float = 10.0
+    payload_sends: int = 16
+    upload_slots: int = 16
+
+    @classmethod
+    def of(cls, s: ServerSettings) -> Limits:
+        return cls(s.max_calls_per_peer, s.max_streams_per_connection, s.first_message_timeout_s,
+                   s.max_payload_sends, s.upload_slots)
+
+
+class PeerCalls:
+    """Open calls per peer, bounded (used on the event loop only)."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self.open: dict[str, int] = {}
+
+    def enter(self, peer: str) -> None:
+        n = self.open.get(peer, 0)
+        if n >= self.limit:
+            raise GateError(grpc.StatusCode.RESOURCE_EXHAUSTED, f"{n} calls of this peer are open "
+                          f"(limit {self.limit}); retry when one has ended")
+        self.open[peer] = n + 1
+
+    def leave(self, peer: str) -> None:
+        n = self.open.pop(peer, 1) - 1
+        if n > 0:
+            self.open[peer] = n
+
+
+class Changes:
+    """An asyncio event that the coordinator's changes set, from any thread."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self.loop = loop
+        self.event = asyncio.Event()
+
+    def notify(self) -> None:
+        self.loop.call_soon_threadsafe(self._fire)
+
+    def _fire(self) -> None:
+        # Waiters hold the event they took before looking at the state: set it, hand out a new one.
+        self.event.set()
+        self.event = asyncio.Event()
+
+
+Handler = Callable[[Any, grpc.aio.ServicerContext, str | None], Awaitable[bytes | None]]
+"""A method: the decoded request, the call, the caller's identity -> the reply's bytes (None when
+the method wrote its reply itself)."""
+
+
+class FederationService:
+    """The Federation service over a :class:`Coordinator` (created on the serving loop)."""
 
     def __init__(self, coordinator: Coordinator, learner_config_json: str,
-                 authenticator: Authenticator | None = None) -> None:
+                 authenticator: Authenticator | None, limits: Limits) -> None:
         self.c = coordinator
         self.learner_config_json = learner_config_json
         self.auth = authenticator
+        self.limits = limits
+        self.loop = asyncio.get_running_loop()
+        self.changes = Changes(self.loop)
+        coordinator.listeners.append(self.changes.notify)
+        self.peers = PeerCalls(limits.calls_per_peer)
+        self.sends = asyncio.Semaphore(limits.payload_sends)
+        self.upload_slots = asyncio.Semaphore(limits.upload_slots)
+        self.uploading: set[str] = set()
+        methods: dict[str, tuple[type[Message], Handler]] = {
+            "Join": (pb.JoinRequest, self.join),
+            "WaitRound": (pb.WaitRoundRequest, self.wait_round),
+            "PushUpdate": (pb.UpdateChunk, self.push_update),
+            "Heartbeat": (pb.HeartbeatRequest, self.heartbeat),
+            "Leave": (pb.LeaveRequest, self.leave),
+        }
+        self.handler = grpc.method_handlers_generic_handler(SERVICE_NAME, {
+            name: grpc.stream_stream_rpc_method_handler(self._gate(name, req, fn))
+            for name, (req, fn) in methods.items()})
 
-    def _call(self, context: grpc.ServicerContext, fn: Callable[[], R], session_id: str | None = None,
-              client_id: str | None = None) -> R:
-        """``fn()`` for an authenticated caller: every RPC names a session or (Join) a client id,
-        and either must be the caller's own."""
-        identity = None
-        if self.auth is not None:
+    def close(self) -> None:
+        if self.changes.notify in self.c.listeners:
+            self.c.listeners.remove(self.changes.notify)
+
+    # -- the gate ---------------------------------------------------------------------------
+    def _gate(self, method: str, request_type: type[Message], fn: Handler) -> Callable[..., Any]:
+        async def call(request_iterator: Any, context: grpc.aio.ServicerContext) -> None:
+            identity: str | None = None
+            peer = context.peer()
+            entered = False
             try:
-                identity = self.auth.identify(context)
-            except AuthError as e:
-                _abort(context, e.code, str(e))
-        if identity is not None:
-            if client_id is not None and client_id != identity:
-                _abort(context, grpc.StatusCode.PERMISSION_DENIED, f"authenticated as "
-                       f"{identity!r}, cannot join as {client_id[:40]!r}", identity)
-            owner = self.c.session_owner(session_id) if session_id is not None else None
-            if owner is not None and owner != identity:
-                _abort(context, grpc.StatusCode.PERMISSION_DENIED, f"authenticated as "
-                       f"{identity!r}; the session belongs to another client", identity)
+                if self.auth is not None:
+                    try:
+                        identity = self.auth.identify(context)
+                    except AuthError as e:
+                        raise GateError(e.code, str(e)) from None
+                # Without authentication the peer is the connection (address and port).
+                key = identity if identity is not None else peer
+                self.peers.enter(key)
+                entered = True
+                if method == "PushUpdate":
+                    # An upload is read only once it has one of the upload slots, one per peer: at
+                    # most upload_slots chunks are held and folded at once, each folded before
+                    # the next is read, and the calls waiting meanwhile are served between them.
+                    if key in self.uploading:
+                        raise GateError(grpc.StatusCode.RESOURCE_EXHAUSTED, "one upload call at a "
+                                        "time per client; retry when the last one has answered")
+                    self.uploading.add(key)
+                    try:
+                        async with self.upload_slots:
+                            raw = await self._read(context, method)
+                            reply = await self._dispatch(method, request_type, fn, raw, context,
+                                                         identity)
+                    finally:
+                        self.uploading.discard(key)
+                else:
+                    raw = await self._read(context, method)
+                    reply = await self._dispatch(method, request_type, fn, raw, context, identity)
+                if reply is not None:
+                    await context.write(reply)
+            except GateError as e:
+                reason = bounded(e.reason)
+                log.warning("refused", method=method, code=e.code.name, reason=reason,
+                            peer=bounded(peer, 128), identity=identity)
+                await context.abort(e.code, reason)
+            finally:
+                if entered:
+                    self.peers.leave(identity if identity is not None else peer)
+        return call
+
+    async def _read(self, context: grpc.aio.ServicerContext, method: str) -> bytes:
+        try:
+            raw = await asyncio.wait_for(context.read(), self.limits.first_message_s)
+        except TimeoutError:
+            raise GateError(grpc.StatusCode.DEADLINE_EXCEEDED, f"no {method} request within "
+                            f"{self.limits.first_message_s:g} s") from None
+        if raw is grpc.aio.EOF:
+            raise GateError(grpc.StatusCode.INVALID_ARGUMENT, f"{method}: no request message")
+        return bytes(raw)
+
+    @staticmethod
+    async def _dispatch(method: str, request_type: type[Message], fn: Handler, raw: bytes,
+                        context: grpc.aio.ServicerContext, identity: str | None) -> bytes | None:
+        try:
+            request = request_type.FromString(raw)
+        except DecodeError as e:
+            raise GateError(grpc.StatusCode.INVALID_ARGUMENT, f"{method}: {len(raw)} bytes that "
+                            f"are not a {request_type.__name__}: {e}") from None
+        return await fn(request, context, identity)
+
+    def _owner_check(self, identity: str | None, session_id: str) -> None:
+        if identity is None:
+            return
+        owner = self.c.session_owner(session_id)
+        if owner is not None and owner != identity:
+            raise GateError(grpc.StatusCode.PERMISSION_DENIED, f"authenticated as {identity!r}; the "
+                          "session belongs to another client")
+
+    @staticmethod
+    def _run(fn: Callable[[], Any]) -> Any:
         try:
             return fn()
         except RefusedError as e:
-            _abort(context, getattr(grpc.StatusCode, e.code.value), str(e), identity)
+            raise GateError(getattr(grpc.StatusCode, e.code.value), str(e)) from None
 
-    def Join(self, request: pb.JoinRequest, context: grpc.ServicerContext) -> pb.JoinReply:  # noqa: N802
+    # -- the methods ------------------------------------------------------------------------
+    async def join(self, r: pb.JoinRequest, context: grpc.aio.ServicerContext,
+                   identity: str | None) -> bytes:
+        if identity is not None and r.client_id != identity:
+            raise GateError(grpc.StatusCode.PERMISSION_DENIED, f"authenticated as {identity!r}, "
+                          f"cannot join as {r.client_id[:40]!r}")
+        res = self._run(lambda: self.c.join(
+            r.client_id, r.protocol_version, r.shard_size, r.env_id,
+            (r.space.kind, r.space.obs_dim, r.space.act_dim),
+            r.requested_index if r.HasField("requested_index") else None,
+            r.expert_return if r.HasField("expert_return") else None))
         s = self.c.settings
-        res = self._call(context, lambda: self.c.join(
-            request.client_id, request.protocol_version, request.shard_size, request.env_id,
-            (request.space.kind, request.space.obs_dim, request.space.act_dim),
-            request.requested_index if request.HasField("requested_index") else None,
-            request.expert_return if request.HasField("expert_return") else None),
-            client_id=request.client_id)
         return pb.JoinReply(accepted=True, session_id=res.session_id, current_round=res.next_round,
                             local_steps=s.local_steps, groups=list(self.c.names),
-                            server_protocol_version=request.protocol_version,
+                            server_protocol_version=r.protocol_version,
                             chunk_size=s.chunk_size, heartbeat_interval_s=s.heartbeat_interval_s,
                             learner_config_json=self.learner_config_json, seed=s.seed,
-                            client_index=res.index, env_id=s.env, aggregate=s.aggregate.value)
+                            client_index=res.index, env_id=s.env,
+                            aggregate=s.aggregate.value).SerializeToString()
 
-    def WaitRound(self, request: pb.WaitRoundRequest,  # noqa: N802
-                  context: grpc.ServicerContext) -> pb.RoundChunk:
-        timeout = min(request.wait_timeout_ms / 1000.0, MAX_WAIT_S)
-        v = self._call(context, lambda: self.c.wait_round(request.session_id, request.round,
-                                                          request.chunk_index, timeout),
-                       session_id=request.session_id)
-        return pb.RoundChunk(ready=v.ready, round=v.round, local_steps=self.c.settings.local_steps,
-                             finished=v.finished, groups=list(self.c.names), chunk=v.chunk,
-                             reason=v.reason, selected=v.selected, evaluate=v.evaluate)
+    async def wait_round(self, r: pb.WaitRoundRequest, context: grpc.aio.ServicerContext,
+                         identity: str | None) -> bytes | None:
+        self._owner_check(identity, r.session_id)
+        end = self.loop.time() + max(0.0, min(r.wait_timeout_ms / 1000.0, MAX_WAIT_S))
+        while True:
+            changed = self.changes.event  # taken before looking, so no change is missed
+            v = self._run(lambda: self.c.wait_round(r.session_id, r.round, r.chunk_index, 0.0))
+            left = end - self.loop.time()
+            if v.ready or v.reason != NOT_OPEN or left <= 0:
+                break
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(changed.wait(), left)
+        reply = pb.RoundChunk(ready=v.ready, round=v.round, local_steps=self.c.settings.local_steps,
+                              finished=v.finished, groups=list(self.c.names), chunk=v.chunk,
+                              reason=v.reason, selected=v.selected, evaluate=v.evaluate)
+        if v.chunk is None:
+            return reply.SerializeToString()
+        async with self.sends:  # a model chunk: at most payload_sends of them are in the sending
+            await context.write(reply.SerializeToString())
+        return None
 
-    def PushUpdate(self, request: pb.UpdateChunk, context: grpc.ServicerContext) -> pb.PushReply:  # noqa: N802
-        r = self._call(context, lambda: self.c.push(request.session_id, request.round, request.nonce,
-                                                    request.chunk, dict(request.metrics),
-                                                    request.num_local_steps),
-                       session_id=request.session_id)
-        return pb.PushReply(accepted=True, next_chunk_index=r.next_chunk_index, complete=r.complete,
-                            duplicate=r.duplicate)
+    async def push_update(self, r: pb.UpdateChunk, context: grpc.aio.ServicerContext,
+                          identity: str | None) -> bytes:
+        self._owner_check(identity, r.session_id)
+        metrics = dict(r.metrics)
+        res = self._run(lambda: self.c.push(r.session_id, r.round, r.nonce, r.chunk, metrics,
+                                            r.num_local_steps))
+        return pb.PushReply(accepted=True, next_chunk_index=res.next_chunk_index,
+                            complete=res.complete, duplicate=res.duplicate).SerializeToString()
 
-    def Heartbeat(self, request: pb.HeartbeatRequest,  # noqa: N802
-                  context: grpc.ServicerContext) -> pb.HeartbeatReply:
-        current, finished = self._call(context, lambda: self.c.heartbeat(
-            request.session_id, request.round, request.eval_round, dict(request.metrics)),
-            session_id=request.session_id)
-        return pb.HeartbeatReply(ok=True, current_round=current, finished=finished)
+    async def heartbeat(self, r: pb.HeartbeatRequest, context: grpc.aio.ServicerContext,
+                        identity: str | None) -> bytes:
+        self._owner_check(identity, r.session_id)
+        current, finished = self._run(lambda: self.c.heartbeat(r.session_id, r.round, r.eval_round,
+                                                               dict(r.metrics)))
+        return pb.HeartbeatReply(ok=True, current_round=current, finished=finished).SerializeToString()
 
-    def Leave(self, request: pb.LeaveRequest, context: grpc.ServicerContext) -> pb.LeaveReply:  # noqa: N802
-        self._call(context, lambda: self.c.leave(request.session_id), session_id=request.session_id)
-        return pb.LeaveReply(ok=True)
+    async def leave(self, r: pb.LeaveRequest, context: grpc.aio.ServicerContext,
+                    identity: str | None) -> bytes:
+        self._owner_check(identity, r.session_id)
+        self._run(lambda: self.c.leave(r.session_id))
+        return pb.LeaveReply(ok=True).SerializeToString()
 
 
-def start_server(coordinator: Coordinator, learner_config_json: str, host: str,
-                 port: int, max_workers: int = 32,
-                 security: ServerSecurity | None = None) -> tuple[grpc.Server, int, Any]:
-    """A started gRPC server with the Federation and health services; returns it and its port.
+class ServerHandle:
+    """A started server whose event loop runs on a thread of its own; :meth:`stop` ends both."""
+
+    def __init__(self, coordinator: Coordinator, learner_config_json: str, host: str, port: int,
+                 security: ServerSecurity, limits: Limits) -> None:
+        self.loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self.loop.run_forever, name="grpc-aio", daemon=True)
+        self._thread.start()
+        self._stopped = threading.Event()
+        try:
+            self.port = asyncio.run_coroutine_threadsafe(
+                self._start(coordinator, learner_config_json, host, port, security, limits),
+                self.loop).result(30)
+        except BaseException:
+            self.loop.call_soon_threadsafe(self.loop.stop)
+            raise
+
+    async def _start(self, coordinator: Coordinator, learner_config_json: str, host: str, port: int,
+                     security: ServerSecurity, limits: Limits) -> int:
+        opts = [*channel_options(), ("grpc.max_concurrent_streams", limits.streams_per_connection),
+                ("grpc.http2.bdp_probe", 0)]
+        self.server = grpc.aio.server(options=opts)
+        auth = Authenticator(security)
+        self.service = FederationService(coordinator, learner_config_json,
+                                         auth if auth.enabled else None, limits)
+        self.server.add_generic_rpc_handlers([self.service.handler])
+        self.health = grpc_health.aio.HealthServicer()
+        health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
+        creds = security.server_credentials()
+        address = f"{host}:{port}"
+        try:
+            bound = (self.server.add_insecure_port(address) if creds is None
+                     else self.server.add_secure_port(address, creds))
+        except RuntimeError:
+            bound = 0
+        if bound == 0:
+            raise OSError(f"cannot listen on {host}:{port}")
+        await self.server.start()
+        for name in (SERVICE_NAME, ""):
+            await self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+        return bound
+
+    def stop(self, grace: float | None = None) -> threading.Event:
+        """Stop serving (open calls get ``grace`` seconds); the returned event is set when done."""
+        if self._stopped.is_set() or not self.loop.is_running():
+            self._stopped.set()
+            return self._stopped
+
+        async def _stop() -> None:
+            try:
+                await self.server.stop(grace)
+            finally:
+                self.service.close()
+                self.loop.stop()
+                self._stopped.set()
+
+        asyncio.run_coroutine_threadsafe(_stop(), self.loop)
+        return self._stopped
+
+
+def start_server(coordinator: Coordinator, learner_config_json: str, host: str, port: int,
+                 limits: Limits | None = None,
+                 security: ServerSecurity | None = None) -> tuple[ServerHandle, int]:
+    """A started server with the Federation and health services; returns it and its port.
 
     ``security`` None is plaintext without authentication (in-process tests); ``fml-server``
     always passes one (:func:`fmlirl.server.auth.resolve_security`). The health service answers
-    without a client identity (but behind the same TLS)."""
-    security = security or ServerSecurity(insecure=True)
-    server = grpc.server(futures.ThreadPoolExecutor(max_workers=max_workers),
-                         options=channel_options())
-    auth = Authenticator(security)
-    pb_grpc.add_FederationServicer_to_server(
-        FederationServicer(coordinator, learner_config_json, auth if auth.enabled else None), server)
-    health_servicer = health.HealthServicer()
-    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
-    creds = security.server_credentials()
-    address = f"{host}:{port}"
-    bound = (server.add_insecure_port(address) if creds is None
-             else server.add_secure_port(address, creds))
-    if bound == 0:
-        raise OSError(f"cannot listen on {host}:{port}")
-    server.start()
-    for name in (SERVICE_NAME, ""):
-        health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
-    return server, bound, health_servicer
+    without a client identity (but behind the same TLS). ``limits`` default to the
+    coordinator's settings."""
+    handle = ServerHandle(coordinator, learner_config_json, host, port,
+                          security or ServerSecurity(insecure=True),
+                          limits or Limits.of(coordinator.settings))
+    return handle, handle.port

@@ -29,8 +29,21 @@ class ServerSettings(RunSettings):
                             description="bytes per payload chunk")
     run_dir: str = Field("runs/server", description="checkpoints, metrics.jsonl, summary.json")
     threads: int = Field(1, ge=1, description="torch intra-op threads")
-    grpc_workers: int = Field(64, ge=4, description="gRPC handler threads; every waiting client "
-                              "holds one during its long poll (at most 10 s)")
+    max_calls_per_peer: int = Field(16, ge=2, le=4096, description="calls one client (or, without "
+                                    "authentication, one address) may have open at once; more are "
+                                    "refused with RESOURCE_EXHAUSTED")
+    max_streams_per_connection: int = Field(32, ge=2, le=4096, description="HTTP/2 streams one "
+                                            "connection may open at once (SETTINGS_MAX_CONCURRENT_STREAMS)")
+    first_message_timeout_s: float = Field(10.0, gt=0, le=600, description="a call that sends no "
+                                           "request message within this is ended (DEADLINE_EXCEEDED)")
+    max_uploads_in_flight: int = Field(64, ge=1, le=100_000, description="partial uploads buffered "
+                                       "at once (each at most one update); another is told to retry")
+    upload_idle_s: float = Field(30.0, gt=0, description="a partial upload without a chunk for this "
+                                 "long may be dropped to make room for another")
+    upload_slots: int = Field(16, ge=1, le=4096, description="upload calls read and folded at "
+                              "once, one per client (the others wait, unread, in the transport)")
+    max_payload_sends: int = Field(16, ge=1, le=4096, description="replies carrying a chunk of the "
+                                   "global model being sent at once (the rest wait their turn)")
     log_level: str = Field("info", description="structlog level")
     @model_validator(mode="after")
     def _liveness_above_heartbeats(self) -> ServerSettings:

@@ -1,4 +1,6 @@
-"""fml-server + 3 fml-client processes over real gRPC reproduce ``simulate`` to 1e-6.
+"""fml-server + 3 fml-client processes over real gRPC reproduce ``simulate`` to 1e-6, also with
+the settings only a networked run exercises: weighting by demonstration count, ``eval_every > 1``,
+client sampling (``clients_per_round``) with more clients joining mid-run than ``min_clients``.
 
 The processes talk the secure setup, as deployed: mutual TLS with certificates from
 ``fml credentials init`` and a token per client, checked on every call.
@@ -6,15 +8,18 @@ The processes talk the secure setup, as deployed: mutual TLS with certificates f
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
 import pytest
 import torch
 
-from fmlirl.common.shards import load_shard
+from fmlirl.common.shards import load_shard, save_shard
 from fmlirl.common.tensors import load_tensors
 from fmlirl.irl.config import RunSettings
 from fmlirl.irl.federation import simulate
@@ -100,3 +105,89 @@ def test_pendulum_network_equals_simulate(tmp_path: Path, cluster: Cluster, read
     assert set(row["bytes_in"]) == {"reward", "critic", "actor"}
     assert all(b > 0 for b in row["bytes_in"].values())
     assert set(net_rows[1]["bytes_out"]) == {"reward", "critic", "actor"}
+
+
+# ---------------------------------------------------------------------------------------------
+# Run settings over the network.
+
+def unequal_shards(tmp: Path, shards: list[Path]) -> list[Path]:
+    """The bundled gridworld shards cut to 1, 2 and 3 demonstrations."""
+    out = []
+    space = space_spec(GRID)
+    for i, p in enumerate(shards):
+        s = load_shard(p, space)
+        k = i + 1
+        assert s.num_trajectories >= k
+        steps = int(s.lengths[:k].max())
+        cut = dataclasses.replace(
+            s, observations=s.observations[:k, :steps], actions=s.actions[:k, :steps],
+            lengths=s.lengths[:k],
+            terminals=None if s.terminals is None else s.terminals[:k, :steps],
+            rewards=None if s.rewards is None else s.rewards[:k, :steps])
+        path = tmp / f"shard{i}.npz"
+        save_shard(path, cut)
+        out.append(path)
+    return out
+
+
+def test_weighting_by_demos_and_eval_every_equal_simulate(
+        tmp_path: Path, cluster: Cluster, read_rows: Rows, bundled: Callable[[str], list[Path]]) -> None:
+    shards = unequal_shards(tmp_path, bundled(GRID))
+    flags = ["--rounds", "5", "--local-steps", "2", "--weighting", "demos", "--eval-every", "2"]
+    run_dir = cluster.run(GRID, shards, flags, seed=1)
+    sim, out = simulated(tmp_path, shards, GRID, 5, 2, {"weighting": "demos", "eval_every": 2},
+                         seed=1)
+    assert max_diff(load_tensors(run_dir / "reward.safetensors"),
+                    load_tensors(out / "reward.safetensors")) <= 1e-6
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["true_return_per_client"] == pytest.approx(sim["true_return_per_client"], abs=1e-6)
+    net, ref = read_rows(run_dir), read_rows(out)
+    assert [r["round"] for r in net] == [1, 2, 3, 4, 5]
+    # Evaluated after rounds 2, 4 and the last, exactly where simulate evaluates.
+    evaluated = [r["round"] for r in net if "true_return_mean" in r]
+    assert evaluated == [r["round"] for r in ref if "true_return_mean" in r] == [2, 4, 5]
+    for n, s in zip(net, ref, strict=True):
+        if "true_return_mean" in s:
+            assert n["true_return_mean"] == pytest.approx(s["true_return_mean"], abs=1e-6)
+    # Weighting by demonstrations is not uniform: the same run with 1/N weights ends elsewhere.
+    _, uni = simulated(tmp_path / "uniform", shards, GRID, 5, 2, {"eval_every": 2}, seed=1)
+    assert max_diff(load_tensors(run_dir / "reward.safetensors"),
+                    load_tensors(uni / "reward.safetensors")) > 1e-4
+
+
+def test_sampling_with_clients_joining_mid_run(tmp_path: Path, cluster: Cluster, read_rows: Rows,
+                                               bundled: Callable[[str], list[Path]]) -> None:
+    shards = bundled(GRID)
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    rounds = 300  # enough for the late clients' processes to start and join well before the end
+    server, port = cluster.server(run_dir, ["--env", GRID, "--rounds", str(rounds),
+                                            "--local-steps", "1", "--min-clients", "1",
+                                            "--clients-per-round", "2", "--seed", "4",
+                                            "--final-grace-s", "20"])
+    first = cluster.client(shards[0], port, 0, seed=4)
+    # The others join once round 2 has closed: more clients than min_clients, mid-run.
+    end = time.monotonic() + 60
+    while not (run_dir / "state.json").is_file() or json.loads(
+            (run_dir / "state.json").read_text())["round_done"] < 2:
+        assert time.monotonic() < end and server.poll() is None, cluster.log("server")
+        time.sleep(0.05)
+    late = [cluster.client(shards[i], port, i, seed=4) for i in (1, 2)]
+    codes = cluster.wait_all([first, *late, server], 120)
+    assert codes == [0, 0, 0, 0], "\n".join(cluster.log(n) for n in ("server", "client0",
+                                                                       "client1", "client2"))
+    rows = read_rows(run_dir)
+    assert [r["round"] for r in rows] == list(range(1, rounds + 1))
+    for r in rows:
+        assert r["missing"] == [] and r["updates"] == len(r["selected"])
+    assert rows[0]["selected"] == [0] and rows[1]["selected"] == [0]
+    joined = next(i for i, r in enumerate(rows) if len(r["selected"]) == 2)
+    assert joined < rounds - 50, "the late clients joined too late to test sampling"
+    sampled = [r["selected"] for r in rows[joined + 20:]]
+    assert all(len(s) == 2 for s in sampled)  # once all three are live: 2 of 3 sampled
+    assert len({tuple(s) for s in sampled}) == 3  # every pair is drawn
+    for r in rows[-3:]:  # the server's draw: seeded by (seed, round), over the live clients
+        rng = np.random.default_rng([4, r["round"]])
+        assert sorted(int(i) for i in rng.choice([0, 1, 2], size=2, replace=False)) == r["selected"]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert len(summary["true_return_per_client"]) == 3

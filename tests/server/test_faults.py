@@ -196,7 +196,7 @@ def served(tmp_path: Path, grid: Grid) -> Iterator[tuple[Coordinator, grpc.Chann
 
     s = grid.settings(tmp_path, min_clients=1, round_deadline_s=60)
     c = Coordinator(s, grid.space)
-    server, port, _ = start_server(c, s.learner_json(), "127.0.0.1", 0, max_workers=4)
+    server, port = start_server(c, s.learner_json(), "127.0.0.1", 0)
     channel = grpc.insecure_channel(f"127.0.0.1:{port}", options=channel_options())
     try:
         yield c, channel, port
@@ -240,7 +240,7 @@ def test_big_group_round_trips_through_server_and_client(tmp_path: Path, bundled
                                        "local_steps": 1, "min_clients": 1,
                                        "irl": {"reward_hidden": [1024, 1024]}})
     c = Coordinator(s, space)
-    server, port, _ = start_server(c, s.learner_json(), "127.0.0.1", 0, max_workers=4)
+    server, port = start_server(c, s.learner_json(), "127.0.0.1", 0)
     shard = load_shard(bundled(pend)[0], space)
     session = Session(f"127.0.0.1:{port}", "big", shard, space, 0)
     try:

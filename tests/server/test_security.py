@@ -207,7 +207,7 @@ class Served:
     def __init__(self, tmp: Path, security: ServerSecurity) -> None:
         s = server_settings(tmp, round_deadline_s=60)
         self.c = Coordinator(s, SPACE)
-        self.server, self.port, _ = start_server(self.c, s.learner_json(), "127.0.0.1", 0, 4, security)
+        self.server, self.port = start_server(self.c, s.learner_json(), "127.0.0.1", 0, security=security)
 
     def stub(self, sec: ClientSecurity, server_name: str | None = None) -> pb_grpc.FederationStub:
         creds = sec.channel_credentials()

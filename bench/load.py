@@ -1,0 +1,584 @@
+"""``fml bench load``: one ``fml-server`` under N clients at once, with stalled and garbage peers.
+
+    fml bench load [--clients 10 100 1000] [--stalled 640] [--garbage 640] [--procs 3]
+                   [--env Hopper-v5] [--out runs/load] [--docs docs/load.md]
+
+For each N: a real ``fml-server`` process (mutual TLS, a client registry, the ``paper`` preset's
+256x256 SAC on Hopper-v5, one round of one local step) and N lightweight clients in ``--procs``
+processes (asyncio, one TLS connection each) that speak the real protocol: join, long-poll the
+round, push one real-sized update (reward, critic, actor), fetch the aggregate, report a final
+evaluation and leave. Beside them, for the whole run, one more process holds ``--stalled``
+streams that never send a message (valid certificates and tokens, 16 per identity) and
+``--garbage`` peers that keep sending bytes that are not a request. Measured per N:
+
+* the server's peak RSS (VmHWM of its process);
+* the round's wall time (the server's ``round_seconds``: open to close), updates folded per
+  second and MB/s ingested (the round's ``bytes_in``);
+* the honest clients' p50/p99 latency of Heartbeat (every 2 s per client) and of WaitRound
+  probes (a poll that the server answers at once, every 2 s per client until it has pushed);
+* in the same run, the ceiling: the same bytes in messages of the same size pushed over
+  loopback gRPC with the same TLS to a server that only receives them.
+
+The last line is ``rss_ratio_1000_10=<x> ingest_vs_raw=<y> honest_p99_s=<z>`` (largest over
+smallest N, the ingest at the largest N over its ceiling, the worst p99 of any N).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import random
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+SERVICE = "fmlirl.v1.Federation"
+PER_IDENTITY = 16
+"""Stalled streams per registered identity (the server's default max_calls_per_peer)."""
+PROBE_S = 2.0
+MEASURE_S = 0.25
+"""How often the measuring clients probe (the others heartbeat every PROBE_S)."""
+RAMP_S = 10.0
+"""Seconds over which a thousand clients start."""
+PROFILE: list[str] = []  # DEBUG
+
+
+# ---------------------------------------------------------------------------------------------
+# The client side (runs in the worker processes).
+
+def _channel(creds_dir: Path, cid: str, target: str) -> Any:
+    import grpc
+
+    from fmlirl.common.grpc_options import client_channel_options
+
+    d = creds_dir / cid
+    creds = grpc.ssl_channel_credentials((d / "ca.pem").read_bytes(), (d / "client.key").read_bytes(),
+                                         (d / "client.pem").read_bytes())
+    return grpc.aio.secure_channel(target, creds, client_channel_options())
+
+
+def _md(creds_dir: Path, cid: str) -> tuple[tuple[str, str], ...]:
+    return (("authorization", "Bearer " + (creds_dir / cid / "token").read_text().strip()),)
+
+
+async def _honest(cid: str, index: int, creds_dir: Path, target: str, chunks: list[Any],
+                  measure: bool, lat: dict[str, list[float]], out: dict[str, Any]) -> None:
+    """One client: join, wait for the round, push, fetch the aggregate, report, leave; it
+    heartbeats every PROBE_S, and with ``measure`` times its heartbeats and WaitRound probes."""
+    import grpc
+
+    from fmlirl.common.wire import PROTOCOL_VERSION
+    from fmlirl.proto.v1 import federation_pb2 as pb
+    from fmlirl.proto.v1 import federation_pb2_grpc as pb_grpc
+
+    async with _channel(creds_dir, cid, target) as ch:
+        stub = pb_grpc.FederationStub(ch)
+        md = _md(creds_dir, cid)
+        sp = out["space"]
+        # Clients start over RAMP_S per thousand, as a fleet would; a connection that the
+        # server's backlog refuses is dialled again (wait_for_ready), as fml-client does.
+        await asyncio.sleep(random.Random(index).random() * RAMP_S * out["n"] / 1000)
+        reply = await stub.Join(pb.JoinRequest(
+            client_id=cid, protocol_version=PROTOCOL_VERSION, shard_size=1, env_id=sp[0],
+            space=pb.SpaceSpec(kind=sp[1], obs_dim=sp[2], act_dim=sp[3]), requested_index=index),
+            metadata=md, timeout=300, wait_for_ready=True)
+        sid = reply.session_id
+        pushed = asyncio.Event()
+        done = asyncio.Event()
+
+        async def probes() -> None:
+            rng = random.Random(index)
+            first = True
+            while not done.is_set():
+                t0 = time.perf_counter()
+                await stub.Heartbeat(pb.HeartbeatRequest(session_id=sid, round=1), metadata=md,
+                                     timeout=60)
+                if measure:
+                    lat["heartbeat"].append(time.perf_counter() - t0)
+                if measure and not pushed.is_set():
+                    t0 = time.perf_counter()
+                    await stub.WaitRound(pb.WaitRoundRequest(session_id=sid, round=2,
+                                                             wait_timeout_ms=0),
+                                         metadata=md, timeout=60)
+                    lat["wait_round"].append(time.perf_counter() - t0)
+                every = MEASURE_S if measure else PROBE_S
+                await asyncio.sleep(rng.random() * every if first else every)
+                first = False
+
+        task = asyncio.create_task(probes())
+        try:
+            while True:  # the round opens when every client has joined
+                rc = await stub.WaitRound(pb.WaitRoundRequest(session_id=sid, round=1,
+                                                              wait_timeout_ms=5000),
+                                          metadata=md, timeout=60)
+                if rc.ready:
+                    break
+            nonce = f"{cid}-1"
+            if chunks[0].total > 1 and len(chunks[0].data) > reply.chunk_size:
+                raise RuntimeError(f"the server takes chunks of {reply.chunk_size} bytes")
+            for chunk in chunks:
+                last = chunk.index == chunk.total - 1
+                while True:
+                    try:
+                        await stub.PushUpdate(pb.UpdateChunk(
+                            session_id=sid, round=1, nonce=nonce, chunk=chunk,
+                            metrics={"irl/reward_gap": 0.0} if last else {},
+                            num_local_steps=1 if last else 0),
+                            metadata=md, timeout=120)
+                        break
+                    except grpc.RpcError as e:  # RESOURCE_EXHAUSTED: the server asks us to retry
+                        if e.code() != grpc.StatusCode.RESOURCE_EXHAUSTED:
+                            raise
+                        out["retries"] += 1
+                        await asyncio.sleep(0.2 + random.random() * 0.3)
+            pushed.set()
+            got = bytearray()
+            index = 0
+            while True:  # the aggregate: the run's final state, chunk by chunk
+                rc = await stub.WaitRound(pb.WaitRoundRequest(
+                    session_id=sid, round=2, chunk_index=index, wait_timeout_ms=5000),
+                    metadata=md, timeout=60)
+                if not rc.ready:
+                    continue
+                got += rc.chunk.data
+                index += 1
+                if index >= rc.chunk.total:
+                    break
+            out["aggregate_bytes"] = len(got)
+            await stub.Heartbeat(pb.HeartbeatRequest(
+                session_id=sid, round=2, eval_round=1,
+                metrics={"eval/true_return": 0.0, "final/random_return": 0.0}), metadata=md,
+                timeout=60)
+            done.set()
+            task.cancel()
+            with contextlib.suppress(grpc.RpcError):  # the server may be gone once all reported
+                await stub.Leave(pb.LeaveRequest(session_id=sid, reason="done"), metadata=md,
+                                 timeout=5)
+        finally:
+            done.set()
+            task.cancel()
+
+
+async def _honest_proc(ids: list[str], indices: list[int], n: int, creds_dir: Path, target: str,
+                       update_path: Path, chunk_size: int, measure: bool,
+                       space: list[Any]) -> dict[str, Any]:
+    from fmlirl.common.wire import chunk_payload
+
+    chunks = chunk_payload(update_path.read_bytes(), chunk_size)  # the same update for all
+    lat: dict[str, list[float]] = {"heartbeat": [], "wait_round": []}
+    outs = [{"space": space, "retries": 0, "n": n} for _ in ids]
+    t0 = time.perf_counter()
+    await asyncio.gather(*[_honest(cid, i, creds_dir, target, chunks, measure, lat, o)
+                           for cid, i, o in zip(ids, indices, outs, strict=True)])
+    return {"latency": lat, "retries": sum(o["retries"] for o in outs),
+            "aggregate_bytes": sorted({o["aggregate_bytes"] for o in outs}),
+            "seconds": time.perf_counter() - t0}
+
+
+async def _hostile_proc(stall_ids: list[str], junk_ids: list[str], n_stalled: int, n_garbage: int,
+                        creds_dir: Path, target: str, stop_file: Path) -> dict[str, Any]:
+    """Keep ``n_stalled`` streams open that never send (one that the server ends is opened
+    again at once), and run ``n_garbage`` peers that send junk once a second."""
+    import grpc
+
+    ended: dict[str, int] = {}
+    answers: dict[str, int] = {}
+    channels = [(_channel(creds_dir, cid, target), _md(creds_dir, cid))
+                for cid in stall_ids[: -(-n_stalled // PER_IDENTITY)]]
+    held: list[int] = []
+
+    async def stall(k: int) -> None:
+        ch, md = channels[k // PER_IDENTITY]
+        while not stop_file.exists():
+            call = ch.stream_stream(f"/{SERVICE}/Heartbeat")(metadata=md)
+            while not call.done() and not stop_file.exists():
+                await asyncio.sleep(0.1)
+            if call.done():
+                code = (await call.code()).name
+                ended[code] = ended.get(code, 0) + 1
+                if ended[code] <= 2:
+                    print(f"stalled stream ended: {code} {await call.details()}", file=sys.stderr)
+                if code == "UNAVAILABLE":  # not connected (yet, or any more): do not spin
+                    await asyncio.sleep(1.0)
+            else:
+                call.cancel()
+
+    rng = random.Random(0)
+
+    async def garbage(k: int) -> None:
+        cid = junk_ids[k % len(junk_ids)]
+        async with _channel(creds_dir, cid, target) as ch:
+            raw = ch.unary_unary(f"/{SERVICE}/PushUpdate")
+            md = _md(creds_dir, cid)
+            await asyncio.sleep(rng.random())
+            while not stop_file.exists():
+                try:
+                    await raw(bytes(rng.getrandbits(8) for _ in range(64)), metadata=md, timeout=30)
+                except grpc.RpcError as e:
+                    answers[e.code().name] = answers.get(e.code().name, 0) + 1
+                    if answers[e.code().name] <= 2:
+                        print(f"garbage answered: {e.code().name} {e.details()}", file=sys.stderr)
+                await asyncio.sleep(1.0)
+
+    tasks = [asyncio.create_task(stall(k)) for k in range(n_stalled)]
+    tasks += [asyncio.create_task(garbage(k)) for k in range(n_garbage)]
+    await asyncio.sleep(2.0)
+    print("hostile ready", flush=True)
+    while not stop_file.exists():
+        await asyncio.sleep(0.5)
+    await asyncio.gather(*tasks, return_exceptions=True)
+    for ch, _ in channels:
+        await ch.close()
+    return {"stalled_ended": ended, "garbage_answers": answers, "held": held}
+
+
+async def _raw_server(creds_dir: Path, port_file: Path) -> None:
+    """A gRPC server that only receives messages (the ceiling)."""
+    import grpc
+
+    from fmlirl.common.grpc_options import channel_options
+
+    d = creds_dir / "server"
+    received = [0]
+
+    async def take(request: bytes, context: Any) -> bytes:
+        received[0] += len(request)
+        return b""
+
+    server = grpc.aio.server(options=channel_options())
+    server.add_generic_rpc_handlers([grpc.method_handlers_generic_handler(
+        "raw.Sink", {"Take": grpc.unary_unary_rpc_method_handler(take)})])
+    creds = grpc.ssl_server_credentials([((d / "server.key").read_bytes(),
+                                          (d / "server.pem").read_bytes())],
+                                        root_certificates=(d / "ca.pem").read_bytes(),
+                                        require_client_auth=True)
+    port = server.add_secure_port("127.0.0.1:0", creds)
+    await server.start()
+    port_file.write_text(str(port))
+    await server.wait_for_termination()
+
+
+async def _raw_client(ids: list[str], creds_dir: Path, target: str, update_path: Path,
+                      per_client: int) -> dict[str, Any]:
+    update = update_path.read_bytes()
+
+    channels = [_channel(creds_dir, cid, target) for cid in ids]
+    takes = [ch.unary_unary("/raw.Sink/Take") for ch in channels]
+    await asyncio.gather(*[take(b"", timeout=60) for take in takes])  # connected before timing
+
+    async def one(take: Any) -> None:
+        for _ in range(per_client):
+            await take(update, timeout=120)
+
+    t0 = time.perf_counter()
+    await asyncio.gather(*[one(t) for t in takes])
+    seconds = time.perf_counter() - t0
+    for ch in channels:
+        await ch.close()
+    return {"seconds": seconds, "bytes": len(update) * per_client * len(ids)}
+
+
+def _worker(argv: Sequence[str]) -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("role", choices=["honest", "hostile", "raw-server", "raw-client"])
+    p.add_argument("--spec", required=True)
+    a = p.parse_args(argv)
+    spec = json.loads(Path(a.spec).read_text())
+    creds = Path(spec["creds"])
+    if a.role == "honest":
+        res = asyncio.run(_honest_proc(spec["ids"], spec["indices"], spec["n"], creds, spec["target"],
+                                       Path(spec["update"]), spec["chunk_size"], spec["measure"],
+                                       spec["space"]))
+    elif a.role == "hostile":
+        res = asyncio.run(_hostile_proc(spec["ids"], spec["junk"], spec["stalled"], spec["garbage"], creds,
+                                        spec["target"], Path(spec["stop"])))
+    elif a.role == "raw-server":
+        asyncio.run(_raw_server(creds, Path(spec["port_file"])))
+        return 0
+    else:
+        res = asyncio.run(_raw_client(spec["ids"], creds, spec["target"], Path(spec["update"]),
+                                      spec["per_client"]))
+    print("RESULT " + json.dumps(res), flush=True)
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------
+# The driver.
+
+@dataclass
+class Point:
+    clients: int
+    peak_rss_mb: float
+    round_s: float
+    updates: int
+    ingest_mb: float
+    folds_per_s: float
+    ingest_mb_s: float
+    raw_mb_s: float
+    heartbeat_p50: float
+    heartbeat_p99: float
+    wait_p50: float
+    wait_p99: float
+    probes: int
+    retries: int
+    stalled_ended: dict[str, int]
+    garbage_answers: dict[str, int]
+    wall_s: float
+
+
+def _spawn(role: str, spec: dict[str, Any], tmp: Path, name: str) -> subprocess.Popen[str]:
+    path = tmp / f"{name}.json"
+    path.write_text(json.dumps(spec))
+    return subprocess.Popen([sys.executable, "-m", "fmlirl.bench.load", "--worker", role,
+                             "--spec", str(path)], stdout=subprocess.PIPE,
+                            stderr=open(tmp / f"{name}.err", "w"), text=True)
+
+
+def _result(proc: subprocess.Popen[str], timeout: float) -> dict[str, Any]:
+    out, _ = proc.communicate(timeout=timeout)
+    for line in out.splitlines():
+        if line.startswith("RESULT "):
+            return dict(json.loads(line[7:]))
+    raise RuntimeError(f"worker exited {proc.returncode} without a result: {out[-2000:]}")
+
+
+def _peak_rss(pid: int, stop: threading.Event, peak: list[float]) -> None:
+    while not stop.is_set():
+        try:
+            for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+                if line.startswith("VmHWM:"):
+                    peak[0] = max(peak[0], int(line.split()[1]) / 1024)
+        except OSError:
+            return
+        stop.wait(0.05)
+
+
+def _update_bytes(env: str, tmp: Path) -> tuple[Path, list[Any], int]:
+    """One real-sized update of the server's groups (random values), serialized."""
+    import torch
+
+    from fmlirl.common.wire import DTYPES, serialize_groups
+    from fmlirl.irl.learner import space_spec
+    from fmlirl.server.coordinator import expected_groups
+    from fmlirl.server.settings import ServerSettings
+
+    s = ServerSettings.model_validate({"env": env, "preset": "paper"})
+    spec = expected_groups(env, s.learner())
+    g = torch.Generator().manual_seed(0)
+    groups = {grp: {n: (torch.randn(tuple(sh), generator=g) * 0.01).to(
+        DTYPES[d] if isinstance(d, str) else d) for n, (d, sh) in ts.items()}
+        for grp, ts in spec.items()}
+    path = tmp / "update.bin"
+    data = serialize_groups(groups)
+    path.write_bytes(data)
+    sp = space_spec(env)
+    params = sum(int(np.prod(sh)) for ts in spec.values() for _, sh in ts.values())
+    return path, [sp.env_id, sp.kind, sp.obs_dim, sp.act_dim], params
+
+
+def run_point(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: Path,
+              space: list[Any]) -> Point:
+    t_start = time.perf_counter()
+    run_dir = tmp / f"run-{n}"
+    stop = tmp / f"stop-{n}"
+    server_log = open(tmp / f"server-{n}.log", "w")  # noqa: SIM115
+    server = subprocess.Popen(
+        [*PROFILE, sys.executable, "-m", "fmlirl.server.main", "--credentials-dir", str(creds / "server"),
+         "--preset", "paper", "--env", args.env, "--rounds", "1", "--local-steps", "1",
+         "--min-clients", str(n), "--run-dir", str(run_dir), "--port", "0",
+         "--round-deadline-s", "900", "--final-grace-s", "300", "--heartbeat-interval-s", "10",
+         "--liveness-timeout-s", "900", "--log-level", args.server_log_level],
+        stdout=server_log, stderr=subprocess.STDOUT)
+    peak = [0.0]
+    halt = threading.Event()
+    threading.Thread(target=_peak_rss, args=(server.pid, halt, peak), daemon=True).start()
+    try:
+        port_file = run_dir / "port"
+        deadline = time.monotonic() + 120
+        while not port_file.exists():
+            if server.poll() is not None or time.monotonic() > deadline:
+                tail = (tmp / f"server-{n}.log").read_text()[-2000:]
+                raise RuntimeError(f"fml-server did not start: {tail}")
+            time.sleep(0.1)
+        target = f"127.0.0.1:{port_file.read_text().strip()}"
+        stall_ids = [f"stall{k:03d}" for k in range(args.stall_identities)]
+        hostile = _spawn("hostile", {"ids": stall_ids, "junk": junk_ids(args), "stalled": args.stalled,
+                                     "garbage": args.garbage, "creds": str(creds),
+                                     "target": target, "stop": str(stop)}, tmp, f"hostile-{n}")
+        assert hostile.stdout is not None
+        line = hostile.stdout.readline()
+        if "hostile ready" not in line:
+            raise RuntimeError(f"hostile peers did not start: {line}")
+        time.sleep(1.0)
+        ids = [f"load{k:04d}" for k in range(n)]
+        # The first --probe-clients clients run in a process of their own and time their calls
+        # (a process that also drives hundreds of clients would add its own queueing).
+        probe = list(range(min(args.probe_clients, n)))
+        rest = list(range(len(probe), n))
+        procs = max(1, min(args.procs, len(rest)))
+        parts = [(probe, True)] + [(rest[k::procs], False) for k in range(procs) if rest[k::procs]]
+        honest = [_spawn("honest", {"ids": [ids[i] for i in part], "indices": part, "n": n,
+                                    "creds": str(creds), "target": target, "update": str(update),
+                                    "chunk_size": 1 << 20, "measure": measure, "space": space},
+                         tmp, f"honest-{n}-{k}")
+                  for k, (part, measure) in enumerate(parts)]
+        results = []
+        for proc in honest:
+            results.append(_result(proc, timeout=1800))
+        (tmp / f"honest-{n}.results.json").write_text(json.dumps(results))
+        stop.write_text("stop")  # while the server still lingers: count what it answered
+        hostile_res = _result(hostile, timeout=120)
+        rc = server.wait(timeout=600)
+        if rc != 0:
+            raise RuntimeError(f"fml-server exited {rc}")
+    finally:
+        halt.set()
+        stop.write_text("stop")
+        if server.poll() is None:
+            server.kill()
+        server_log.close()
+    row = json.loads((run_dir / "metrics.jsonl").read_text().splitlines()[0])
+    ingest = sum(row["bytes_in"].values())
+    raw = _raw_ceiling(n, args, creds, tmp, update, ingest)
+    hb = np.array([x for r in results for x in r["latency"]["heartbeat"]])
+    wr = np.array([x for r in results for x in r["latency"]["wait_round"]])
+    return Point(n, peak[0], row["round_seconds"], row["updates"], ingest / 1e6,
+                 row["updates"] / row["round_seconds"], ingest / 1e6 / row["round_seconds"], raw,
+                 float(np.percentile(hb, 50)), float(np.percentile(hb, 99)),
+                 float(np.percentile(wr, 50)) if wr.size else float("nan"),
+                 float(np.percentile(wr, 99)) if wr.size else float("nan"), int(hb.size + wr.size),
+                 sum(r["retries"] for r in results), hostile_res["stalled_ended"],
+                 hostile_res["garbage_answers"], time.perf_counter() - t_start)
+
+
+def _raw_ceiling(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: Path,
+                 ingest: int) -> float:
+    """MB/s of the same bytes, in messages of the same size, to a server that only receives."""
+    port_file = tmp / f"raw-port-{n}"
+    server = _spawn("raw-server", {"creds": str(creds), "port_file": str(port_file)}, tmp,
+                    f"raw-server-{n}")
+    try:
+        deadline = time.monotonic() + 60
+        while not port_file.exists():
+            if time.monotonic() > deadline:
+                raise RuntimeError("raw server did not start")
+            time.sleep(0.05)
+        target = f"127.0.0.1:{port_file.read_text().strip()}"
+        size = update.stat().st_size
+        messages = max(1, round(ingest / size))
+        senders = min(messages, 16)
+        ids = [f"load{k:04d}" for k in range(senders)]
+        per = max(1, messages // senders)
+        procs = max(1, min(args.procs, senders))
+        clients = [_spawn("raw-client", {"ids": ids[k::procs], "creds": str(creds), "target": target,
+                                         "update": str(update), "per_client": per}, tmp,
+                          f"raw-client-{n}-{k}") for k in range(procs)]
+        res = [_result(c, timeout=600) for c in clients]
+        return sum(r["bytes"] for r in res) / 1e6 / max(r["seconds"] for r in res)
+    finally:
+        server.kill()
+        server.wait()
+
+
+def junk_ids(args: argparse.Namespace) -> list[str]:
+    """The garbage peers' identities: 8 peers each, below the per-peer limit."""
+    return [f"junk{k:03d}" for k in range(max(1, -(-args.garbage // 8)))]
+
+
+def _table(points: list[Point], params: int, update_bytes: int, args: argparse.Namespace) -> str:
+    lines = ["| clients | server peak RSS (MB) | round wall (s) | updates folded/s | ingest MB/s | "
+             "raw loopback MB/s | ingest / raw | Heartbeat p50 / p99 (s) | WaitRound p50 / p99 (s) "
+             "| stalled streams ended by the server | garbage answered | retries (busy) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for p in points:
+        lines.append(f"| {p.clients} | {p.peak_rss_mb:.0f} | {p.round_s:.2f} | {p.folds_per_s:.1f} | "
+                     f"{p.ingest_mb_s:.1f} | {p.raw_mb_s:.1f} | {p.ingest_mb_s / p.raw_mb_s:.2f} | "
+                     f"{p.heartbeat_p50:.4f} / {p.heartbeat_p99:.4f} | {p.wait_p50:.4f} / "
+                     f"{p.wait_p99:.4f} | {_counts(p.stalled_ended)} | {_counts(p.garbage_answers)} | "
+                     f"{p.retries} |")
+    return "\n".join(lines)
+
+
+def _counts(c: dict[str, int]) -> str:
+    return ", ".join(f"{v} {k}" for k, v in sorted(c.items())) or "-"
+
+
+def last_line(points: list[Point]) -> str:
+    lo = min(points, key=lambda p: p.clients)
+    hi = max(points, key=lambda p: p.clients)
+    worst = max(max(p.heartbeat_p99, p.wait_p99) for p in points)
+    return (f"rss_ratio_{hi.clients}_{lo.clients}={hi.peak_rss_mb / lo.peak_rss_mb:.3f} "
+            f"ingest_vs_raw={hi.ingest_mb_s / hi.raw_mb_s:.3f} honest_p99_s={worst:.4f}")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["--worker"]:
+        return _worker(argv[1:])
+    p = argparse.ArgumentParser(prog="fml bench load", description=__doc__.split("\n\n")[0])
+    p.add_argument("--clients", type=int, nargs="+", default=[10, 100, 1000])
+    p.add_argument("--stalled", type=int, default=640, help="streams that never send a message")
+    p.add_argument("--garbage", type=int, default=640, help="peers sending junk once a second")
+    p.add_argument("--stall-identities", type=int, default=40,
+                   help=f"registered identities of the stalled/garbage peers ({PER_IDENTITY} "
+                        "stalled streams each)")
+    p.add_argument("--procs", type=int, default=3, help="processes for the honest clients")
+    p.add_argument("--probe-clients", type=int, default=10, help="clients (of the N) that time "
+                   "their calls, in a process of their own")
+    p.add_argument("--env", default="Hopper-v5")
+    p.add_argument("--out", default="runs/load", help="results.json goes here")
+    p.add_argument("--docs", default="", help="write the Markdown table to this file")
+    p.add_argument("--server-log-level", default="warning")
+    p.add_argument("--keep", action="store_true", help="keep the logs and run dirs in OUT/work")
+    args = p.parse_args(argv)
+    if args.stalled > args.stall_identities * PER_IDENTITY:
+        p.error(f"--stalled {args.stalled} needs at least {-(-args.stalled // PER_IDENTITY)} "
+                "--stall-identities")
+    from fmlirl.bench.provenance import git_state
+    from fmlirl.common.credentials import init_deployment
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="fml-load-") as t:
+        tmp = Path(t)
+        if args.keep:
+            tmp = out / "work"
+            tmp.mkdir(exist_ok=True)
+        t0 = time.perf_counter()
+        ids = [f"load{k:04d}" for k in range(max(args.clients))]
+        stall = [f"stall{k:03d}" for k in range(args.stall_identities)]
+        init_deployment(tmp / "creds", ids + stall + junk_ids(args), ["localhost", "127.0.0.1"])
+        print(f"credentials for {len(ids) + len(stall)} clients: {time.perf_counter() - t0:.1f} s",
+              flush=True)
+        update, space, params = _update_bytes(args.env, tmp)
+        print(f"update: {params:,} parameters, {update.stat().st_size:,} bytes", flush=True)
+        points = []
+        for n in args.clients:
+            pt = run_point(n, args, tmp / "creds", tmp, update, space)
+            points.append(pt)
+            print(json.dumps(pt.__dict__), flush=True)
+        table = _table(points, params, update.stat().st_size, args)
+    state = git_state()
+    result = {"command": "fml bench load " + " ".join(argv), "commit": state, "env": args.env,
+              "parameters": params, "points": [pt.__dict__ for pt in points],
+              "last_line": last_line(points)}
+    (out / "results.json").write_text(json.dumps(result, indent=1) + "\n")
+    print(table)
+    if args.docs:
+        Path(args.docs).write_text(table + "\n")
+    print(last_line(points))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
