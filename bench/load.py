@@ -50,7 +50,6 @@ MEASURE_S = 0.25
 """How often the measuring clients probe (the others heartbeat every PROBE_S)."""
 RAMP_S = 10.0
 """Seconds over which a thousand clients start."""
-PROFILE: list[str] = []  # DEBUG
 
 
 # ---------------------------------------------------------------------------------------------
@@ -393,7 +392,7 @@ def run_point(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: 
     stop = tmp / f"stop-{n}"
     server_log = open(tmp / f"server-{n}.log", "w")  # noqa: SIM115
     server = subprocess.Popen(
-        [*PROFILE, sys.executable, "-m", "fmlirl.server.main", "--credentials-dir", str(creds / "server"),
+        [sys.executable, "-m", "fmlirl.server.main", "--credentials-dir", str(creds / "server"),
          "--preset", "paper", "--env", args.env, "--rounds", "1", "--local-steps", "1",
          "--min-clients", str(n), "--run-dir", str(run_dir), "--port", "0",
          "--round-deadline-s", "900", "--final-grace-s", "300", "--heartbeat-interval-s", "10",
