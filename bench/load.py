@@ -431,9 +431,18 @@ def run_point(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: 
                                     "chunk_size": 1 << 20, "measure": measure, "space": space},
                          tmp, f"honest-{n}-{k}")
                   for k, (part, measure) in enumerate(parts)]
-        results = []
-        for proc in honest:
-            results.append(_result(proc, timeout=1800))
+        # A client process that fails ends the point at once (the others would wait for a round
+        # that can no longer close).
+        deadline = time.monotonic() + 1800
+        while any(p.poll() is None for p in honest):
+            failed = [k for k, p in enumerate(honest) if p.poll() not in (None, 0)]
+            if failed or time.monotonic() > deadline:
+                for p in honest:
+                    p.kill()
+                err = (tmp / f"honest-{n}-{failed[0]}.err").read_text()[-1500:] if failed else ""
+                raise RuntimeError(f"{n} clients: client process {failed or 'timeout'} failed: {err}")
+            time.sleep(0.2)
+        results = [_result(proc, timeout=60) for proc in honest]
         (tmp / f"honest-{n}.results.json").write_text(json.dumps(results))
         stop.write_text("stop")  # while the server still lingers: count what it answered
         hostile_res = _result(hostile, timeout=120)
