@@ -48,6 +48,8 @@ PER_IDENTITY = 16
 PROBE_S = 2.0
 MEASURE_S = 0.25
 """How often the measuring clients probe (the others heartbeat every PROBE_S)."""
+SENDING = 48
+"""Model transfers (uploads, fetches of the aggregate) in flight per client process."""
 RAMP_S = 10.0
 """Seconds over which a thousand clients start."""
 
@@ -129,11 +131,12 @@ async def _honest(cid: str, index: int, creds_dir: Path, target: str, chunks: li
                 last = chunk.index == chunk.total - 1
                 while True:
                     try:
-                        await stub.PushUpdate(pb.UpdateChunk(
-                            session_id=sid, round=1, nonce=nonce, chunk=chunk,
-                            metrics={"irl/reward_gap": 0.0} if last else {},
-                            num_local_steps=1 if last else 0),
-                            metadata=md, timeout=120)
+                        async with out["sending"]:
+                            await stub.PushUpdate(pb.UpdateChunk(
+                                session_id=sid, round=1, nonce=nonce, chunk=chunk,
+                                metrics={"irl/reward_gap": 0.0} if last else {},
+                                num_local_steps=1 if last else 0),
+                                metadata=md, timeout=120)
                         break
                     except grpc.RpcError as e:  # RESOURCE_EXHAUSTED: the server asks us to retry
                         if e.code() != grpc.StatusCode.RESOURCE_EXHAUSTED:
@@ -141,19 +144,20 @@ async def _honest(cid: str, index: int, creds_dir: Path, target: str, chunks: li
                         out["retries"] += 1
                         await asyncio.sleep(0.2 + random.random() * 0.3)
             pushed.set()
-            got = bytearray()
+            got = 0
             index = 0
-            while True:  # the aggregate: the run's final state, chunk by chunk
-                rc = await stub.WaitRound(pb.WaitRoundRequest(
-                    session_id=sid, round=2, chunk_index=index, wait_timeout_ms=5000),
-                    metadata=md, timeout=60)
+            while True:  # the aggregate: the run's final state, chunk by chunk (counted, dropped)
+                async with out["sending"]:
+                    rc = await stub.WaitRound(pb.WaitRoundRequest(
+                        session_id=sid, round=2, chunk_index=index, wait_timeout_ms=5000),
+                        metadata=md, timeout=60)
                 if not rc.ready:
                     continue
-                got += rc.chunk.data
+                got += len(rc.chunk.data)
                 index += 1
                 if index >= rc.chunk.total:
                     break
-            out["aggregate_bytes"] = len(got)
+            out["aggregate_bytes"] = got
             await stub.Heartbeat(pb.HeartbeatRequest(
                 session_id=sid, round=2, eval_round=1,
                 metrics={"eval/true_return": 0.0, "final/random_return": 0.0}), metadata=md,
@@ -175,7 +179,11 @@ async def _honest_proc(ids: list[str], indices: list[int], n: int, creds_dir: Pa
 
     chunks = chunk_payload(update_path.read_bytes(), chunk_size)  # the same update for all
     lat: dict[str, list[float]] = {"heartbeat": [], "wait_round": []}
-    outs = [{"space": space, "retries": 0, "n": n} for _ in ids]
+    # A site has one transfer in flight; a process that plays hundreds of sites lets SENDING of
+    # theirs upload or fetch the model at once (with all of them at once, calls of this
+    # process end CANCELLED under gRPC's own memory pressure).
+    sending = asyncio.Semaphore(SENDING)
+    outs = [{"space": space, "retries": 0, "n": n, "sending": sending} for _ in ids]
     t0 = time.perf_counter()
     await asyncio.gather(*[_honest(cid, i, creds_dir, target, chunks, measure, lat, o)
                            for cid, i, o in zip(ids, indices, outs, strict=True)])
