@@ -14,8 +14,10 @@ streams that never send a message (valid certificates and tokens, 16 per identit
 * the server's peak RSS (VmHWM of its process);
 * the round's wall time (the server's ``round_seconds``: open to close), updates folded per
   second and MB/s ingested (the round's ``bytes_in``);
-* the honest clients' p50/p99 latency of Heartbeat (every 2 s per client) and of WaitRound
-  probes (a poll that the server answers at once, every 2 s per client until it has pushed);
+* the honest clients' p50/p99 latency of Heartbeat and of WaitRound probes (a poll that the
+  server answers at once), timed by 10 clients (``--probe-clients``) in a process of their own
+  every 0.25 s (until they have pushed, for the probe); every client heartbeats at the
+  interval the server asks for (10 s), as fml-client does;
 * in the same run, the ceiling: the same bytes in messages of the same size pushed over
   loopback gRPC with the same TLS to a server that only receives them.
 
@@ -45,9 +47,8 @@ import numpy as np
 SERVICE = "fmlirl.v1.Federation"
 PER_IDENTITY = 16
 """Stalled streams per registered identity (the server's default max_calls_per_peer)."""
-PROBE_S = 2.0
 MEASURE_S = 0.25
-"""How often the measuring clients probe (the others heartbeat every PROBE_S)."""
+"""How often the measuring clients probe (the others heartbeat at the server's interval)."""
 SENDING = 48
 """Model transfers (uploads, fetches of the aggregate) in flight per client process."""
 RAMP_S = 10.0
@@ -75,7 +76,8 @@ def _md(creds_dir: Path, cid: str) -> tuple[tuple[str, str], ...]:
 async def _honest(cid: str, index: int, creds_dir: Path, target: str, chunks: list[Any],
                   measure: bool, lat: dict[str, list[float]], out: dict[str, Any]) -> None:
     """One client: join, wait for the round, push, fetch the aggregate, report, leave; it
-    heartbeats every PROBE_S, and with ``measure`` times its heartbeats and WaitRound probes."""
+    heartbeats at the interval the server asks for (as fml-client does), and with ``measure``
+    times a heartbeat and a WaitRound probe every MEASURE_S instead."""
     import grpc
 
     from fmlirl.common.wire import PROTOCOL_VERSION
@@ -112,7 +114,7 @@ async def _honest(cid: str, index: int, creds_dir: Path, target: str, chunks: li
                                                              wait_timeout_ms=0),
                                          metadata=md, timeout=60)
                     lat["wait_round"].append(time.perf_counter() - t0)
-                every = MEASURE_S if measure else PROBE_S
+                every = MEASURE_S if measure else reply.heartbeat_interval_s
                 await asyncio.sleep(rng.random() * every if first else every)
                 first = False
 
