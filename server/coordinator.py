@@ -177,8 +177,8 @@ class Coordinator:
                                f"is {sp.env_id} {(sp.kind, sp.obs_dim, sp.act_dim)}")
         with self.cond:
             entry = self.state.roster.get(client_id)
-            taken = {e.index: e.client_id for e in self.state.roster.values()}
             if entry is None:
+                taken = {e.index: e.client_id for e in self.state.roster.values()}
                 if requested_index is not None and requested_index in taken:
                     raise RefusedError(Code.FAILED_PRECONDITION, f"index {requested_index} belongs to "
                                   f"client {taken[requested_index]!r}")
