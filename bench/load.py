@@ -47,6 +47,7 @@ import numpy as np
 SERVICE = "fmlirl.v1.Federation"
 PER_IDENTITY = 16
 """Stalled streams per registered identity (the server's default max_calls_per_peer)."""
+CANCELLED_AT_ONCE_S = 0.5
 MEASURE_S = 0.25
 """How often the measuring clients probe (the others heartbeat at the server's interval)."""
 SENDING = 48
@@ -73,6 +74,37 @@ def _md(creds_dir: Path, cid: str) -> tuple[tuple[str, str], ...]:
     return (("authorization", "Bearer " + (creds_dir / cid / "token").read_text().strip()),)
 
 
+class AtOnceRetry:
+    """A stub whose calls are made again when they end CANCELLED at once (within
+    CANCELLED_AT_ONCE_S, which this client never does itself); counted in out["cancelled"].
+
+    At 1,000 clients beside the attackers, calls of the crowded client processes sometimes end
+    CANCELLED within milliseconds of starting, before the server has read their message (cause
+    not found: docs/load.md); made again, they go through."""
+
+    def __init__(self, stub: Any, out: dict[str, Any]) -> None:
+        self._stub, self._out = stub, out
+
+    def __getattr__(self, name: str) -> Any:
+        import grpc
+
+        method = getattr(self._stub, name)
+
+        async def call(*args: Any, **kwargs: Any) -> Any:
+            for _ in range(20):
+                t0 = time.perf_counter()
+                try:
+                    return await method(*args, **kwargs)
+                except grpc.RpcError as e:
+                    if (e.code() != grpc.StatusCode.CANCELLED
+                            or time.perf_counter() - t0 > CANCELLED_AT_ONCE_S):
+                        raise
+                    self._out["cancelled"] += 1
+                    await asyncio.sleep(0.05)
+            return await method(*args, **kwargs)
+        return call
+
+
 async def _honest(cid: str, index: int, creds_dir: Path, target: str, chunks: list[Any],
                   measure: bool, lat: dict[str, list[float]], out: dict[str, Any]) -> None:
     """One client: join, wait for the round, push, fetch the aggregate, report, leave; it
@@ -85,7 +117,7 @@ async def _honest(cid: str, index: int, creds_dir: Path, target: str, chunks: li
     from fmlirl.proto.v1 import federation_pb2_grpc as pb_grpc
 
     async with _channel(creds_dir, cid, target) as ch:
-        stub = pb_grpc.FederationStub(ch)
+        stub = AtOnceRetry(pb_grpc.FederationStub(ch), out)
         md = _md(creds_dir, cid)
         sp = out["space"]
         # Clients start over RAMP_S per thousand, as a fleet would; a connection that the
@@ -185,11 +217,13 @@ async def _honest_proc(ids: list[str], indices: list[int], n: int, creds_dir: Pa
     # theirs upload or fetch the model at once (with all of them at once, calls of this
     # process end CANCELLED under gRPC's own memory pressure).
     sending = asyncio.Semaphore(SENDING)
-    outs = [{"space": space, "retries": 0, "n": n, "sending": sending} for _ in ids]
+    outs = [{"space": space, "retries": 0, "cancelled": 0, "n": n, "sending": sending}
+            for _ in ids]
     t0 = time.perf_counter()
     await asyncio.gather(*[_honest(cid, i, creds_dir, target, chunks, measure, lat, o)
                            for cid, i, o in zip(ids, indices, outs, strict=True)])
     return {"latency": lat, "retries": sum(o["retries"] for o in outs),
+            "cancelled_at_once": sum(o["cancelled"] for o in outs),
             "aggregate_bytes": sorted({o["aggregate_bytes"] for o in outs}),
             "seconds": time.perf_counter() - t0}
 
@@ -340,6 +374,7 @@ class Point:
     wait_p99: float
     probes: int
     retries: int
+    cancelled_at_once: int
     stalled_ended: dict[str, int]
     garbage_answers: dict[str, int]
     wall_s: float
@@ -475,7 +510,8 @@ def run_point(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: 
                  float(np.percentile(hb, 50)), float(np.percentile(hb, 99)),
                  float(np.percentile(wr, 50)) if wr.size else float("nan"),
                  float(np.percentile(wr, 99)) if wr.size else float("nan"), int(hb.size + wr.size),
-                 sum(r["retries"] for r in results), hostile_res["stalled_ended"],
+                 sum(r["retries"] for r in results),
+                 sum(r["cancelled_at_once"] for r in results), hostile_res["stalled_ended"],
                  hostile_res["garbage_answers"], time.perf_counter() - t_start)
 
 
@@ -516,14 +552,15 @@ def junk_ids(args: argparse.Namespace) -> list[str]:
 def _table(points: list[Point], params: int, update_bytes: int, args: argparse.Namespace) -> str:
     lines = ["| clients | server peak RSS (MB) | round wall (s) | updates folded/s | ingest MB/s | "
              "raw loopback MB/s | ingest / raw | Heartbeat p50 / p99 (s) | WaitRound p50 / p99 (s) "
-             "| stalled streams ended by the server | garbage answered | retries (busy) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| stalled streams ended by the server | garbage answered | retries (busy) | "
+             "calls CANCELLED at once, made again |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for p in points:
         lines.append(f"| {p.clients} | {p.peak_rss_mb:.0f} | {p.round_s:.2f} | {p.folds_per_s:.1f} | "
                      f"{p.ingest_mb_s:.1f} | {p.raw_mb_s:.1f} | {p.ingest_mb_s / p.raw_mb_s:.2f} | "
                      f"{p.heartbeat_p50:.4f} / {p.heartbeat_p99:.4f} | {p.wait_p50:.4f} / "
                      f"{p.wait_p99:.4f} | {_counts(p.stalled_ended)} | {_counts(p.garbage_answers)} | "
-                     f"{p.retries} |")
+                     f"{p.retries} | {p.cancelled_at_once} |")
     return "\n".join(lines)
 
 
