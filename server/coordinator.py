@@ -397,28 +397,24 @@ class Coordinator:
         return None
 
     # -- serving the global state ---------------------------------------------------------
-    def wait_round(self, session_id: str, round_: int, chunk_index: int, timeout_s: float) -> RoundView:
-        """Long-poll for round ``round_`` (or a later one) and serve one chunk of its state."""
-        end = self.clock() + timeout_s
+    def round_view(self, session_id: str, round_: int, chunk_index: int) -> RoundView:
+        """One chunk of the state of round ``round_`` (or a later one), or, while it has not
+        opened, a view that is not ready (reason :data:`NOT_OPEN`); never waits (the servicer's
+        long poll waits for :attr:`listeners`)."""
         with self.cond:
             s = self._session(session_id)
-            while True:
-                if self.training_done:
-                    if self._final_chunks is None:
-                        self._final_chunks = chunk_payload(serialize_groups(self.global_groups),
-                                                           self.settings.chunk_size)
-                    chunks = self._final_chunks
-                    r, finished, selected = self.settings.rounds + 1, True, False
-                    break
+            if self.training_done:
+                if self._final_chunks is None:
+                    self._final_chunks = chunk_payload(serialize_groups(self.global_groups),
+                                                       self.settings.chunk_size)
+                chunks = self._final_chunks
+                r, finished, selected = self.settings.rounds + 1, True, False
+            else:
                 rnd = self.round
-                if rnd is not None and rnd.number >= round_:
-                    chunks, r, finished = rnd.chunks, rnd.number, False
-                    selected = s.index in rnd.selected
-                    break
-                left = end - self.clock()
-                if left <= 0:
+                if rnd is None or rnd.number < round_:
                     return RoundView(False, round_, reason=NOT_OPEN)
-                self.cond.wait(min(left, 0.5))
+                chunks, r, finished = rnd.chunks, rnd.number, False
+                selected = s.index in rnd.selected
             if chunk_index > 0 and r != round_:
                 return RoundView(False, r, finished, reason=f"round {round_} is over; fetch "
                                  f"round {r} from chunk 0")

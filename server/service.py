@@ -73,11 +73,11 @@ class GateError(Exception):
 class Limits:
     """What one peer and the whole server may hold (from :class:`ServerSettings`)."""
 
-    calls_per_peer: int = 16
-    streams_per_connection: int = 32
-    first_message_s: float = 10.0
-    payload_sends: int = 16
-    upload_slots: int = 16
+    calls_per_peer: int
+    streams_per_connection: int
+    first_message_s: float
+    payload_sends: int
+    upload_slots: int
 
     @classmethod
     def of(cls, s: ServerSettings) -> Limits:
@@ -162,7 +162,7 @@ class FederationService:
         async def call(request_iterator: Any, context: grpc.aio.ServicerContext) -> None:
             identity: str | None = None
             peer = context.peer()
-            entered = False
+            key: str | None = None  # whose open calls this one counts against, once entered
             try:
                 if self.auth is not None:
                     try:
@@ -170,9 +170,9 @@ class FederationService:
                     except AuthError as e:
                         raise GateError(e.code, str(e)) from None
                 # Without authentication the peer is the connection (address and port).
-                key = identity if identity is not None else peer
-                self.peers.enter(key)
-                entered = True
+                who = identity if identity is not None else peer
+                self.peers.enter(who)
+                key = who
                 if method == "PushUpdate":
                     # An upload is read only once it has one of the upload slots, one per peer: at
                     # most upload_slots chunks are held and folded at once, each folded before
@@ -199,8 +199,8 @@ class FederationService:
                             peer=bounded(peer, 128), identity=identity)
                 await context.abort(e.code, reason)
             finally:
-                if entered:
-                    self.peers.leave(identity if identity is not None else peer)
+                if key is not None:
+                    self.peers.leave(key)
         return call
 
     async def _read(self, context: grpc.aio.ServicerContext, method: str) -> bytes:
@@ -264,7 +264,7 @@ class FederationService:
         end = self.loop.time() + max(0.0, min(r.wait_timeout_ms / 1000.0, MAX_WAIT_S))
         while True:
             changed = self.changes.event  # taken before looking, so no change is missed
-            v = self._run(lambda: self.c.wait_round(r.session_id, r.round, r.chunk_index, 0.0))
+            v = self._run(lambda: self.c.round_view(r.session_id, r.round, r.chunk_index))
             left = end - self.loop.time()
             if v.ready or v.reason != NOT_OPEN or left <= 0:
                 break
