@@ -59,19 +59,17 @@ RAMP_S = 10.0
 # ---------------------------------------------------------------------------------------------
 # The client side (runs in the worker processes).
 
-def _channel(creds_dir: Path, cid: str, target: str) -> Any:
+def _dial(creds_dir: Path, cid: str, target: str) -> tuple[Any, tuple[tuple[str, str], ...]]:
+    """A mutual-TLS asyncio channel with client ``cid``'s credentials, as fml-client dials, and
+    its bearer-token metadata."""
     import grpc
 
+    from fmlirl.client.security import resolve_client_security
     from fmlirl.common.grpc_options import client_channel_options
 
-    d = creds_dir / cid
-    creds = grpc.ssl_channel_credentials((d / "ca.pem").read_bytes(), (d / "client.key").read_bytes(),
-                                         (d / "client.pem").read_bytes())
-    return grpc.aio.secure_channel(target, creds, client_channel_options())
-
-
-def _md(creds_dir: Path, cid: str) -> tuple[tuple[str, str], ...]:
-    return (("authorization", "Bearer " + (creds_dir / cid / "token").read_text().strip()),)
+    sec = resolve_client_security(False, str(creds_dir / cid))
+    return (grpc.aio.secure_channel(target, sec.channel_credentials(), client_channel_options()),
+            sec.metadata())
 
 
 class AtOnceRetry:
@@ -116,9 +114,9 @@ async def _honest(cid: str, index: int, creds_dir: Path, target: str, chunks: li
     from fmlirl.proto.v1 import federation_pb2 as pb
     from fmlirl.proto.v1 import federation_pb2_grpc as pb_grpc
 
-    async with _channel(creds_dir, cid, target) as ch:
+    channel, md = _dial(creds_dir, cid, target)
+    async with channel as ch:
         stub = AtOnceRetry(pb_grpc.FederationStub(ch), out)
-        md = _md(creds_dir, cid)
         sp = out["space"]
         # Clients start over RAMP_S per thousand, as a fleet would; a connection that the
         # server's backlog refuses is dialled again (wait_for_ready), as fml-client does.
@@ -236,9 +234,8 @@ async def _hostile_proc(stall_ids: list[str], junk_ids: list[str], n_stalled: in
 
     ended: dict[str, int] = {}
     answers: dict[str, int] = {}
-    channels = [(_channel(creds_dir, cid, target), _md(creds_dir, cid))
+    channels = [_dial(creds_dir, cid, target)
                 for cid in stall_ids[: -(-n_stalled // PER_IDENTITY)]]
-    held: list[int] = []
 
     async def stall(k: int) -> None:
         ch, md = channels[k // PER_IDENTITY]
@@ -260,9 +257,9 @@ async def _hostile_proc(stall_ids: list[str], junk_ids: list[str], n_stalled: in
 
     async def garbage(k: int) -> None:
         cid = junk_ids[k % len(junk_ids)]
-        async with _channel(creds_dir, cid, target) as ch:
+        channel, md = _dial(creds_dir, cid, target)
+        async with channel as ch:
             raw = ch.unary_unary(f"/{SERVICE}/PushUpdate")
-            md = _md(creds_dir, cid)
             await asyncio.sleep(rng.random())
             while not stop_file.exists():
                 try:
@@ -282,7 +279,7 @@ async def _hostile_proc(stall_ids: list[str], junk_ids: list[str], n_stalled: in
     await asyncio.gather(*tasks, return_exceptions=True)
     for ch, _ in channels:
         await ch.close()
-    return {"stalled_ended": ended, "garbage_answers": answers, "held": held}
+    return {"stalled_ended": ended, "garbage_answers": answers}
 
 
 async def _raw_server(creds_dir: Path, port_file: Path) -> None:
@@ -290,22 +287,19 @@ async def _raw_server(creds_dir: Path, port_file: Path) -> None:
     import grpc
 
     from fmlirl.common.grpc_options import channel_options
+    from fmlirl.server.auth import resolve_security
+    from fmlirl.server.settings import ServerSettings
 
     d = creds_dir / "server"
-    received = [0]
 
     async def take(request: bytes, context: Any) -> bytes:
-        received[0] += len(request)
         return b""
 
     server = grpc.aio.server(options=channel_options())
     server.add_generic_rpc_handlers([grpc.method_handlers_generic_handler(
         "raw.Sink", {"Take": grpc.unary_unary_rpc_method_handler(take)})])
-    creds = grpc.ssl_server_credentials([((d / "server.key").read_bytes(),
-                                          (d / "server.pem").read_bytes())],
-                                        root_certificates=(d / "ca.pem").read_bytes(),
-                                        require_client_auth=True)
-    port = server.add_secure_port("127.0.0.1:0", creds)
+    creds = resolve_security(ServerSettings.model_validate({"credentials_dir": str(d)}))
+    port = server.add_secure_port("127.0.0.1:0", creds.server_credentials())
     await server.start()
     port_file.write_text(str(port))
     await server.wait_for_termination()
@@ -315,7 +309,7 @@ async def _raw_client(ids: list[str], creds_dir: Path, target: str, update_path:
                       per_client: int) -> dict[str, Any]:
     update = update_path.read_bytes()
 
-    channels = [_channel(creds_dir, cid, target) for cid in ids]
+    channels = [_dial(creds_dir, cid, target)[0] for cid in ids]
     takes = [ch.unary_unary("/raw.Sink/Take") for ch in channels]
     await asyncio.gather(*[take(b"", timeout=60) for take in takes])  # connected before timing
 
@@ -549,7 +543,7 @@ def junk_ids(args: argparse.Namespace) -> list[str]:
     return [f"junk{k:03d}" for k in range(max(1, -(-args.garbage // 8)))]
 
 
-def _table(points: list[Point], params: int, update_bytes: int, args: argparse.Namespace) -> str:
+def _table(points: list[Point]) -> str:
     lines = ["| clients | server peak RSS (MB) | round wall (s) | updates folded/s | ingest MB/s | "
              "raw loopback MB/s | ingest / raw | Heartbeat p50 / p99 (s) | WaitRound p50 / p99 (s) "
              "| stalled streams ended by the server | garbage answered | retries (busy) | "
@@ -622,7 +616,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             pt = run_point(n, args, tmp / "creds", tmp, update, space)
             points.append(pt)
             print(json.dumps(pt.__dict__), flush=True)
-        table = _table(points, params, update.stat().st_size, args)
+        table = _table(points)
     state = git_state()
     result = {"command": "fml bench load " + " ".join(argv), "commit": state, "env": args.env,
               "parameters": params, "points": [pt.__dict__ for pt in points],
