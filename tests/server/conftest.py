@@ -56,14 +56,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import grpc
 import pytest
 
+from fmlirl.client.security import ClientSecurity, resolve_client_security
 from fmlirl.common.aggregation import Groups
 from fmlirl.common.shards import load_shard
-from fmlirl.common.wire import chunk_groups
+from fmlirl.common.wire import PROTOCOL_VERSION, chunk_groups
 from fmlirl.irl.config import LearnerConfig
 from fmlirl.irl.learner import make_learner, space_spec
 from fmlirl.irl.mdp import GRIDWORLD_ID
+from fmlirl.proto.v1 import federation_pb2 as pb
 from fmlirl.server.checkpoint import RunState, read_state
 from fmlirl.server.coordinator import Coordinator
 from fmlirl.server.rounds import PushResult
@@ -109,6 +112,48 @@ class Grid:
 @pytest.fixture(scope="session")
 def grid(bundled: Callable[[str], list[Path]]) -> Grid:
     return Grid(bundled(GRIDWORLD_ID)[0])
+
+
+# ---------------------------------------------------------------------------------------------
+# Calls to a live server (test_security.py, test_hostile.py).
+
+def join_req(cid: str, **fields: Any) -> pb.JoinRequest:
+    """A gridworld Join of client ``cid`` with 3 demonstrations; ``fields`` override."""
+    space = space_spec(GRIDWORLD_ID)
+    return pb.JoinRequest(**{"client_id": cid, "protocol_version": PROTOCOL_VERSION,
+                             "shard_size": 3, "env_id": GRIDWORLD_ID,
+                             "space": pb.SpaceSpec(kind=space.kind, obs_dim=space.obs_dim,
+                                                   act_dim=space.act_dim), **fields})
+
+
+def code_of(fn: Callable[[], Any]) -> tuple[grpc.StatusCode, str]:
+    """The status code and details of the call ``fn`` makes, which must fail."""
+    with pytest.raises(grpc.RpcError) as e:
+        fn()
+    return e.value.code(), e.value.details() or ""  # type: ignore[attr-defined]
+
+
+def client_sec(creds: Path, cid: str, **over: Any) -> ClientSecurity:
+    """Client ``cid``'s credentials from a deployment made by init_deployment; ``over`` replaces
+    fields (a wrong token, no token...)."""
+    sec = resolve_client_security(False, str(creds / cid))
+    return ClientSecurity(**{**sec.__dict__, **over})
+
+
+class Recorder:
+    """Stands in for the servicer's structlog logger and keeps what it was told."""
+
+    def __init__(self) -> None:
+        self.events: list[tuple[str, dict[str, Any]]] = []
+
+    def warning(self, event: str, **kw: Any) -> None:
+        self.events.append((event, kw))
+
+    info = debug = error = warning
+
+    def refused(self) -> list[dict[str, Any]]:
+        """The fields of every "refused" line."""
+        return [kw for ev, kw in self.events if ev == "refused"]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -21,12 +21,12 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from fmlirl.client.security import ClientSecurity, resolve_client_security
+from fmlirl.client.security import ClientSecurity
 from fmlirl.client.session import Session, run_client
 from fmlirl.common.credentials import init_deployment
 from fmlirl.common.grpc_options import channel_options
 from fmlirl.common.shards import load_shard
-from fmlirl.common.wire import PROTOCOL_VERSION, chunk_payload, serialize_groups
+from fmlirl.common.wire import chunk_payload, serialize_groups
 from fmlirl.irl.learner import space_spec
 from fmlirl.irl.mdp import GRIDWORLD_ID as GRID
 from fmlirl.proto.v1 import federation_pb2 as pb
@@ -36,7 +36,7 @@ from fmlirl.server.auth import resolve_security
 from fmlirl.server.coordinator import Coordinator
 from fmlirl.server.service import MAX_DETAIL, SERVICE_NAME, start_server
 from fmlirl.server.settings import ServerSettings
-from tests.server.conftest import Grid
+from tests.server.conftest import Grid, Recorder, client_sec, code_of, join_req
 
 SPACE = space_spec(GRID)
 HONEST = ["client0", "client1", "client2"]
@@ -50,21 +50,6 @@ def creds(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("creds")
     init_deployment(out, [*HONEST, *STALLERS], ["localhost", "127.0.0.1"])
     return out
-
-
-class Recorder:
-    """Stands in for the servicer's logger; keeps every line."""
-
-    def __init__(self) -> None:
-        self.lines: list[tuple[str, dict[str, Any]]] = []
-
-    def warning(self, event: str, **kw: Any) -> None:
-        self.lines.append((event, kw))
-
-    info = debug = error = warning
-
-    def refused(self) -> list[dict[str, Any]]:
-        return [kw for ev, kw in self.lines if ev == "refused"]
 
 
 class Live:
@@ -81,8 +66,7 @@ class Live:
         self.target = f"127.0.0.1:{self.port}"
 
     def sec(self, cid: str, **over: Any) -> ClientSecurity:
-        sec = resolve_client_security(False, str(self.creds / cid))
-        return ClientSecurity(**{**sec.__dict__, **over})
+        return client_sec(self.creds, cid, **over)
 
     def channel(self, cid: str, **over: Any) -> grpc.Channel:
         creds = self.sec(cid, **over).channel_credentials()
@@ -105,21 +89,6 @@ def live(tmp_path: Path, creds: Path, monkeypatch: pytest.MonkeyPatch) -> Iterat
         yield srv, rec
     finally:
         srv.close()
-
-
-def join_req(cid: str, **kw: Any) -> pb.JoinRequest:
-    fields: dict[str, Any] = {"client_id": cid, "protocol_version": PROTOCOL_VERSION, "shard_size": 3,
-                              "env_id": GRID, "space": pb.SpaceSpec(kind=SPACE.kind,
-                                                                    obs_dim=SPACE.obs_dim,
-                                                                    act_dim=SPACE.act_dim)}
-    fields.update(kw)
-    return pb.JoinRequest(**fields)
-
-
-def status_of(fn: Callable[[], Any]) -> tuple[grpc.StatusCode, str]:
-    with pytest.raises(grpc.RpcError) as e:
-        fn()
-    return e.value.code(), e.value.details() or ""  # type: ignore[attr-defined]
 
 
 def strict_json(text: str) -> Any:
@@ -166,7 +135,7 @@ def test_refusals_stay_bounded_whatever_a_peer_sends(live: tuple[Live, Recorder]
             chunk=chunk_payload(b"abc")[0]), timeout=10, metadata=md), Code.INVALID_ARGUMENT),
     ]
     for what, call, want in cases:
-        code, details = status_of(call)
+        code, details = code_of(call)
         assert code == want, (what, code, details[:200])
         assert len(details) <= MAX_DETAIL, what
     logged = rec.refused()
@@ -222,17 +191,17 @@ def test_the_floats_peers_send_are_the_checked_ones() -> None:
 def test_non_finite_numbers_refused(live: tuple[Live, Recorder], bad: float) -> None:
     srv, rec = live
     stub, md = srv.stub("client0")
-    code, details = status_of(lambda: stub.Join(join_req("client0", expert_return=bad), timeout=10,
+    code, details = code_of(lambda: stub.Join(join_req("client0", expert_return=bad), timeout=10,
                                                 metadata=md))
     assert code == Code.INVALID_ARGUMENT and "expert_return" in details
     assert not srv.c.state.roster
     sid = stub.Join(join_req("client0", expert_return=123.5), timeout=10, metadata=md).session_id
-    code, _ = status_of(lambda: stub.Heartbeat(pb.HeartbeatRequest(session_id=sid,
+    code, _ = code_of(lambda: stub.Heartbeat(pb.HeartbeatRequest(session_id=sid,
                                                                    metrics={"eval/x": bad}),
                                                timeout=10, metadata=md))
     assert code == Code.INVALID_ARGUMENT
     srv.c.open_round()
-    code, _ = status_of(lambda: stub.PushUpdate(pb.UpdateChunk(
+    code, _ = code_of(lambda: stub.PushUpdate(pb.UpdateChunk(
         session_id=sid, round=1, nonce="n", num_local_steps=1, metrics={"irl/x": bad},
         chunk=chunk_payload(b"abc")[0]), timeout=10, metadata=md))
     assert code == Code.INVALID_ARGUMENT
@@ -263,12 +232,12 @@ def test_announced_chunk_size_is_enforced(tmp_path: Path, creds: Path, grid: Gri
         assert len(payload) > 2 * 1024
         for size in (1025, 2048, 1 << 20):
             (first, *_) = chunk_payload(payload, size)
-            code, details = status_of(lambda first=first, size=size: push(first, f"big{size}"))
+            code, details = code_of(lambda first=first, size=size: push(first, f"big{size}"))
             assert code == Code.INVALID_ARGUMENT and "1024" in details, (size, details)
         # A declared size beyond what the run's groups can serialize to: refused before buffering.
         huge = pb.PayloadChunk(index=0, total=1 << 16, total_size=1 << 28, sha256=b"\0" * 32,
                                data=b"x" * 1024)
-        code, details = status_of(lambda: push(huge, "huge"))
+        code, details = code_of(lambda: push(huge, "huge"))
         assert code == Code.INVALID_ARGUMENT and "exceeds the limit" in details
         assert srv.c.round is not None and not srv.c.round.uploads
         last = None

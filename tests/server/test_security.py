@@ -33,7 +33,6 @@ from fmlirl.common.credentials import (
     revoke_client,
 )
 from fmlirl.common.grpc_options import channel_options
-from fmlirl.common.wire import PROTOCOL_VERSION
 from fmlirl.irl.learner import space_spec
 from fmlirl.irl.mdp import GRIDWORLD_ID as GRID
 from fmlirl.proto.v1 import federation_pb2 as pb
@@ -42,6 +41,7 @@ from fmlirl.server.auth import ServerSecurity, resolve_security
 from fmlirl.server.coordinator import Coordinator
 from fmlirl.server.service import start_server
 from fmlirl.server.settings import ServerSettings
+from tests.server.conftest import Recorder, client_sec, code_of, join_req
 
 SPACE = space_spec(GRID)
 CLIENTS = ["client0", "client1", "client2"]
@@ -233,33 +233,6 @@ def mtls(tmp_path: Path, creds: Path) -> Iterator[Served]:
         srv.server.stop(grace=None).wait(10)
 
 
-def join_req(cid: str) -> pb.JoinRequest:
-    return pb.JoinRequest(client_id=cid, protocol_version=PROTOCOL_VERSION, shard_size=3, env_id=GRID,
-                          space=pb.SpaceSpec(kind=SPACE.kind, obs_dim=SPACE.obs_dim,
-                                             act_dim=SPACE.act_dim))
-
-
-def code_of(fn: Callable[[], Any]) -> tuple[grpc.StatusCode, str]:
-    with pytest.raises(grpc.RpcError) as e:
-        fn()
-    return e.value.code(), e.value.details() or ""  # type: ignore[attr-defined]
-
-
-def client_sec(creds: Path, cid: str, **over: Any) -> ClientSecurity:
-    sec = resolve_client_security(False, str(creds / cid))
-    return ClientSecurity(**{**sec.__dict__, **over})
-
-
-class Recorder:
-    """Stands in for the servicer's structlog logger and keeps what it was told."""
-
-    def __init__(self) -> None:
-        self.events: list[tuple[str, dict[str, Any]]] = []
-
-    def warning(self, event: str, **kw: Any) -> None:
-        self.events.append((event, kw))
-
-
 def test_mutual_tls_admits_registered_clients_only(mtls: Served, creds: Path, other_ca: Path,
                                                    monkeypatch: pytest.MonkeyPatch) -> None:
     from fmlirl.server import service
@@ -304,7 +277,7 @@ def test_mutual_tls_admits_registered_clients_only(mtls: Served, creds: Path, ot
             join_req(cid), timeout=5, metadata=md))
         assert (code, match in details) == (want, True), (what, code, details)
     assert sorted(mtls.c.state.roster) == ["client0"]  # none of the refused calls joined anyone
-    logged = [kw for ev, kw in rec.events if ev == "refused"]
+    logged = rec.refused()
     assert len(logged) == len(refusals)  # every refusal is logged, with its peer
     assert all(kw["peer"].startswith("ipv4:127.0.0.1:") for kw in logged)
     assert {kw["code"] for kw in logged} == {"UNAUTHENTICATED", "PERMISSION_DENIED"}
