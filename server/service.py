@@ -42,6 +42,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from fmlirl.common.grpc_options import channel_options
 from fmlirl.common.logs import get_logger
+from fmlirl.common.wire import show
 from fmlirl.proto.v1 import federation_pb2 as pb
 from fmlirl.server.auth import Authenticator, AuthError, ServerSecurity
 from fmlirl.server.coordinator import NOT_OPEN, Coordinator, RefusedError
@@ -243,7 +244,7 @@ class FederationService:
                    identity: str | None) -> bytes:
         if identity is not None and r.client_id != identity:
             raise GateError(grpc.StatusCode.PERMISSION_DENIED, f"authenticated as {identity!r}, "
-                          f"cannot join as {r.client_id[:40]!r}")
+                          f"cannot join as {show(r.client_id)}")
         res = self._run(lambda: self.c.join(
             r.client_id, r.protocol_version, r.shard_size, r.env_id,
             (r.space.kind, r.space.obs_dim, r.space.act_dim),
