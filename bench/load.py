@@ -31,6 +31,7 @@ import argparse
 import asyncio
 import contextlib
 import json
+import os
 import random
 import subprocess
 import sys
@@ -282,8 +283,9 @@ async def _hostile_proc(stall_ids: list[str], junk_ids: list[str], n_stalled: in
     return {"stalled_ended": ended, "garbage_answers": answers}
 
 
-async def _raw_server(creds_dir: Path, port_file: Path) -> None:
-    """A gRPC server that only receives messages (the ceiling)."""
+async def _raw_server(creds_dir: Path, port_file: Path, update_path: Path) -> None:
+    """A gRPC server that only receives messages (Take) or answers each with the model (Swap):
+    the ceilings."""
     import grpc
 
     from fmlirl.common.grpc_options import channel_options
@@ -292,12 +294,18 @@ async def _raw_server(creds_dir: Path, port_file: Path) -> None:
 
     d = creds_dir / "server"
 
+    model = update_path.read_bytes()
+
     async def take(request: bytes, context: Any) -> bytes:
         return b""
 
+    async def swap(request: bytes, context: Any) -> bytes:
+        return model if request else b""
+
     server = grpc.aio.server(options=channel_options())
     server.add_generic_rpc_handlers([grpc.method_handlers_generic_handler(
-        "raw.Sink", {"Take": grpc.unary_unary_rpc_method_handler(take)})])
+        "raw.Sink", {"Take": grpc.unary_unary_rpc_method_handler(take),
+                     "Swap": grpc.unary_unary_rpc_method_handler(swap)})])
     creds = resolve_security(ServerSettings.model_validate({"credentials_dir": str(d)}))
     port = server.add_secure_port("127.0.0.1:0", creds.server_credentials())
     await server.start()
@@ -306,16 +314,20 @@ async def _raw_server(creds_dir: Path, port_file: Path) -> None:
 
 
 async def _raw_client(ids: list[str], creds_dir: Path, target: str, update_path: Path,
-                      per_client: int) -> dict[str, Any]:
+                      per_client: int, method: str) -> dict[str, Any]:
     update = update_path.read_bytes()
 
     channels = [_dial(creds_dir, cid, target)[0] for cid in ids]
-    takes = [ch.unary_unary("/raw.Sink/Take") for ch in channels]
-    await asyncio.gather(*[take(b"", timeout=60) for take in takes])  # connected before timing
+    takes = [ch.unary_unary(f"/raw.Sink/{method}") for ch in channels]
+    for k in range(0, len(takes), 20):  # all connected before timing, a few handshakes at a time
+        await asyncio.gather(*[take(b"", timeout=120, wait_for_ready=True)
+                               for take in takes[k:k + 20]])
+    sending = asyncio.Semaphore(SENDING)  # as many transfers in flight as an honest process
 
     async def one(take: Any) -> None:
         for _ in range(per_client):
-            await take(update, timeout=120)
+            async with sending:
+                await take(update, timeout=120)
 
     t0 = time.perf_counter()
     await asyncio.gather(*[one(t) for t in takes])
@@ -332,6 +344,8 @@ def _worker(argv: Sequence[str]) -> int:
     a = p.parse_args(argv)
     spec = json.loads(Path(a.spec).read_text())
     creds = Path(spec["creds"])
+    if spec.get("nice"):
+        os.nice(spec["nice"])
     if a.role == "honest":
         res = asyncio.run(_honest_proc(spec["ids"], spec["indices"], spec["n"], creds, spec["target"],
                                        Path(spec["update"]), spec["chunk_size"], spec["measure"],
@@ -340,11 +354,11 @@ def _worker(argv: Sequence[str]) -> int:
         res = asyncio.run(_hostile_proc(spec["ids"], spec["junk"], spec["stalled"], spec["garbage"], creds,
                                         spec["target"], Path(spec["stop"])))
     elif a.role == "raw-server":
-        asyncio.run(_raw_server(creds, Path(spec["port_file"])))
+        asyncio.run(_raw_server(creds, Path(spec["port_file"]), Path(spec["update"])))
         return 0
     else:
         res = asyncio.run(_raw_client(spec["ids"], creds, spec["target"], Path(spec["update"]),
-                                      spec["per_client"]))
+                                      spec["per_client"], spec["method"]))
     print("RESULT " + json.dumps(res), flush=True)
     return 0
 
@@ -362,6 +376,7 @@ class Point:
     folds_per_s: float
     ingest_mb_s: float
     raw_mb_s: float
+    """The ceiling: the round's traffic (Swap)."""
     heartbeat_p50: float
     heartbeat_p99: float
     wait_p50: float
@@ -372,6 +387,10 @@ class Point:
     stalled_ended: dict[str, int]
     garbage_answers: dict[str, int]
     wall_s: float
+    raw_oneway_mb_s: float
+    """The same bytes up only (Take)."""
+    raw_rss_mb: float
+    """Peak RSS of the raw server that swapped them with as many connections."""
 
 
 def _spawn(role: str, spec: dict[str, Any], tmp: Path, name: str) -> subprocess.Popen[str]:
@@ -451,7 +470,7 @@ def run_point(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: 
         target = f"127.0.0.1:{port_file.read_text().strip()}"
         stall_ids = [f"stall{k:03d}" for k in range(args.stall_identities)]
         hostile = _spawn("hostile", {"ids": stall_ids, "junk": junk_ids(args), "stalled": args.stalled,
-                                     "garbage": args.garbage, "creds": str(creds),
+                                     "garbage": args.garbage, "creds": str(creds), "nice": args.nice,
                                      "target": target, "stop": str(stop)}, tmp, f"hostile-{n}")
         assert hostile.stdout is not None
         line = hostile.stdout.readline()
@@ -467,7 +486,8 @@ def run_point(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: 
         parts = [(probe, True)] + [(rest[k::procs], False) for k in range(procs) if rest[k::procs]]
         honest = [_spawn("honest", {"ids": [ids[i] for i in part], "indices": part, "n": n,
                                     "creds": str(creds), "target": target, "update": str(update),
-                                    "chunk_size": 1 << 20, "measure": measure, "space": space},
+                                    "chunk_size": 1 << 20, "measure": measure, "space": space,
+                                    "nice": 0 if measure else args.nice},
                          tmp, f"honest-{n}-{k}")
                   for k, (part, measure) in enumerate(parts)]
         # A client process that fails ends the point at once (the others would wait for a round
@@ -496,7 +516,8 @@ def run_point(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: 
         server_log.close()
     row = json.loads((run_dir / "metrics.jsonl").read_text().splitlines()[0])
     ingest = sum(row["bytes_in"].values())
-    raw = _raw_ceiling(n, args, creds, tmp, update, ingest)
+    raw, raw_rss = _raw_ceiling(n, args, creds, tmp, update, ingest, "Swap")
+    oneway, _ = _raw_ceiling(n, args, creds, tmp, update, ingest, "Take")
     hb = np.array([x for r in results for x in r["latency"]["heartbeat"]])
     wr = np.array([x for r in results for x in r["latency"]["wait_round"]])
     return Point(n, peak[0], row["round_seconds"], row["updates"], ingest / 1e6,
@@ -506,15 +527,21 @@ def run_point(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: 
                  float(np.percentile(wr, 99)) if wr.size else float("nan"), int(hb.size + wr.size),
                  sum(r["retries"] for r in results),
                  sum(r["cancelled_at_once"] for r in results), hostile_res["stalled_ended"],
-                 hostile_res["garbage_answers"], time.perf_counter() - t_start)
+                 hostile_res["garbage_answers"], time.perf_counter() - t_start, oneway, raw_rss)
 
 
 def _raw_ceiling(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: Path,
-                 ingest: int) -> float:
-    """MB/s of the same bytes, in messages of the same size, to a server that only receives."""
-    port_file = tmp / f"raw-port-{n}"
-    server = _spawn("raw-server", {"creds": str(creds), "port_file": str(port_file)}, tmp,
-                    f"raw-server-{n}")
+                 ingest: int, method: str) -> tuple[float, float]:
+    """MB/s of the same bytes, in messages of the same size, to a server that only receives them
+    (``Take``, from 16 connections) or answers each with the model (``Swap``: the round's
+    traffic, a model down for every update up, from as many connections as clients); the bytes
+    sent up are counted. Also the raw server's peak RSS (MB)."""
+    port_file = tmp / f"raw-port-{n}-{method}"
+    server = _spawn("raw-server", {"creds": str(creds), "port_file": str(port_file),
+                                   "update": str(update)}, tmp, f"raw-server-{n}-{method}")
+    peak = [0.0]
+    halt = threading.Event()
+    threading.Thread(target=_peak_rss, args=(server.pid, halt, peak), daemon=True).start()
     try:
         deadline = time.monotonic() + 60
         while not port_file.exists():
@@ -524,16 +551,19 @@ def _raw_ceiling(n: int, args: argparse.Namespace, creds: Path, tmp: Path, updat
         target = f"127.0.0.1:{port_file.read_text().strip()}"
         size = update.stat().st_size
         messages = max(1, round(ingest / size))
-        senders = min(messages, 16)
+        senders = min(messages, n if method == "Swap" else 16)
         ids = [f"load{k:04d}" for k in range(senders)]
         per = max(1, messages // senders)
         procs = max(1, min(args.procs, senders))
         clients = [_spawn("raw-client", {"ids": ids[k::procs], "creds": str(creds), "target": target,
-                                         "update": str(update), "per_client": per}, tmp,
-                          f"raw-client-{n}-{k}") for k in range(procs)]
+                                         "update": str(update), "per_client": per,
+                                         "method": method, "nice": args.nice}, tmp,
+                          f"raw-client-{n}-{method}-{k}") for k in range(procs)]
         res = [_result(c, timeout=600) for c in clients]
-        return sum(r["bytes"] for r in res) / 1e6 / max(r["seconds"] for r in res)
+        halt.set()
+        return sum(r["bytes"] for r in res) / 1e6 / max(r["seconds"] for r in res), peak[0]
     finally:
+        halt.set()
         server.kill()
         server.wait()
 
@@ -544,14 +574,18 @@ def junk_ids(args: argparse.Namespace) -> list[str]:
 
 
 def _table(points: list[Point]) -> str:
-    lines = ["| clients | server peak RSS (MB) | round wall (s) | updates folded/s | ingest MB/s | "
-             "raw loopback MB/s | ingest / raw | Heartbeat p50 / p99 (s) | WaitRound p50 / p99 (s) "
+    lines = ["| clients | server peak RSS (MB) | raw gRPC server's peak RSS, as many connections "
+             "(MB) | round wall (s) | updates folded/s | ingest MB/s | "
+             "raw loopback MB/s: round trip / up only | ingest / raw round trip (up only) | "
+             "Heartbeat p50 / p99 (s) | WaitRound p50 / p99 (s) "
              "| stalled streams ended by the server | garbage answered | retries (busy) | "
              "calls CANCELLED at once, made again |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for p in points:
-        lines.append(f"| {p.clients} | {p.peak_rss_mb:.0f} | {p.round_s:.2f} | {p.folds_per_s:.1f} | "
-                     f"{p.ingest_mb_s:.1f} | {p.raw_mb_s:.1f} | {p.ingest_mb_s / p.raw_mb_s:.2f} | "
+        lines.append(f"| {p.clients} | {p.peak_rss_mb:.0f} | {p.raw_rss_mb:.0f} | {p.round_s:.2f} | "
+                     f"{p.folds_per_s:.1f} | "
+                     f"{p.ingest_mb_s:.1f} | {p.raw_mb_s:.1f} / {p.raw_oneway_mb_s:.1f} | "
+                     f"{p.ingest_mb_s / p.raw_mb_s:.2f} ({p.ingest_mb_s / p.raw_oneway_mb_s:.2f}) | "
                      f"{p.heartbeat_p50:.4f} / {p.heartbeat_p99:.4f} | {p.wait_p50:.4f} / "
                      f"{p.wait_p99:.4f} | {_counts(p.stalled_ended)} | {_counts(p.garbage_answers)} | "
                      f"{p.retries} | {p.cancelled_at_once} |")
@@ -588,6 +622,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--out", default="runs/load", help="results.json goes here")
     p.add_argument("--docs", default="", help="write the Markdown table to this file")
     p.add_argument("--server-log-level", default="warning")
+    p.add_argument("--nice", type=int, default=10,
+                   help="niceness of the load-generating processes (not the servers, not the "
+                        "measuring clients): on one machine the server under test gets the CPU "
+                        "first, as it would on a machine of its own; 0 to share it evenly")
     p.add_argument("--keep", action="store_true", help="keep the logs and run dirs in OUT/work")
     args = p.parse_args(argv)
     if args.stalled > args.stall_identities * PER_IDENTITY:

@@ -129,7 +129,7 @@ class RunningMean:
                 raise ValueError(f"non-float tensor {name!r} differs between clients")
         for name, ref in self._ref.items():
             if ref.is_floating_point():
-                self._acc[name] += weight * group[name].detach().to(torch.float64)
+                self._acc[name].add_(group[name].detach(), alpha=weight)  # in float64
         self._total += weight
         self.count += 1
 

@@ -191,10 +191,17 @@ def decode_tensor(msg: pb.Tensor, limits: WireLimits) -> torch.Tensor:
     return _decode_checked(data, dtype, shape, numel)
 
 
+_NUMPY_FLOATS = (torch.float16, torch.float32, torch.float64)
+
+
 def _check_finite(t: torch.Tensor, label: str) -> None:
     if not t.is_floating_point() or t.numel() == 0:
         return
-    if bool(torch.isfinite(t).all()):
+    # numpy's isfinite is one vectorised pass; torch's (CPU, 2.13) is several kernels and about
+    # 20 times slower, which made this check the largest part of the server's fold.
+    if t.dtype in _NUMPY_FLOATS and bool(np.isfinite(t.numpy()).all()):
+        return
+    if t.dtype not in _NUMPY_FLOATS and bool(torch.isfinite(t).all()):
         return
     n_nan = int(torch.isnan(t).sum())
     n_inf = int(torch.isinf(t).sum())
@@ -411,7 +418,8 @@ class Reassembler:
         if index > len(self._parts):
             raise WireError(f"chunk {index} arrived out of order; expected chunk {len(self._parts)}")
         size = chunk.total_size
-        n = len(chunk.data)
+        data = chunk.data  # each access copies the bytes out of the message: once
+        n = len(data)
         if n > self._limits.max_chunk_bytes:
             raise WireError(f"chunk {index} has {n} bytes, limit {self._limits.max_chunk_bytes}")
         if n == 0 and size > 0:
@@ -422,7 +430,6 @@ class Reassembler:
         if last and self._received + n != size:
             raise WireError(f"the last chunk leaves the payload at {self._received + n} bytes; "
                             f"declared {size}")
-        data = chunk.data
         if self._total is None:
             self._total, self._total_size, self._digest = total, size, chunk.sha256
         self._parts.append(data)

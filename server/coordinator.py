@@ -130,6 +130,9 @@ class Coordinator:
                                            max_payload_bytes=update_bytes_bound(self.spec, self.names))
         self.run_dir = Path(settings.run_dir)
         self.cond = threading.Condition()
+        self._pushing = threading.Lock()
+        """Held by the push being taken: uploads are reassembled, checked and folded one at a
+        time, the heavy part outside ``cond``."""
         self.listeners: list[Callable[[], None]] = []
         """Called (from whichever thread made the change) when a round opens or closes and when
         the run finishes; the asyncio servicer wakes its waiting long polls with it."""
@@ -427,48 +430,75 @@ class Coordinator:
     # -- updates --------------------------------------------------------------------------
     def push(self, session_id: str, round_: int, nonce: str, chunk: pb.PayloadChunk,
              metrics: Mapping[str, float], num_local_steps: int) -> PushResult:
-        """Take one chunk of an update; on the last, validate it and fold it into the round."""
-        with self.cond:
-            s = self._session(session_id)
-            if not nonce or len(nonce) > 128:
-                raise RefusedError(Code.INVALID_ARGUMENT, "nonce must have 1..128 characters")
-            if nonce in self.state.nonces:
-                return PushResult(chunk.total, True, duplicate=True)
-            rnd = self.round
-            if rnd is None or round_ != rnd.number:
-                now = rnd.number if rnd is not None else None
-                kind = "stale" if round_ <= self.state.round_done else "future"
-                raise RefusedError(Code.FAILED_PRECONDITION, f"{kind} round {round_}: the open round "
-                              f"is {now}")
-            if s.index not in rnd.selected:
-                raise RefusedError(Code.FAILED_PRECONDITION, f"client {s.index} is not in round {round_}")
-            if s.index in rnd.arrived:
-                raise RefusedError(Code.FAILED_PRECONDITION, f"round {round_} already counted an update "
-                              f"of client {s.index}")
-            t = self.clock()
-            if nonce not in rnd.uploads:  # one upload in flight per client: drop an abandoned one
-                for other in [n for n, (i, _) in rnd.uploads.items() if i == s.index]:
-                    self._drop_upload(rnd, other)
-                self._make_room(rnd, t)
-            owner, asm = rnd.uploads.setdefault(nonce, (s.index, Reassembler(self.limits)))
-            rnd.touched[nonce] = t
-            if owner != s.index:
-                raise RefusedError(Code.INVALID_ARGUMENT, "nonce belongs to another client's upload")
+        """Take one chunk of an update; on the last, validate it and fold it into the round.
+
+        Pushes run one at a time; the digest, decoding and checking of a whole update run outside
+        the lock that every other call takes, so a thread folding updates holds up heartbeats and
+        long polls only while it adds an update to the round's sums.
+        """
+        with self._pushing:
+            with self.cond:
+                s, rnd = self._push_target(session_id, round_, nonce)
+                if rnd is None:
+                    return PushResult(chunk.total, True, duplicate=True)
+                t = self.clock()
+                if nonce not in rnd.uploads:  # one upload in flight per client: drop an abandoned one
+                    for other in [n for n, (i, _) in rnd.uploads.items() if i == s.index]:
+                        self._drop_upload(rnd, other)
+                    self._make_room(rnd, t)
+                owner, asm = rnd.uploads.setdefault(nonce, (s.index, Reassembler(self.limits)))
+                rnd.touched[nonce] = t
+                if owner != s.index:
+                    raise RefusedError(Code.INVALID_ARGUMENT, "nonce belongs to another client's "
+                                       "upload")
+            # Only pushes (one at a time) touch an upload's Reassembler; the last chunk's
+            # SHA-256 of the whole payload runs here, outside the lock.
             try:
                 done = asm.add(chunk)
             except WireError as e:
                 if asm.next_index == 0:  # nothing buffered: the refused upload takes no slot
-                    self._drop_upload(rnd, nonce)
+                    with self.cond:
+                        self._drop_upload(rnd, nonce)
                 raise RefusedError(Code.INVALID_ARGUMENT, f"chunk {chunk.index}: {e}") from None
             if not done:
                 return PushResult(asm.next_index, False)
-            self._drop_upload(rnd, nonce)
-            rnd.fold(s.index, asm.result(), metrics, num_local_steps, self.names,
-                              self.settings.local_steps, self._expected(), self.limits)
-            log.info("update counted", round=rnd.number, client_id=s.client_id, index=s.index)
-            self.state.nonces.append(nonce)
-            self._changed()
-            return PushResult(asm.next_index, True)
+            with self.cond:
+                self._drop_upload(rnd, nonce)
+            update = OpenRound.validate(asm.result(), metrics, num_local_steps, self.names,
+                                        self.settings.local_steps, self._expected(), self.limits)
+            with self.cond:
+                # The round may have closed meanwhile (its deadline passed: refused as stale) or
+                # counted this nonce; round numbers only grow, so the same number is the same round.
+                s, now = self._push_target(session_id, round_, nonce)
+                if now is None:
+                    return PushResult(chunk.total, True, duplicate=True)
+                now.fold(s.index, update)
+                log.info("update counted", round=rnd.number, client_id=s.client_id, index=s.index)
+                self.state.nonces.append(nonce)
+                self._changed()
+                return PushResult(asm.next_index, True)
+
+    def _push_target(self, session_id: str, round_: int,
+                     nonce: str) -> tuple[Session, OpenRound | None]:
+        """The pushing session and the open round its update is for (None: a duplicate, already
+        counted); refuses a nonce, round or client the round does not take. Under the lock."""
+        s = self._session(session_id)
+        if not nonce or len(nonce) > 128:
+            raise RefusedError(Code.INVALID_ARGUMENT, "nonce must have 1..128 characters")
+        if nonce in self.state.nonces:
+            return s, None
+        rnd = self.round
+        if rnd is None or round_ != rnd.number:
+            now = rnd.number if rnd is not None else None
+            kind = "stale" if round_ <= self.state.round_done else "future"
+            raise RefusedError(Code.FAILED_PRECONDITION, f"{kind} round {round_}: the open round "
+                               f"is {now}")
+        if s.index not in rnd.selected:
+            raise RefusedError(Code.FAILED_PRECONDITION, f"client {s.index} is not in round {round_}")
+        if s.index in rnd.arrived:
+            raise RefusedError(Code.FAILED_PRECONDITION, f"round {round_} already counted an update "
+                               f"of client {s.index}")
+        return s, rnd
 
     @staticmethod
     def _drop_upload(rnd: OpenRound, nonce: str) -> None:

@@ -81,6 +81,18 @@ class PushResult:
     duplicate: bool = False
 
 
+@dataclass(frozen=True)
+class Update:
+    """One client's complete update, decoded and checked (:meth:`OpenRound.validate`)."""
+
+    groups: Groups
+    metrics: dict[str, float]
+    group_bytes: dict[str, int]
+    """Serialized bytes of each group as received."""
+    tensor_names: dict[str, list[str]]
+    """Each group's tensor names in the order received."""
+
+
 @dataclass
 class OpenRound:
     """The state of the open round: its selection, payload and the running aggregates.
@@ -108,14 +120,13 @@ class OpenRound:
     metric_keys: set[str] = field(default_factory=set)
     ints: Groups = field(default_factory=dict)
 
-    def fold(self, index: int, payload: bytes, metrics: Mapping[str, float], num_local_steps: int,
-             names: Sequence[str], local_steps: int, expected: GroupsSpec | None,
-             limits: WireLimits) -> Groups:
-        """Validate client ``index``'s complete update and add it to the round; returns its groups.
-
-        Raises :class:`RefusedError` (INVALID_ARGUMENT) and changes nothing when the update is not
-        exactly the run's groups (names, shapes, dtypes, equal integer tensors), all finite.
-        """
+    @staticmethod
+    def validate(payload: bytes, metrics: Mapping[str, float], num_local_steps: int,
+                 names: Sequence[str], local_steps: int, expected: GroupsSpec | None,
+                 limits: WireLimits) -> Update:
+        """Decode and check one complete update against the run, touching no round state (so it
+        may run outside the coordinator's lock); raises :class:`RefusedError` (INVALID_ARGUMENT)
+        when it is not exactly the run's groups (names, shapes, dtypes), all finite."""
         bad = Code.INVALID_ARGUMENT
         if num_local_steps != local_steps:
             raise RefusedError(bad, f"update after {num_local_steps} local steps; the run does "
@@ -132,19 +143,30 @@ class OpenRound:
             groups = decode_groups(gset.groups, limits, expected)
         except WireError as e:
             raise RefusedError(bad, str(e)) from None
+        return Update(groups, {k: float(v) for k, v in metrics.items()},
+                      {gm.name: gm.ByteSize() for gm in gset.groups},
+                      {gm.name: [t.name for t in gm.tensors] for gm in gset.groups})
+
+    def fold(self, index: int, update: Update) -> Groups:
+        """Add client ``index``'s validated update to the round; returns its groups.
+
+        Raises :class:`RefusedError` (INVALID_ARGUMENT) and changes nothing when its integer
+        tensors differ from those of the updates already folded.
+        """
+        groups = update.groups
         for g, ts in groups.items():
             for n, t in ts.items():
                 ref = self.ints.get(g, {}).get(n)
                 if not t.is_floating_point() and ref is not None and not torch.equal(t, ref):
-                    raise RefusedError(bad, f"group {g!r}, integer tensor {n!r} differs between "
-                                       "clients")
+                    raise RefusedError(Code.INVALID_ARGUMENT, f"group {g!r}, integer tensor {n!r} "
+                                       "differs between clients")
         for g, ts in groups.items():
             self.ints.setdefault(g, {}).update(
                 {n: t for n, t in ts.items() if not t.is_floating_point()})
             self.sums[g].add(ts, self.weights[index])
-        self.arrived[index] = {k: float(v) for k, v in metrics.items()}
-        self.metric_keys.update(metrics)
-        for gm in gset.groups:
-            self.bytes_in[gm.name] = self.bytes_in.get(gm.name, 0) + gm.ByteSize()
-            self.received[gm.name] = [t.name for t in gm.tensors]
+        self.arrived[index] = dict(update.metrics)
+        self.metric_keys.update(update.metrics)
+        for g, size in update.group_bytes.items():
+            self.bytes_in[g] = self.bytes_in.get(g, 0) + size
+        self.received.update(update.tensor_names)
         return groups

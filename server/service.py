@@ -18,9 +18,11 @@ Every refusal is logged once, with its peer, and its reason is cut to :data:`MAX
 characters in the status and the log alike. No call holds a thread while it waits: a long poll
 awaits a round's opening or closing (:attr:`Coordinator.listeners`), and at most
 ``max_payload_sends`` replies carrying a chunk of the global model are being sent at once (so N
-clients fetching a round cost the server one model, not N). Every call runs on the one event
-loop: an uploaded chunk is validated and folded there too (a few milliseconds for a Hopper-sized
-update; measured faster than handing it to threads, whose GIL hand-offs starve the loop).
+clients fetching a round cost the server one model, not N; the chunk is serialized once).
+Every call runs on the one event loop except the uploads, which one folding thread takes in
+turn: the digest, decoding and checks of a Hopper-sized update (about a millisecond, most of it
+in hashlib, numpy and torch with the GIL released) run there outside the coordinator's lock, so
+heartbeats and long polls are answered meanwhile (docs/load.md has what it changed).
 
 The handlers are registered raw (bytes in, bytes out) for the service in ``federation.proto``;
 the generated client stubs call them unchanged.
@@ -32,6 +34,7 @@ import asyncio
 import contextlib
 import threading
 from collections.abc import Awaitable, Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -54,6 +57,9 @@ MAX_WAIT_S = 10.0
 MAX_DETAIL = 512
 """Characters of a refusal's reason in its status and its log line (a reason may quote what a
 peer sent; gRPC's metadata limit is 8 KiB)."""
+CHUNK_CACHE = 64
+"""Serialized model chunks kept for WaitRound replies (of the current round's payload and final
+state; at the default chunk size at most 64 MiB, cleared when full)."""
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Federation"].full_name
 
 
@@ -143,6 +149,8 @@ class FederationService:
         self.sends = asyncio.Semaphore(limits.payload_sends)
         self.upload_slots = asyncio.Semaphore(limits.upload_slots)
         self.uploading: set[str] = set()
+        self._chunks: dict[int, tuple[pb.PayloadChunk, bytes]] = {}
+        self.folder = ThreadPoolExecutor(1, thread_name_prefix="fmlirl-fold")
         methods: dict[str, tuple[type[Message], Handler]] = {
             "Join": (pb.JoinRequest, self.join),
             "WaitRound": (pb.WaitRoundRequest, self.wait_round),
@@ -157,6 +165,7 @@ class FederationService:
     def close(self) -> None:
         if self.changes.notify in self.c.listeners:
             self.c.listeners.remove(self.changes.notify)
+        self.folder.shutdown(wait=False, cancel_futures=True)
 
     # -- the gate ---------------------------------------------------------------------------
     def _gate(self, method: str, request_type: type[Message], fn: Handler) -> Callable[..., Any]:
@@ -184,14 +193,12 @@ class FederationService:
                     self.uploading.add(key)
                     try:
                         async with self.upload_slots:
-                            raw = await self._read(context, method)
-                            reply = await self._dispatch(method, request_type, fn, raw, context,
+                            reply = await self._dispatch(method, request_type, fn, context,
                                                          identity)
                     finally:
                         self.uploading.discard(key)
                 else:
-                    raw = await self._read(context, method)
-                    reply = await self._dispatch(method, request_type, fn, raw, context, identity)
+                    reply = await self._dispatch(method, request_type, fn, context, identity)
                 if reply is not None:
                     await context.write(reply)
             except GateError as e:
@@ -214,14 +221,15 @@ class FederationService:
             raise GateError(grpc.StatusCode.INVALID_ARGUMENT, f"{method}: no request message")
         return bytes(raw)
 
-    @staticmethod
-    async def _dispatch(method: str, request_type: type[Message], fn: Handler, raw: bytes,
+    async def _dispatch(self, method: str, request_type: type[Message], fn: Handler,
                         context: grpc.aio.ServicerContext, identity: str | None) -> bytes | None:
+        raw = await self._read(context, method)
         try:
             request = request_type.FromString(raw)
         except DecodeError as e:
             raise GateError(grpc.StatusCode.INVALID_ARGUMENT, f"{method}: {len(raw)} bytes that "
                             f"are not a {request_type.__name__}: {e}") from None
+        del raw  # decoded: an update's bytes are not held twice while it waits to be folded
         return await fn(request, context, identity)
 
     def _owner_check(self, identity: str | None, session_id: str) -> None:
@@ -272,20 +280,41 @@ class FederationService:
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(changed.wait(), left)
         reply = pb.RoundChunk(ready=v.ready, round=v.round, local_steps=self.c.settings.local_steps,
-                              finished=v.finished, groups=list(self.c.names), chunk=v.chunk,
+                              finished=v.finished, groups=list(self.c.names),
                               reason=v.reason, selected=v.selected, evaluate=v.evaluate)
         if v.chunk is None:
             return reply.SerializeToString()
+        data = reply.SerializeToString() + self._chunk_field(v.chunk)
         async with self.sends:  # a model chunk: at most payload_sends of them are in the sending
-            await context.write(reply.SerializeToString())
+            await context.write(data)
         return None
+
+    def _chunk_field(self, chunk: pb.PayloadChunk) -> bytes:
+        """``RoundChunk(chunk=chunk)`` serialized, made once per chunk of a round's payload.
+
+        Serialized protobuf messages concatenate into their merge, so the reply is its other
+        fields' bytes followed by these: every client fetching the same chunk costs no copy of
+        the model into a message and none out of it.
+        """
+        key = id(chunk)
+        hit = self._chunks.get(key)
+        if hit is not None and hit[0] is chunk:
+            return hit[1]
+        if len(self._chunks) >= CHUNK_CACHE:  # the chunks of past rounds and states
+            self._chunks.clear()
+        data = pb.RoundChunk(chunk=chunk).SerializeToString()
+        self._chunks[key] = (chunk, data)
+        return data
 
     async def push_update(self, r: pb.UpdateChunk, context: grpc.aio.ServicerContext,
                           identity: str | None) -> bytes:
         self._owner_check(identity, r.session_id)
         metrics = dict(r.metrics)
-        res = self._run(lambda: self.c.push(r.session_id, r.round, r.nonce, r.chunk, metrics,
-                                            r.num_local_steps))
+        # On the folding thread: the digest, decoding and checks of an update release the GIL
+        # for most of their time (hashlib, numpy, torch), so the loop serves other calls meanwhile.
+        res = await self.loop.run_in_executor(self.folder, lambda: self._run(
+            lambda: self.c.push(r.session_id, r.round, r.nonce, r.chunk, metrics,
+                                r.num_local_steps)))
         return pb.PushReply(accepted=True, next_chunk_index=res.next_chunk_index,
                             complete=res.complete, duplicate=res.duplicate).SerializeToString()
 
