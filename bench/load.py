@@ -568,6 +568,48 @@ def _raw_ceiling(n: int, args: argparse.Namespace, creds: Path, tmp: Path, updat
         server.wait()
 
 
+def fold_cost(env: str, tmp: Path, repeat: int = 200) -> dict[str, float]:
+    """Milliseconds the server spends per real-sized update in each stage of taking it (one
+    thread, nothing else running): the digest, decoding and checks, and adding it to the round's
+    running means."""
+    import hashlib
+
+    from fmlirl.common.aggregation import GroupAggregator
+    from fmlirl.common.wire import WireLimits
+    from fmlirl.server.coordinator import expected_groups, update_bytes_bound
+    from fmlirl.server.rounds import OpenRound
+    from fmlirl.server.settings import ServerSettings
+
+    path, _, _ = _update_bytes(env, tmp)
+    payload = path.read_bytes()
+    s = ServerSettings.model_validate({"env": env, "preset": "paper"})
+    spec = expected_groups(env, s.learner())
+    names = list(spec)
+    limits = WireLimits(max_payload_bytes=update_bytes_bound(spec, names))
+    metrics = {"irl/reward_gap": 0.0}
+
+    def check() -> Any:
+        return OpenRound.validate(payload, metrics, 1, names, 1, spec, limits)
+
+    sums = {g: GroupAggregator(g) for g in names}
+    update = check()
+
+    def add() -> None:
+        for g, ts in update.groups.items():
+            sums[g].add(ts, 1.0)
+
+    out = {}
+    for name, fn in [("sha256", lambda: hashlib.sha256(payload).digest()),
+                     ("decode_and_check", check), ("running_mean_add", add)]:
+        fn()
+        t0 = time.perf_counter()
+        for _ in range(repeat):
+            fn()
+        out[name] = (time.perf_counter() - t0) / repeat * 1e3
+    out["total"] = sum(out.values())
+    return out
+
+
 def junk_ids(args: argparse.Namespace) -> list[str]:
     """The garbage peers' identities: 8 peers each, below the per-peer limit."""
     return [f"junk{k:03d}" for k in range(max(1, -(-args.garbage // 8)))]
@@ -627,7 +669,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                         "measuring clients): on one machine the server under test gets the CPU "
                         "first, as it would on a machine of its own; 0 to share it evenly")
     p.add_argument("--keep", action="store_true", help="keep the logs and run dirs in OUT/work")
+    p.add_argument("--fold-cost", action="store_true", help="only time the stages of taking one "
+                   "update (digest, decoding and checks, running mean) on one thread and exit")
     args = p.parse_args(argv)
+    if args.fold_cost:
+        import torch
+
+        torch.set_num_threads(1)
+        with tempfile.TemporaryDirectory(prefix="fml-fold-") as t:
+            cost = fold_cost(args.env, Path(t))
+        print(" ".join(f"{k}_ms={v:.3f}" for k, v in cost.items()))
+        return 0
     if args.stalled > args.stall_identities * PER_IDENTITY:
         p.error(f"--stalled {args.stalled} needs at least {-(-args.stalled // PER_IDENTITY)} "
                 "--stall-identities")
