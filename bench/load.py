@@ -391,6 +391,8 @@ class Point:
     """The same bytes up only (Take)."""
     raw_rss_mb: float
     """Peak RSS of the raw server that swapped them with as many connections."""
+    log_lines: int
+    """Lines the server logged (at --server-log-level), refusals included."""
 
 
 def _spawn(role: str, spec: dict[str, Any], tmp: Path, name: str) -> subprocess.Popen[str]:
@@ -514,6 +516,7 @@ def run_point(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: 
         if server.poll() is None:
             server.kill()
         server_log.close()
+    log_lines = len((tmp / f"server-{n}.log").read_text(errors="replace").splitlines())
     row = json.loads((run_dir / "metrics.jsonl").read_text().splitlines()[0])
     ingest = sum(row["bytes_in"].values())
     raw, raw_rss = _raw_ceiling(n, args, creds, tmp, update, ingest, "Swap")
@@ -527,7 +530,8 @@ def run_point(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: 
                  float(np.percentile(wr, 99)) if wr.size else float("nan"), int(hb.size + wr.size),
                  sum(r["retries"] for r in results),
                  sum(r["cancelled_at_once"] for r in results), hostile_res["stalled_ended"],
-                 hostile_res["garbage_answers"], time.perf_counter() - t_start, oneway, raw_rss)
+                 hostile_res["garbage_answers"], time.perf_counter() - t_start, oneway, raw_rss,
+                 log_lines)
 
 
 def _raw_ceiling(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: Path,
@@ -621,8 +625,8 @@ def _table(points: list[Point]) -> str:
              "raw loopback MB/s: round trip / up only | ingest / raw round trip (up only) | "
              "Heartbeat p50 / p99 (s) | WaitRound p50 / p99 (s) "
              "| stalled streams ended by the server | garbage answered | retries (busy) | "
-             "calls CANCELLED at once, made again |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "calls CANCELLED at once, made again | server log lines |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for p in points:
         lines.append(f"| {p.clients} | {p.peak_rss_mb:.0f} | {p.raw_rss_mb:.0f} | {p.round_s:.2f} | "
                      f"{p.folds_per_s:.1f} | "
@@ -630,7 +634,7 @@ def _table(points: list[Point]) -> str:
                      f"{p.ingest_mb_s / p.raw_mb_s:.2f} ({p.ingest_mb_s / p.raw_oneway_mb_s:.2f}) | "
                      f"{p.heartbeat_p50:.4f} / {p.heartbeat_p99:.4f} | {p.wait_p50:.4f} / "
                      f"{p.wait_p99:.4f} | {_counts(p.stalled_ended)} | {_counts(p.garbage_answers)} | "
-                     f"{p.retries} | {p.cancelled_at_once} |")
+                     f"{p.retries} | {p.cancelled_at_once} | {p.log_lines} |")
     return "\n".join(lines)
 
 

@@ -14,8 +14,11 @@ Every call passes one gate, in this order, before anything per call is committed
    INVALID_ARGUMENT;
 4. **the coordinator**, which validates the fields and refuses with its own codes.
 
-Every refusal is logged once, with its peer, and its reason is cut to :data:`MAX_DETAIL`
-characters in the status and the log alike. No call holds a thread while it waits: a long poll
+Every refusal is logged, with its peer, and its reason is cut to :data:`MAX_DETAIL`
+characters in the status and the log alike; per source (client, or host when unauthenticated)
+and code, the first :data:`REFUSAL_BURST` of every :data:`REFUSAL_WINDOW_S` one line each and
+the rest counted in one line (:class:`RefusalLog`), so junk sent as fast as a peer can costs
+the log a few lines, not one per request. No call holds a thread while it waits: a long poll
 awaits a round's opening or closing (:attr:`Coordinator.listeners`), and at most
 ``max_payload_sends`` replies carrying a chunk of the global model are being sent at once (so N
 clients fetching a round cost the server one model, not N; the chunk is serialized once).
@@ -33,6 +36,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import threading
+import time
 from collections.abc import Awaitable, Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -60,6 +64,11 @@ peer sent; gRPC's metadata limit is 8 KiB)."""
 CHUNK_CACHE = 64
 """Serialized model chunks kept for WaitRound replies (of the current round's payload and final
 state; at the default chunk size at most 64 MiB, cleared when full)."""
+REFUSAL_BURST = 20
+"""Refusals logged in full per source and status code in each REFUSAL_WINDOW_S."""
+REFUSAL_WINDOW_S = 10.0
+REFUSAL_SOURCES = 4096
+"""Sources whose refusals are counted apart; beyond, refusals are counted under ``*``."""
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Federation"].full_name
 
 
@@ -112,6 +121,71 @@ class PeerCalls:
             self.open[peer] = n
 
 
+def source_of(identity: str | None, peer: str) -> str:
+    """Whom a refusal is counted against: the authenticated client, else the peer's host (every
+    connection of one host has its own port)."""
+    if identity is not None:
+        return identity
+    host, sep, port = peer.rpartition(":")
+    return host if sep and port.isdigit() else peer
+
+
+class RefusalLog:
+    """Log lines of refusals, bounded: per source and status code, the first
+    :data:`REFUSAL_BURST` of each :data:`REFUSAL_WINDOW_S` are logged one by one, the others
+    counted and reported in one ``refusals not logged`` line when their window ends (at the next
+    refusal, at :meth:`sweep`, or at :meth:`flush`). A peer sending junk as fast as it can costs
+    the log a few lines a second, not one per request. Used on the event loop only."""
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
+        self.clock = clock
+        self._windows: dict[tuple[str, str], list[float]] = {}
+        """(source, code) -> [window start, lines logged, refusals not logged]."""
+
+    def refused(self, identity: str | None, peer: str, code: str, **fields: Any) -> None:
+        now = self.clock()
+        key = (source_of(identity, peer), code)
+        if key not in self._windows and len(self._windows) >= REFUSAL_SOURCES:
+            self.sweep()
+            if len(self._windows) >= REFUSAL_SOURCES:
+                key = ("*", code)
+        w = self._windows.get(key)
+        if w is not None and now - w[0] >= REFUSAL_WINDOW_S:
+            self._report(key, w)
+            w = None
+        if w is None:
+            w = self._windows[key] = [now, 0, 0]
+        if w[1] < REFUSAL_BURST:
+            w[1] += 1
+            log.warning("refused", code=code, peer=bounded(peer, 128), identity=identity, **fields)
+        else:
+            w[2] += 1
+
+    @property
+    def held(self) -> int:
+        """Windows held (at most :data:`REFUSAL_SOURCES` and one per code for ``*``)."""
+        return len(self._windows)
+
+    def sweep(self) -> None:
+        """Report and forget every window that has ended."""
+        now = self.clock()
+        for key in [k for k, w in self._windows.items() if now - w[0] >= REFUSAL_WINDOW_S]:
+            self._report(key, self._windows.pop(key))
+
+    def flush(self) -> None:
+        """Report every count not yet reported (the server is stopping)."""
+        for key, w in list(self._windows.items()):
+            self._report(key, w)
+        self._windows.clear()
+
+    @staticmethod
+    def _report(key: tuple[str, str], w: list[float]) -> None:
+        if w[2]:
+            log.warning("refusals not logged", source=bounded(key[0], 128), code=key[1],
+                        count=int(w[2]), window_s=REFUSAL_WINDOW_S)
+            w[2] = 0
+
+
 class Changes:
     """An asyncio event that the coordinator's changes set, from any thread."""
 
@@ -151,6 +225,8 @@ class FederationService:
         self.uploading: set[str] = set()
         self._chunks: dict[int, tuple[pb.PayloadChunk, bytes]] = {}
         self.folder = ThreadPoolExecutor(1, thread_name_prefix="fmlirl-fold")
+        self.refusals = RefusalLog()
+        self._sweeper = self.loop.create_task(self._sweep_refusals())
         methods: dict[str, tuple[type[Message], Handler]] = {
             "Join": (pb.JoinRequest, self.join),
             "WaitRound": (pb.WaitRoundRequest, self.wait_round),
@@ -166,6 +242,13 @@ class FederationService:
         if self.changes.notify in self.c.listeners:
             self.c.listeners.remove(self.changes.notify)
         self.folder.shutdown(wait=False, cancel_futures=True)
+        self._sweeper.cancel()
+        self.refusals.flush()
+
+    async def _sweep_refusals(self) -> None:
+        while True:  # counts of refusals not logged are reported within a window of their end
+            await asyncio.sleep(REFUSAL_WINDOW_S)
+            self.refusals.sweep()
 
     # -- the gate ---------------------------------------------------------------------------
     def _gate(self, method: str, request_type: type[Message], fn: Handler) -> Callable[..., Any]:
@@ -203,8 +286,7 @@ class FederationService:
                     await context.write(reply)
             except GateError as e:
                 reason = bounded(e.reason)
-                log.warning("refused", method=method, code=e.code.name, reason=reason,
-                            peer=bounded(peer, 128), identity=identity)
+                self.refusals.refused(identity, peer, e.code.name, method=method, reason=reason)
                 await context.abort(e.code, reason)
             finally:
                 if key is not None:

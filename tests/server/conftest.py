@@ -155,6 +155,11 @@ class Recorder:
         """The fields of every "refused" line."""
         return [kw for ev, kw in self.events if ev == "refused"]
 
+    def unlogged(self, code: str) -> int:
+        """Refusals with ``code`` counted in "refusals not logged" lines instead of logged."""
+        return sum(int(kw["count"]) for ev, kw in self.events
+                   if ev == "refusals not logged" and kw["code"] == code)
+
 
 # ---------------------------------------------------------------------------------------------
 # Hosts in network namespaces.

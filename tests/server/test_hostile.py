@@ -255,8 +255,10 @@ GARBAGE = [b"\xff\xff\xff\xff", b"\x0a\xff\xff\xff\x0f", b"\x0a\x05ab", b"\x07",
            pb.JoinRequest(client_id="client0", env_id=GRID).SerializeToString()[:-2]]
 
 
-def test_undecodable_requests_refused_and_logged(live: tuple[Live, Recorder]) -> None:
+def test_undecodable_requests_refused_and_logged(live: tuple[Live, Recorder],
+                                                 monkeypatch: pytest.MonkeyPatch) -> None:
     srv, rec = live
+    monkeypatch.setattr(service, "REFUSAL_BURST", 1000)  # every line, not the first 20 a window
     channel = srv.channel("client0")
     md = srv.sec("client0").metadata()
     n = 0
@@ -368,6 +370,6 @@ def test_stalled_and_unauthenticated_streams_while_honest_clients_finish(
     assert set(codes["stalled"]) == {None, Code.RESOURCE_EXHAUSTED, Code.UNAVAILABLE}
     assert set(codes["no token"]) <= {Code.UNAUTHENTICATED, Code.UNAVAILABLE}
     assert codes["no token"].count(Code.UNAUTHENTICATED) >= 8 * 32 * 0.5
-    refused = rec.refused()
-    assert sum(kw["code"] == "UNAUTHENTICATED" for kw in refused) == codes["no token"].count(
-        Code.UNAUTHENTICATED)
+    refused = rec.refused()  # every refusal logged, or counted once its source's burst is logged
+    assert sum(kw["code"] == "UNAUTHENTICATED" for kw in refused) + rec.unlogged(
+        "UNAUTHENTICATED") == codes["no token"].count(Code.UNAUTHENTICATED)

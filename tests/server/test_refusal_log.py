@@ -1,0 +1,93 @@
+"""Refusal log lines are bounded per source: a peer sending junk as fast as it can costs a few
+lines per window, and every refusal is still accounted for (logged, or counted in a
+``refusals not logged`` line)."""
+
+from __future__ import annotations
+
+import pytest
+
+from fmlirl.server import service
+from fmlirl.server.service import (
+    REFUSAL_BURST,
+    REFUSAL_SOURCES,
+    REFUSAL_WINDOW_S,
+    RefusalLog,
+    source_of,
+)
+from tests.server.conftest import Recorder
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+@pytest.fixture
+def rec(monkeypatch: pytest.MonkeyPatch) -> Recorder:
+    r = Recorder()
+    monkeypatch.setattr(service, "log", r)
+    return r
+
+
+def not_logged(rec: Recorder) -> list[dict[str, object]]:
+    return [kw for ev, kw in rec.events if ev == "refusals not logged"]
+
+
+def test_source_is_the_identity_else_the_host() -> None:
+    assert source_of("site3", "ipv4:10.0.0.7:5123") == "site3"
+    assert source_of(None, "ipv4:10.0.0.7:5123") == "ipv4:10.0.0.7"
+    assert source_of(None, "ipv6:[::1]:40000") == "ipv6:[::1]"
+    assert source_of(None, "unix:/tmp/sock") == "unix:/tmp/sock"
+
+
+def test_burst_logged_rest_counted_and_reported_when_the_window_ends(rec: Recorder) -> None:
+    clock = Clock()
+    log = RefusalLog(clock)
+    for k in range(500):  # one connection after another from the same host
+        log.refused(None, f"ipv4:10.0.0.7:{1000 + k}", "INVALID_ARGUMENT", method="PushUpdate",
+                    reason="junk")
+    log.refused("site1", "ipv4:10.0.0.8:1", "INVALID_ARGUMENT", method="Join", reason="x")
+    assert len(rec.refused()) == REFUSAL_BURST + 1 and not not_logged(rec)
+    clock.t = REFUSAL_WINDOW_S / 2
+    log.sweep()  # no window has ended yet
+    assert not not_logged(rec)
+    clock.t = REFUSAL_WINDOW_S
+    log.refused(None, "ipv4:10.0.0.7:9", "INVALID_ARGUMENT", method="PushUpdate", reason="junk")
+    assert not_logged(rec) == [{"source": "ipv4:10.0.0.7", "code": "INVALID_ARGUMENT",
+                                "count": 500 - REFUSAL_BURST, "window_s": REFUSAL_WINDOW_S}]
+    assert len(rec.refused()) == REFUSAL_BURST + 2  # a new window logs again
+    log.refused(None, "ipv4:10.0.0.7:9", "UNAUTHENTICATED", method="Heartbeat", reason="y")
+    assert len(rec.refused()) == REFUSAL_BURST + 3  # another code has a window of its own
+
+
+def test_every_refusal_is_accounted_for_after_flush(rec: Recorder) -> None:
+    clock = Clock()
+    log = RefusalLog(clock)
+    n = 0
+    for step in range(40):
+        clock.t = step * 0.7
+        for k in range(step % 7 * 9):
+            log.refused(None if k % 2 else f"site{k % 5}", f"ipv4:10.0.{k % 3}.1:{k}",
+                        ["INVALID_ARGUMENT", "RESOURCE_EXHAUSTED"][k % 2], method="m", reason="r")
+            n += 1
+        if step % 5 == 0:
+            log.sweep()
+    log.flush()
+    counted = rec.unlogged("INVALID_ARGUMENT") + rec.unlogged("RESOURCE_EXHAUSTED")
+    assert len(rec.refused()) + counted == n and counted > 0
+
+
+def test_sources_are_bounded(rec: Recorder) -> None:
+    clock = Clock()
+    log = RefusalLog(clock)
+    for k in range(REFUSAL_SOURCES + 300):
+        for _ in range(2):
+            log.refused(f"id{k}", "ipv4:10.0.0.1:1", "PERMISSION_DENIED", method="m", reason="r")
+    assert log.held <= REFUSAL_SOURCES + 1
+    log.flush()
+    counted = rec.unlogged("PERMISSION_DENIED")
+    assert len(rec.refused()) + counted == 2 * (REFUSAL_SOURCES + 300)
+    assert any(kw["source"] == "*" for kw in not_logged(rec))
