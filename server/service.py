@@ -64,9 +64,9 @@ peer sent; gRPC's metadata limit is 8 KiB)."""
 CHUNK_CACHE = 64
 """Serialized model chunks kept for WaitRound replies (of the current round's payload and final
 state; at the default chunk size at most 64 MiB, cleared when full)."""
-REFUSAL_BURST = 20
+REFUSAL_BURST = 5
 """Refusals logged in full per source and status code in each REFUSAL_WINDOW_S."""
-REFUSAL_WINDOW_S = 10.0
+REFUSAL_WINDOW_S = 30.0
 REFUSAL_SOURCES = 4096
 """Sources whose refusals are counted apart; beyond, refusals are counted under ``*``."""
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Federation"].full_name

@@ -258,7 +258,7 @@ GARBAGE = [b"\xff\xff\xff\xff", b"\x0a\xff\xff\xff\x0f", b"\x0a\x05ab", b"\x07",
 def test_undecodable_requests_refused_and_logged(live: tuple[Live, Recorder],
                                                  monkeypatch: pytest.MonkeyPatch) -> None:
     srv, rec = live
-    monkeypatch.setattr(service, "REFUSAL_BURST", 1000)  # every line, not the first 20 a window
+    monkeypatch.setattr(service, "REFUSAL_BURST", 1000)  # every line, not the first few a window
     channel = srv.channel("client0")
     md = srv.sec("client0").metadata()
     n = 0
