@@ -1,7 +1,8 @@
 """``fml bench load``: one ``fml-server`` under N clients at once, with stalled and garbage peers.
 
     fml bench load [--clients 10 100 1000] [--stalled 640] [--garbage 640] [--procs 3]
-                   [--env Hopper-v5] [--out runs/load] [--docs docs/load.md]
+                   [--nice 10] [--env Hopper-v5] [--out runs/load] [--docs docs/load.md]
+    fml bench load --fold-cost
 
 For each N: a real ``fml-server`` process (mutual TLS, a client registry, the ``paper`` preset's
 256x256 SAC on Hopper-v5, one round of one local step) and N lightweight clients in ``--procs``
@@ -18,11 +19,17 @@ streams that never send a message (valid certificates and tokens, 16 per identit
   server answers at once), timed by 10 clients (``--probe-clients``) in a process of their own
   every 0.25 s (until they have pushed, for the probe); every client heartbeats at the
   interval the server asks for (10 s), as fml-client does;
-* in the same run, the ceiling: the same bytes in messages of the same size pushed over
-  loopback gRPC with the same TLS to a server that only receives them.
+* in the same run, the ceilings, over loopback gRPC with the same TLS to a server that does
+  nothing else: the round's traffic (each update up, the model down in answer) from as many
+  connections as clients, and the same bytes up only from 16 connections; and that raw
+  server's peak RSS;
+* the server's log lines.
+
+The load generators run at ``--nice`` (10): on one machine the server under test gets the CPU
+first, as on a machine of its own.
 
 The last line is ``rss_ratio_1000_10=<x> ingest_vs_raw=<y> honest_p99_s=<z>`` (largest over
-smallest N, the ingest at the largest N over its ceiling, the worst p99 of any N).
+smallest N, the ingest at the largest N over its round-trip ceiling, the worst p99 of any N).
 """
 
 from __future__ import annotations
