@@ -322,7 +322,8 @@ class Coordinator:
             row = round_row(rnd.number, self.settings.local_steps, rnd.arrived, rnd.selected,
                             missing, rnd.bytes_in,
                             {g: b * rnd.fetches for g, b in rnd.group_bytes.items()},
-                            rnd.received, sorted(rnd.metric_keys), self.clock() - rnd.opened)
+                            rnd.received, sorted(rnd.metric_keys), self.clock() - rnd.opened,
+                            wire=(rnd.wire_in, rnd.wire_out, rnd.fetches, self._raw_bytes()))
             if self.state.pending is not None:
                 self._finalize_pending()
             self.state.pending = row
@@ -429,8 +430,12 @@ class Coordinator:
 
     # -- updates --------------------------------------------------------------------------
     def push(self, session_id: str, round_: int, nonce: str, chunk: pb.PayloadChunk,
-             metrics: Mapping[str, float], num_local_steps: int) -> PushResult:
+             metrics: Mapping[str, float], num_local_steps: int,
+             wire_bytes: int = 0) -> PushResult:
         """Take one chunk of an update; on the last, validate it and fold it into the round.
+
+        ``wire_bytes`` is the size of the request message that carried the chunk (the servicer's
+        count, for the round's ``wire_ratio_in``).
 
         Pushes run one at a time; the digest, decoding and checking of a whole update run outside
         the lock that every other call takes, so a thread folding updates holds up heartbeats and
@@ -455,6 +460,8 @@ class Coordinator:
             # SHA-256 of the whole payload runs here, outside the lock.
             try:
                 done = asm.add(chunk)
+                with self.cond:  # a retried chunk crossed the wire too
+                    rnd.wire_pending[nonce] = rnd.wire_pending.get(nonce, 0) + wire_bytes
             except WireError as e:
                 if asm.next_index == 0:  # nothing buffered: the refused upload takes no slot
                     with self.cond:
@@ -473,6 +480,7 @@ class Coordinator:
                 if now is None:
                     return PushResult(chunk.total, True, duplicate=True)
                 now.fold(s.index, update)
+                now.wire_in += now.wire_pending.pop(nonce, 0)
                 log.info("update counted", round=rnd.number, client_id=s.client_id, index=s.index)
                 self.state.nonces.append(nonce)
                 self._changed()
@@ -505,6 +513,12 @@ class Coordinator:
         rnd.uploads.pop(nonce, None)
         rnd.touched.pop(nonce, None)
 
+    def sent(self, round_: int, nbytes: int) -> None:
+        """The servicer sent a reply of ``nbytes`` carrying a chunk of round ``round_``'s model."""
+        with self.cond:
+            if self.round is not None and self.round.number == round_:
+                self.round.wire_out += nbytes
+
     def _make_room(self, rnd: OpenRound, now: float) -> None:
         """Room for one more partial upload: at most ``max_uploads_in_flight`` are buffered (each
         at most one update's bytes), those idle past ``upload_idle_s`` are dropped to make room,
@@ -519,6 +533,12 @@ class Coordinator:
         if len(rnd.uploads) >= limit:
             raise RefusedError(Code.RESOURCE_EXHAUSTED, f"{limit} uploads are in flight (the "
                                "server's max_uploads_in_flight); retry shortly")
+
+    def _raw_bytes(self) -> dict[str, int]:
+        """Bytes of each aggregated group's raw parameters: one model copy, no encoding."""
+        return {g: sum(int(np.prod(sh)) * torch.empty((), dtype=DTYPES[d] if isinstance(d, str)
+                                                      else d).element_size()
+                       for d, sh in self.spec[g].values()) for g in self.names}
 
     def _expected(self) -> GroupsSpec:
         return {g: self.spec[g] for g in self.names}

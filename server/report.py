@@ -12,17 +12,42 @@ from fmlirl.server.checkpoint import RunState
 from fmlirl.server.settings import ServerSettings
 
 
+def wire_by_group(total: int, encoded: Mapping[str, int]) -> dict[str, int]:
+    """``total`` message bytes shared among the groups in proportion to their encoded bytes: each
+    group carries its share of the envelope (chunk headers, request fields, framing)."""
+    size = sum(encoded.values())
+    if not size:
+        return {g: 0 for g in encoded}
+    return {g: round(total * b / size) for g, b in encoded.items()}
+
+
 def round_row(round_: int, local_steps: int, arrived: Mapping[int, Mapping[str, float]],
               selected: Sequence[int], missing: Sequence[int], bytes_in: Mapping[str, int],
               bytes_out: Mapping[str, int], received: Mapping[str, Sequence[str]],
-              metric_keys: Sequence[str], round_seconds: float) -> dict[str, Any]:
-    """The training part of a round's row (its evaluations are added by :func:`finalize_row`)."""
+              metric_keys: Sequence[str], round_seconds: float,
+              wire: tuple[int, int, int, Mapping[str, int]] | None = None) -> dict[str, Any]:
+    """The training part of a round's row (its evaluations are added by :func:`finalize_row`).
+
+    ``wire`` is (request bytes of the counted updates, reply bytes of the round's model sent,
+    model fetches, raw parameter bytes of each group): the row then has each group's bytes on
+    the wire in and out and their ratio to its raw parameter bytes (one copy per update or
+    fetch), ``wire_ratio_in`` / ``wire_ratio_out``.
+    """
     row = training_row(round_, local_steps, arrived)
     row.update({"selected": list(selected), "missing": list(missing), "updates": len(arrived),
                 "bytes_in": dict(bytes_in), "bytes_out": dict(bytes_out),
                 "received": {"groups": {g: list(ts) for g, ts in received.items()},
                              "metric_keys": list(metric_keys)},
                 "round_seconds": round_seconds})
+    if wire is not None:
+        wire_in, wire_out, fetches, raw = wire
+        win, wout = wire_by_group(wire_in, bytes_in), wire_by_group(wire_out, bytes_out)
+        row.update({
+            "raw_bytes": dict(raw), "wire_bytes_in": win, "wire_bytes_out": wout,
+            "wire_ratio_in": {g: round(win[g] / (raw[g] * len(arrived)), 6)
+                              for g in win if arrived and raw.get(g)},
+            "wire_ratio_out": {g: round(wout[g] / (raw[g] * fetches), 6)
+                               for g in wout if fetches and raw.get(g)}})
     return row
 
 

@@ -113,6 +113,13 @@ class OpenRound:
     arrived: dict[int, dict[str, float]] = field(default_factory=dict)
     bytes_in: dict[str, int] = field(default_factory=dict)
     fetches: int = 0
+    wire_in: int = 0
+    """Bytes of the request messages that carried the counted updates (gRPC's 5-byte prefix
+    included)."""
+    wire_out: int = 0
+    """Bytes of the reply messages that carried this round's model to the clients."""
+    wire_pending: dict[str, int] = field(default_factory=dict)
+    """Request bytes of each upload not yet counted, by nonce."""
     uploads: dict[str, tuple[int, Reassembler]] = field(default_factory=dict)
     touched: dict[str, float] = field(default_factory=dict)
     """When each partial upload last received a chunk."""

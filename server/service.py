@@ -69,6 +69,8 @@ REFUSAL_BURST = 5
 REFUSAL_WINDOW_S = 30.0
 REFUSAL_SOURCES = 4096
 """Sources whose refusals are counted apart; beyond, refusals are counted under ``*``."""
+GRPC_PREFIX = 5
+"""Bytes gRPC puts before every message (a compressed flag and the length), counted on the wire."""
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Federation"].full_name
 
 
@@ -369,6 +371,8 @@ class FederationService:
         data = reply.SerializeToString() + self._chunk_field(v.chunk)
         async with self.sends:  # a model chunk: at most payload_sends of them are in the sending
             await context.write(data)
+        if not v.finished:
+            self.c.sent(v.round, len(data) + GRPC_PREFIX)
         return None
 
     def _chunk_field(self, chunk: pb.PayloadChunk) -> bytes:
@@ -396,7 +400,7 @@ class FederationService:
         # for most of their time (hashlib, numpy, torch), so the loop serves other calls meanwhile.
         res = await self.loop.run_in_executor(self.folder, lambda: self._run(
             lambda: self.c.push(r.session_id, r.round, r.nonce, r.chunk, metrics,
-                                r.num_local_steps)))
+                                r.num_local_steps, wire_bytes=r.ByteSize() + GRPC_PREFIX)))
         return pb.PushReply(accepted=True, next_chunk_index=res.next_chunk_index,
                             complete=res.complete, duplicate=res.duplicate).SerializeToString()
 

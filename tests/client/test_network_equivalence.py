@@ -45,8 +45,18 @@ def check_wire_record(rows: list[dict[str, Any]], groups: dict[str, set[str]]) -
         assert {g: set(ts) for g, ts in received["groups"].items()} == groups
         assert all(k.startswith(("irl/", "sac/")) for k in received["metric_keys"])
         assert set(row["bytes_in"]) == set(groups) and all(b > 0 for b in row["bytes_in"].values())
+        # Bytes on the wire: every group's share of the request messages, above its encoded and
+        # its raw bytes, and the ratio to the raw parameters of one copy per update.
+        win, raw = row["wire_bytes_in"], row["raw_bytes"]
+        assert set(win) == set(groups) and sum(win.values()) > sum(row["bytes_in"].values())
+        for g in groups:
+            assert win[g] > row["bytes_in"][g] > raw[g] * row["updates"] > 0
+            assert row["wire_ratio_in"][g] == pytest.approx(win[g] / (raw[g] * row["updates"]),
+                                                            abs=1e-6)
         if row["round"] > 1:
             assert set(row["bytes_out"]) == set(groups)
+            assert set(row["wire_ratio_out"]) == set(groups)
+            assert all(r > 1 for r in row["wire_ratio_out"].values())
         assert row["missing"] == [] and row["updates"] == 3
 
 

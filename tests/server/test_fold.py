@@ -12,7 +12,8 @@ import pytest
 import torch
 
 from fmlirl.common.aggregation import weighted_mean
-from fmlirl.common.wire import PROTOCOL_VERSION
+from fmlirl.common.wire import PROTOCOL_VERSION, chunk_groups
+from fmlirl.proto.v1 import federation_pb2 as pb
 from fmlirl.server.coordinator import Coordinator, RefusedError
 from fmlirl.server.rounds import Code, OpenRound
 from tests.server.conftest import Grid
@@ -92,3 +93,30 @@ def test_pushes_from_threads_at_once_count_each_update_once(grid: Grid, tmp_path
     for g, ts in mean.items():
         for n, t in ts.items():
             torch.testing.assert_close(c.global_groups[g][n], t, rtol=0, atol=1e-6)
+
+
+def test_bytes_on_the_wire_are_the_messages_that_carried_the_round(grid: Grid,
+                                                                   tmp_path: Path) -> None:
+    c, sids = _two_clients(grid, tmp_path)
+    ups = [grid.shifted(grid.groups(), 0.5), grid.shifted(grid.groups(), -2.0)]
+    sent_in = 0
+    for k, up in enumerate(ups):
+        for chunk in chunk_groups(up, 512):  # several chunks an update, one retried
+            msg = pb.UpdateChunk(session_id=sids[k], round=1, nonce=f"n{k}", chunk=chunk,
+                                 metrics={"irl/reward_gap": 1.0}, num_local_steps=1)
+            size = msg.ByteSize() + 5
+            c.push(sids[k], 1, f"n{k}", chunk, {"irl/reward_gap": 1.0}, 1, wire_bytes=size)
+            sent_in += size
+            if chunk.index == 0 and chunk.total > 1:  # a retried chunk crossed the wire too
+                c.push(sids[k], 1, f"n{k}", chunk, {"irl/reward_gap": 1.0}, 1, wire_bytes=size)
+                sent_in += size
+    c.sent(1, 1000)
+    c.sent(1, 234)
+    c.sent(0, 99)  # another round's: not this one's
+    row = c.close_round()
+    raw = {g: sum(t.numel() * t.element_size() for t in ts.values()) for g, ts in ups[0].items()}
+    assert row["raw_bytes"] == raw
+    assert abs(sum(row["wire_bytes_in"].values()) - sent_in) <= len(raw)  # shares, rounded
+    for g in raw:
+        assert row["wire_ratio_in"][g] == round(row["wire_bytes_in"][g] / (2 * raw[g]), 6) > 1
+    assert row["wire_ratio_out"] == {}  # no fetch of round 1's model counted (fetches 0)
