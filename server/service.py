@@ -69,6 +69,12 @@ REFUSAL_BURST = 5
 REFUSAL_WINDOW_S = 30.0
 REFUSAL_SOURCES = 4096
 """Sources whose refusals are counted apart; beyond, refusals are counted under ``*``."""
+JUNK_STRIKES = 10
+"""Requests refused as malformed (INVALID_ARGUMENT) from one source within JUNK_WINDOW_S that put
+it in the penalty box ..."""
+JUNK_WINDOW_S = 10.0
+JUNK_BOX_S = 30.0
+"""... for this long: its calls are refused as they start, before their request is read."""
 GRPC_PREFIX = 5
 """Bytes gRPC puts before every message (a compressed flag and the length), counted on the wire."""
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Federation"].full_name
@@ -188,6 +194,51 @@ class RefusalLog:
             w[2] = 0
 
 
+class PenaltyBox:
+    """Sources (see :func:`source_of`) that keep sending malformed requests, refused at the gate
+    for a while: :data:`JUNK_STRIKES` INVALID_ARGUMENT refusals within :data:`JUNK_WINDOW_S` box
+    a source for :data:`JUNK_BOX_S`, during which its calls are refused as they start
+    (RESOURCE_EXHAUSTED, naming the time left) without reading or decoding their request. At most
+    :data:`REFUSAL_SOURCES` sources are tracked; beyond, a new source is not tracked until old
+    ones have expired. Used on the event loop only."""
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
+        self.clock = clock
+        self._sources: dict[str, list[float]] = {}
+        """source -> [window start, strikes, boxed until]."""
+
+    def boxed(self, source: str) -> float:
+        """Seconds ``source`` stays in the box (0: it is not)."""
+        s = self._sources.get(source)
+        return max(0.0, s[2] - self.clock()) if s is not None else 0.0
+
+    def strike(self, source: str) -> None:
+        now = self.clock()
+        s = self._sources.get(source)
+        if s is None or (now - s[0] >= JUNK_WINDOW_S and now >= s[2]):
+            if s is None and len(self._sources) >= REFUSAL_SOURCES:
+                self._expire(now)
+                if len(self._sources) >= REFUSAL_SOURCES:
+                    return
+            s = self._sources[source] = [now, 0.0, 0.0]
+        s[1] += 1
+        if s[1] >= JUNK_STRIKES and now >= s[2]:
+            s[2] = now + JUNK_BOX_S
+            log.warning("penalty box", source=bounded(source, 128), strikes=int(s[1]),
+                        window_s=JUNK_WINDOW_S, boxed_s=JUNK_BOX_S)
+            s[0], s[1] = now + JUNK_BOX_S, 0.0  # a new window once out of the box
+
+    @property
+    def held(self) -> int:
+        """Sources tracked."""
+        return len(self._sources)
+
+    def _expire(self, now: float) -> None:
+        for k in [k for k, s in self._sources.items() if now - s[0] >= JUNK_WINDOW_S
+                  and now >= s[2]]:
+            del self._sources[k]
+
+
 class Changes:
     """An asyncio event that the coordinator's changes set, from any thread."""
 
@@ -228,6 +279,7 @@ class FederationService:
         self._chunks: dict[int, tuple[pb.PayloadChunk, bytes]] = {}
         self.folder = ThreadPoolExecutor(1, thread_name_prefix="fmlirl-fold")
         self.refusals = RefusalLog()
+        self.box = PenaltyBox()
         self._sweeper = self.loop.create_task(self._sweep_refusals())
         methods: dict[str, tuple[type[Message], Handler]] = {
             "Join": (pb.JoinRequest, self.join),
@@ -264,6 +316,10 @@ class FederationService:
                         identity = self.auth.identify(context)
                     except AuthError as e:
                         raise GateError(e.code, str(e)) from None
+                left = self.box.boxed(source_of(identity, peer))
+                if left:
+                    raise GateError(grpc.StatusCode.RESOURCE_EXHAUSTED, f"too many malformed "
+                                    f"requests: this client's calls are refused for {left:.0f} s")
                 # Without authentication the peer is the connection (address and port).
                 who = identity if identity is not None else peer
                 self.peers.enter(who)
@@ -289,6 +345,8 @@ class FederationService:
             except GateError as e:
                 reason = bounded(e.reason)
                 self.refusals.refused(identity, peer, e.code.name, method=method, reason=reason)
+                if e.code == grpc.StatusCode.INVALID_ARGUMENT:
+                    self.box.strike(source_of(identity, peer))
                 await context.abort(e.code, reason)
             finally:
                 if key is not None:

@@ -84,6 +84,9 @@ class Live:
 def live(tmp_path: Path, creds: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[tuple[Live, Recorder]]:
     rec = Recorder()
     monkeypatch.setattr(service, "log", rec)
+    # These tests send one malformed request after another from the same clients and look at each
+    # answer; the penalty box that would refuse such a client has tests of its own.
+    monkeypatch.setattr(service, "JUNK_STRIKES", 10**9)
     srv = Live(tmp_path, creds)
     try:
         yield srv, rec
@@ -276,6 +279,29 @@ def test_undecodable_requests_refused_and_logged(live: tuple[Live, Recorder],
     assert len(logged) == n
     assert sum("that are not a" in kw["reason"] for kw in logged) >= 5 * 4
     assert not srv.c.state.roster
+
+
+def test_a_client_that_keeps_sending_junk_is_refused_unread_for_a_while(
+        live: tuple[Live, Recorder], monkeypatch: pytest.MonkeyPatch) -> None:
+    srv, rec = live
+    monkeypatch.setattr(service, "JUNK_STRIKES", 4)
+    monkeypatch.setattr(service, "JUNK_BOX_S", 1.5)
+    stub0, md0 = srv.stub("client0")
+    stub1, md1 = srv.stub("client1")
+    junk = srv.channel("client0").unary_unary(f"/{SERVICE_NAME}/Heartbeat")
+    for _ in range(4):
+        code, _ = code_of(lambda: junk(b"\x07", timeout=10, metadata=md0))
+        assert code == grpc.StatusCode.INVALID_ARGUMENT
+    # Boxed: even a valid Join is refused as it starts, unread (the roster stays empty) ...
+    code, details = code_of(lambda: stub0.Join(join_req("client0"), timeout=10, metadata=md0))
+    assert code == grpc.StatusCode.RESOURCE_EXHAUSTED and "too many malformed" in details
+    assert "client0" not in srv.c.state.roster
+    assert [kw["source"] for ev, kw in rec.events if ev == "penalty box"] == ["client0"]
+    # ... other clients are not ...
+    assert stub1.Join(join_req("client1"), timeout=10, metadata=md1).accepted
+    # ... and once the box time is over, the client is served again.
+    time.sleep(1.6)
+    assert stub0.Join(join_req("client0"), timeout=10, metadata=md0).accepted
 
 
 @given(st.binary(max_size=200))

@@ -1,6 +1,7 @@
 """Refusal log lines are bounded per source: a peer sending junk as fast as it can costs a few
 lines per window, and every refusal is still accounted for (logged, or counted in a
-``refusals not logged`` line)."""
+``refusals not logged`` line). A source that keeps sending junk goes in the penalty box for a
+while (the live test is in test_hostile.py)."""
 
 from __future__ import annotations
 
@@ -8,9 +9,13 @@ import pytest
 
 from fmlirl.server import service
 from fmlirl.server.service import (
+    JUNK_BOX_S,
+    JUNK_STRIKES,
+    JUNK_WINDOW_S,
     REFUSAL_BURST,
     REFUSAL_SOURCES,
     REFUSAL_WINDOW_S,
+    PenaltyBox,
     RefusalLog,
     source_of,
 )
@@ -91,3 +96,41 @@ def test_sources_are_bounded(rec: Recorder) -> None:
     counted = rec.unlogged("PERMISSION_DENIED")
     assert len(rec.refused()) + counted == 2 * (REFUSAL_SOURCES + 300)
     assert any(kw["source"] == "*" for kw in not_logged(rec))
+
+
+def test_penalty_box_after_enough_strikes_in_a_window(rec: Recorder) -> None:
+    clock = Clock()
+    box = PenaltyBox(clock)
+    for k in range(JUNK_STRIKES - 1):
+        clock.t = k * (JUNK_WINDOW_S / JUNK_STRIKES)
+        box.strike("site1")
+    assert box.boxed("site1") == 0 and box.boxed("other") == 0
+    clock.t = JUNK_WINDOW_S * 0.95
+    box.strike("site1")
+    assert box.boxed("site1") == pytest.approx(JUNK_BOX_S)
+    clock.t += JUNK_BOX_S / 2
+    box.strike("site1")  # junk while boxed does not lengthen the box
+    assert box.boxed("site1") == pytest.approx(JUNK_BOX_S / 2)
+    clock.t += JUNK_BOX_S / 2
+    assert box.boxed("site1") == 0
+    assert [kw["source"] for ev, kw in rec.events if ev == "penalty box"] == ["site1"]
+
+
+def test_strikes_spread_over_windows_never_box(rec: Recorder) -> None:
+    clock = Clock()
+    box = PenaltyBox(clock)
+    for k in range(10 * JUNK_STRIKES):  # just under the rate, for a long time
+        clock.t = k * JUNK_WINDOW_S / (JUNK_STRIKES - 1)
+        box.strike("slow")
+        assert box.boxed("slow") == 0
+
+
+def test_penalty_box_sources_are_bounded(rec: Recorder) -> None:
+    clock = Clock()
+    box = PenaltyBox(clock)
+    for k in range(REFUSAL_SOURCES + 100):
+        box.strike(f"id{k}")
+    assert box.held == REFUSAL_SOURCES
+    clock.t = JUNK_WINDOW_S  # the old windows have ended: new sources are tracked again
+    box.strike("late")
+    assert box.held == 1 and box.boxed("late") == 0
