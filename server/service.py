@@ -5,7 +5,8 @@ Every call passes one gate, in this order, before anything per call is committed
 
 1. **who** (:class:`~fmlirl.server.auth.Authenticator`): the TLS certificate and the bearer token
    are checked as the call starts, before its request message is read, so a peer without valid
-   credentials is refused at once and holds nothing;
+   credentials is refused at once and holds nothing; so is a client in the
+   :class:`PenaltyBox` (it kept sending malformed requests);
 2. **how many**: one client (one address when authentication is off) may have
    ``max_calls_per_peer`` calls open at once, and one connection ``max_streams_per_connection``
    HTTP/2 streams; more are refused with RESOURCE_EXHAUSTED;
