@@ -400,6 +400,9 @@ class Point:
     """Peak RSS of the raw server that swapped them with as many connections."""
     log_lines: int
     """Lines the server logged (at --server-log-level), refusals included."""
+    server_sockets: int
+    """The most sockets the server held open at once (clients' connections, the attackers',
+    its listener)."""
 
 
 def _spawn(role: str, spec: dict[str, Any], tmp: Path, name: str) -> subprocess.Popen[str]:
@@ -419,11 +422,22 @@ def _result(proc: subprocess.Popen[str], timeout: float) -> dict[str, Any]:
 
 
 def _peak_rss(pid: int, stop: threading.Event, peak: list[float]) -> None:
+    """``peak[0]``: the process's VmHWM (MB); ``peak[1]``, if there: the most sockets it held open
+    at once (sampled every 0.5 s; each client has one TCP connection of its own)."""
+    last = 0.0
     while not stop.is_set():
         try:
             for line in Path(f"/proc/{pid}/status").read_text().splitlines():
                 if line.startswith("VmHWM:"):
                     peak[0] = max(peak[0], int(line.split()[1]) / 1024)
+            if len(peak) > 1 and time.monotonic() - last >= 0.5:
+                last = time.monotonic()
+                fds = Path(f"/proc/{pid}/fd")
+                socks = 0
+                for fd in fds.iterdir():
+                    with contextlib.suppress(OSError):
+                        socks += os.readlink(fd).startswith("socket:")
+                peak[1] = max(peak[1], socks)
         except OSError:
             return
         stop.wait(0.05)
@@ -465,7 +479,7 @@ def run_point(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: 
          "--round-deadline-s", "900", "--final-grace-s", "300", "--heartbeat-interval-s", "10",
          "--liveness-timeout-s", "900", "--log-level", args.server_log_level],
         stdout=server_log, stderr=subprocess.STDOUT)
-    peak = [0.0]
+    peak = [0.0, 0.0]
     halt = threading.Event()
     threading.Thread(target=_peak_rss, args=(server.pid, halt, peak), daemon=True).start()
     try:
@@ -538,7 +552,7 @@ def run_point(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: 
                  sum(r["retries"] for r in results),
                  sum(r["cancelled_at_once"] for r in results), hostile_res["stalled_ended"],
                  hostile_res["garbage_answers"], time.perf_counter() - t_start, oneway, raw_rss,
-                 log_lines)
+                 log_lines, int(peak[1]))
 
 
 def _raw_ceiling(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: Path,

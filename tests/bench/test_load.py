@@ -30,6 +30,7 @@ def test_bench_load_small(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
         assert pt["raw_mb_s"] > 0 and pt["raw_oneway_mb_s"] > 0 and pt["peak_rss_mb"] > 100
         assert 100 < pt["raw_rss_mb"] < pt["peak_rss_mb"]  # the raw server has no torch
         assert pt["log_lines"] == len((out / "work" / f"server-{n}.log").read_text().splitlines())
+        assert pt["server_sockets"] >= n  # a connection of its own for every client
         # The garbage peers were answered, each refusal with INVALID_ARGUMENT (bytes that do not
         # decode) or NOT_FOUND (bytes that happen to decode, naming no session).
         assert pt["garbage_answers"].get("INVALID_ARGUMENT", 0) > 0
