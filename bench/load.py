@@ -421,16 +421,16 @@ def _result(proc: subprocess.Popen[str], timeout: float) -> dict[str, Any]:
     raise RuntimeError(f"worker exited {proc.returncode} without a result: {out[-2000:]}")
 
 
-def _peak_rss(pid: int, stop: threading.Event, peak: list[float]) -> None:
-    """``peak[0]``: the process's VmHWM (MB); ``peak[1]``, if there: the most sockets it held open
-    at once (sampled every 0.5 s; each client has one TCP connection of its own)."""
+def _peak_rss(pid: int, stop: threading.Event, peak: list[float], sockets: bool = False) -> None:
+    """``peak[0]``: the process's VmHWM (MB); with ``sockets``, ``peak[1]``: the most sockets it
+    held open at once (sampled every 0.5 s; each client has one TCP connection of its own)."""
     last = 0.0
     while not stop.is_set():
         try:
             for line in Path(f"/proc/{pid}/status").read_text().splitlines():
                 if line.startswith("VmHWM:"):
                     peak[0] = max(peak[0], int(line.split()[1]) / 1024)
-            if len(peak) > 1 and time.monotonic() - last >= 0.5:
+            if sockets and time.monotonic() - last >= 0.5:
                 last = time.monotonic()
                 fds = Path(f"/proc/{pid}/fd")
                 socks = 0
@@ -481,7 +481,7 @@ def run_point(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: 
         stdout=server_log, stderr=subprocess.STDOUT)
     peak = [0.0, 0.0]
     halt = threading.Event()
-    threading.Thread(target=_peak_rss, args=(server.pid, halt, peak), daemon=True).start()
+    threading.Thread(target=_peak_rss, args=(server.pid, halt, peak, True), daemon=True).start()
     try:
         port_file = run_dir / "port"
         deadline = time.monotonic() + 120

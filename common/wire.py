@@ -199,9 +199,9 @@ def _check_finite(t: torch.Tensor, label: str) -> None:
         return
     # numpy's isfinite is one vectorised pass; torch's (CPU, 2.13) is several kernels and about
     # 20 times slower, which made this check the largest part of the server's fold.
-    if t.dtype in _NUMPY_FLOATS and bool(np.isfinite(t.numpy()).all()):
-        return
-    if t.dtype not in _NUMPY_FLOATS and bool(torch.isfinite(t).all()):
+    finite = (np.isfinite(t.numpy()).all() if t.dtype in _NUMPY_FLOATS
+              else torch.isfinite(t).all())
+    if bool(finite):
         return
     n_nan = int(torch.isnan(t).sum())
     n_inf = int(torch.isinf(t).sum())

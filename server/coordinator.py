@@ -81,15 +81,25 @@ def expected_groups(env_id: str, config: LearnerConfig) -> GroupsSpec:
     return group_spec(learner.get_groups(learner.group_names))
 
 
+def _zeros(spec: GroupsSpec, names: Sequence[str]) -> dict[str, dict[str, torch.Tensor]]:
+    """The groups ``names`` of ``spec`` as tensors of zeros."""
+    def zeros(dtype: str | torch.dtype, shape: Sequence[int]) -> torch.Tensor:
+        return torch.zeros(tuple(shape), dtype=DTYPES[dtype] if isinstance(dtype, str) else dtype)
+
+    return {g: {n: zeros(d, sh) for n, (d, sh) in spec[g].items()} for g in names}
+
+
 def update_bytes_bound(spec: GroupsSpec, names: Sequence[str]) -> int:
     """The most bytes a valid update of groups ``names`` can serialize to: the groups of ``spec``
     as zeros, serialized (an update of the same names, dtypes and shapes has the same size), with
     room to spare for the varints of the header."""
-    def zeros(dtype: str | torch.dtype, shape: Sequence[int]) -> torch.Tensor:
-        return torch.zeros(tuple(shape), dtype=DTYPES[dtype] if isinstance(dtype, str) else dtype)
+    return len(serialize_groups(_zeros(spec, names))) + 4096
 
-    groups = {g: {n: zeros(d, sh) for n, (d, sh) in spec[g].items()} for g in names}
-    return len(serialize_groups(groups)) + 4096
+
+def raw_bytes(spec: GroupsSpec, names: Sequence[str]) -> dict[str, int]:
+    """Bytes of each group's raw parameters: one copy, no encoding."""
+    return {g: sum(t.numel() * t.element_size() for t in ts.values())
+            for g, ts in _zeros(spec, names).items()}
 
 
 @dataclass
@@ -128,6 +138,7 @@ class Coordinator:
         # anything is buffered.
         self.limits = limits or WireLimits(max_chunk_bytes=settings.chunk_size,
                                            max_payload_bytes=update_bytes_bound(self.spec, self.names))
+        self.raw_bytes = raw_bytes(self.spec, self.names)
         self.run_dir = Path(settings.run_dir)
         self.cond = threading.Condition()
         self._pushing = threading.Lock()
@@ -323,7 +334,7 @@ class Coordinator:
                             missing, rnd.bytes_in,
                             {g: b * rnd.fetches for g, b in rnd.group_bytes.items()},
                             rnd.received, sorted(rnd.metric_keys), self.clock() - rnd.opened,
-                            wire=(rnd.wire_in, rnd.wire_out, rnd.fetches, self._raw_bytes()))
+                            wire=(rnd.wire_in, rnd.wire_out, rnd.fetches, self.raw_bytes))
             if self.state.pending is not None:
                 self._finalize_pending()
             self.state.pending = row
@@ -456,12 +467,12 @@ class Coordinator:
                 if owner != s.index:
                     raise RefusedError(Code.INVALID_ARGUMENT, "nonce belongs to another client's "
                                        "upload")
-            # Only pushes (one at a time) touch an upload's Reassembler; the last chunk's
-            # SHA-256 of the whole payload runs here, outside the lock.
+            # Only pushes (one at a time, under _pushing) touch an upload's Reassembler and
+            # wire_pending; the last chunk's SHA-256 of the whole payload runs here, outside cond.
             try:
                 done = asm.add(chunk)
-                with self.cond:  # a retried chunk crossed the wire too
-                    rnd.wire_pending[nonce] = rnd.wire_pending.get(nonce, 0) + wire_bytes
+                # A retried chunk crossed the wire too.
+                rnd.wire_pending[nonce] = rnd.wire_pending.get(nonce, 0) + wire_bytes
             except WireError as e:
                 if asm.next_index == 0:  # nothing buffered: the refused upload takes no slot
                     with self.cond:
@@ -476,12 +487,13 @@ class Coordinator:
             with self.cond:
                 # The round may have closed meanwhile (its deadline passed: refused as stale) or
                 # counted this nonce; round numbers only grow, so the same number is the same round.
-                s, now = self._push_target(session_id, round_, nonce)
-                if now is None:
+                s, still = self._push_target(session_id, round_, nonce)
+                if still is None:
                     return PushResult(chunk.total, True, duplicate=True)
-                now.fold(s.index, update)
-                now.wire_in += now.wire_pending.pop(nonce, 0)
-                log.info("update counted", round=rnd.number, client_id=s.client_id, index=s.index)
+                still.fold(s.index, update)
+                still.wire_in += still.wire_pending.pop(nonce, 0)
+                log.info("update counted", round=still.number, client_id=s.client_id,
+                         index=s.index)
                 self.state.nonces.append(nonce)
                 self._changed()
                 return PushResult(asm.next_index, True)
@@ -533,12 +545,6 @@ class Coordinator:
         if len(rnd.uploads) >= limit:
             raise RefusedError(Code.RESOURCE_EXHAUSTED, f"{limit} uploads are in flight (the "
                                "server's max_uploads_in_flight); retry shortly")
-
-    def _raw_bytes(self) -> dict[str, int]:
-        """Bytes of each aggregated group's raw parameters: one model copy, no encoding."""
-        return {g: sum(int(np.prod(sh)) * torch.empty((), dtype=DTYPES[d] if isinstance(d, str)
-                                                      else d).element_size()
-                       for d, sh in self.spec[g].values()) for g in self.names}
 
     def _expected(self) -> GroupsSpec:
         return {g: self.spec[g] for g in self.names}

@@ -119,7 +119,8 @@ class OpenRound:
     wire_out: int = 0
     """Bytes of the reply messages that carried this round's model to the clients."""
     wire_pending: dict[str, int] = field(default_factory=dict)
-    """Request bytes of each upload not yet counted, by nonce."""
+    """Request bytes of each upload not yet counted, by nonce (touched by pushes only, one at a
+    time)."""
     uploads: dict[str, tuple[int, Reassembler]] = field(default_factory=dict)
     touched: dict[str, float] = field(default_factory=dict)
     """When each partial upload last received a chunk."""
