@@ -24,6 +24,7 @@ import grpc
 
 from fmlirl.client.security import ClientSecurity
 from fmlirl.common.aggregation import Groups
+from fmlirl.common.compression import CodecError, CompressionConfig, encode_groups_for_wire
 from fmlirl.common.grpc_options import client_channel_options
 from fmlirl.common.logs import get_logger
 from fmlirl.common.shards import Shard, SpaceSpec
@@ -106,6 +107,7 @@ class Session:
         self.stub = pb_grpc.FederationStub(self.channel)
         self.session_id = ""
         self.join_reply = pb.JoinReply()
+        self.compression = CompressionConfig()
 
     def close(self) -> None:
         self.channel.close()
@@ -142,6 +144,12 @@ class Session:
         if isinstance(mean_return, int | float):
             req.expert_return = float(mean_return)
         reply = self.call(lambda: self.stub.Join(req, timeout=self.rpc_timeout_s, metadata=self.md))
+        try:
+            self.compression = (CompressionConfig.model_validate_json(reply.compression_json)
+                                if reply.compression_json else CompressionConfig())
+        except ValueError as e:  # pydantic's ValidationError is a ValueError
+            raise ClientError(f"the server's compression setting is not one this client knows "
+                              f"({reply.compression_json[:200]!r}): {e}") from None
         self.session_id = reply.session_id
         self.requested_index = reply.client_index  # a rejoin keeps the same seed slot
         self.join_reply = reply
@@ -173,9 +181,19 @@ class Session:
             if head is not None:
                 log.info("round moved on while fetching", reason=rc.reason)
 
-    def push(self, round_: int, groups: Groups, metrics: dict[str, float], steps: int) -> bool:
-        """Upload one update, retrying with the same nonce; False if the server refused it."""
+    def push(self, round_: int, groups: Groups, metrics: dict[str, float], steps: int,
+             reference: Groups | None = None) -> bool:
+        """Upload one update, retrying with the same nonce; False if the server refused it.
+
+        ``reference`` is the round's global model as fetched (empty in the first round): under
+        the run's compression each group travels as its coded delta from it."""
         metrics = finite_metrics(metrics)
+        if self.compression.active():
+            try:
+                groups = encode_groups_for_wire(groups, self.compression, reference)
+            except CodecError as e:
+                raise ClientError(f"round {round_}: the update cannot travel under the run's "
+                                  f"compression ({self.compression.model_dump_json()}): {e}") from None
         chunks = chunk_groups(groups, self.join_reply.chunk_size or (1 << 20))
         nonce = uuid.uuid4().hex
         i = 0
@@ -312,6 +330,7 @@ def _one_round(session: Session, learner: Learner, names: list[str],
             session.heartbeat(r, k, steps, learner.env_steps)
 
         means = run_local_steps(learner, steps, after_step=progress)
-    ok = session.push(r, learner.get_groups(names) if names else {}, means, steps)
+    ok = session.push(r, learner.get_groups(names) if names else {}, means, steps,
+                      reference=groups)
     blog.info("pushed", counted=ok)
     return r + 1

@@ -14,6 +14,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from fmlirl.common.aggregation import AggregateMode, RobustConfig, Weighting
+from fmlirl.common.compression import CompressionConfig
 from fmlirl.common.config import merge_trees
 from fmlirl.irl.mdp import GRIDWORLD_ID
 from fmlirl.irl.presets import DEFAULT_PRESET, PRESETS, Preset, preset_values
@@ -147,6 +148,10 @@ class RunSettings(LearnerConfig):
                                  "or by demonstration count (over the arrived updates)")
     robust: RobustConfig = Field(RobustConfig(), description="robust aggregation per group "
                                  "(median, trimmed mean, update clipping); default: the mean")
+    compression: CompressionConfig = Field(CompressionConfig(), description="codec of each "
+                                           "group's updates on the wire (float16, int8 with a "
+                                           "per-tensor scale, of the delta from the round's "
+                                           "model); default: none")
     seed: int = Field(0, description="run seed; client i uses seed*1000+i")
     eval_every: int = Field(1, ge=1, description="evaluate the true return every this many "
                             "rounds (and after the last)")

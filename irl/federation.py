@@ -27,6 +27,7 @@ from fmlirl.common.aggregation import (
     client_weights,
     groups_for_mode,
 )
+from fmlirl.common.compression import roundtrip_groups
 from fmlirl.common.config import ConfigError
 from fmlirl.common.shards import Shard
 from fmlirl.common.tensors import save_tensors
@@ -97,6 +98,8 @@ def run_round(learners: Sequence[Learner], settings: RunSettings, reference: Gro
         for i in tampered:
             assert tamper is not None
             updates[i] = tamper(i, round_, updates[i], start[i])
+        if settings.compression.active():  # what the server decodes of each coded update
+            updates = [roundtrip_groups(u, settings.compression, reference) for u in updates]
         merged = aggregate(updates, weights, names, settings.robust, reference)
         for learner in learners:
             learner.set_groups(merged)

@@ -28,6 +28,7 @@ from fmlirl.common.aggregation import (
     aggregation_weights,
     groups_for_mode,
 )
+from fmlirl.common.compression import groups_wire_spec
 from fmlirl.common.logs import get_logger
 from fmlirl.common.shards import Shard, SpaceSpec
 from fmlirl.common.wire import (
@@ -136,8 +137,10 @@ class Coordinator:
         # An upload chunk is at most the chunk size announced at join, and a whole update at most
         # the run's groups serialized (plus room for names and headers): both checked before
         # anything is buffered.
-        self.limits = limits or WireLimits(max_chunk_bytes=settings.chunk_size,
-                                           max_payload_bytes=update_bytes_bound(self.spec, self.names))
+        self.limits = limits or WireLimits(
+            max_chunk_bytes=settings.chunk_size,
+            max_payload_bytes=update_bytes_bound(
+                groups_wire_spec(self._expected(), settings.compression), self.names))
         self.raw_bytes = raw_bytes(self.spec, self.names)
         self.run_dir = Path(settings.run_dir)
         self.cond = threading.Condition()
@@ -302,7 +305,8 @@ class Coordinator:
                                 now + self.settings.round_deadline_s,
                                 sums={g: GroupAggregator(g, self.settings.robust,
                                                          self.global_groups.get(g))
-                                      for g in self.names})
+                                      for g in self.names},
+                                model=self.global_groups)
             log.info("round open", round=r, selected=active)
             self._changed(rounds=True)
             return r
@@ -482,8 +486,10 @@ class Coordinator:
                 return PushResult(asm.next_index, False)
             with self.cond:
                 self._drop_upload(rnd, nonce)
+            # rnd.model is the round's own (global_groups is replaced, never changed, at a close)
             update = OpenRound.validate(asm.result(), metrics, num_local_steps, self.names,
-                                        self.settings.local_steps, self._expected(), self.limits)
+                                        self.settings.local_steps, self._expected(), self.limits,
+                                        self.settings.compression, rnd.model)
             with self.cond:
                 # The round may have closed meanwhile (its deadline passed: refused as stale) or
                 # counted this nonce; round numbers only grow, so the same number is the same round.

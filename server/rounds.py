@@ -14,6 +14,12 @@ import torch
 from google.protobuf.message import DecodeError
 
 from fmlirl.common.aggregation import GroupAggregator, Groups
+from fmlirl.common.compression import (
+    CodecError,
+    CompressionConfig,
+    decode_group,
+    groups_wire_spec,
+)
 from fmlirl.common.wire import (
     GroupsSpec,
     Reassembler,
@@ -109,6 +115,9 @@ class OpenRound:
     group_bytes: dict[str, int]
     opened: float
     deadline: float
+    model: Groups = field(default_factory=dict)
+    """The global model the round opened with (empty in the first round): what compressed
+    updates are deltas from."""
     sums: dict[str, GroupAggregator] = field(default_factory=dict)
     arrived: dict[int, dict[str, float]] = field(default_factory=dict)
     bytes_in: dict[str, int] = field(default_factory=dict)
@@ -131,10 +140,16 @@ class OpenRound:
     @staticmethod
     def validate(payload: bytes, metrics: Mapping[str, float], num_local_steps: int,
                  names: Sequence[str], local_steps: int, expected: GroupsSpec | None,
-                 limits: WireLimits) -> Update:
+                 limits: WireLimits, compression: CompressionConfig | None = None,
+                 reference: Groups | None = None) -> Update:
         """Decode and check one complete update against the run, touching no round state (so it
         may run outside the coordinator's lock); raises :class:`RefusedError` (INVALID_ARGUMENT)
-        when it is not exactly the run's groups (names, shapes, dtypes), all finite."""
+        when it is not exactly the run's groups (names, shapes, dtypes), all finite.
+
+        Under ``compression`` the update must be each group coded as
+        :mod:`fmlirl.common.compression` says (its wire dtypes and shapes, checked before
+        anything is allocated), decoded against ``reference`` (the round's global model; None
+        or empty in the first round) and finite once decoded."""
         bad = Code.INVALID_ARGUMENT
         if num_local_steps != local_steps:
             raise RefusedError(bad, f"update after {num_local_steps} local steps; the run does "
@@ -147,9 +162,18 @@ class OpenRound:
         got = [g.name for g in gset.groups]
         if sorted(got) != sorted(names):
             raise RefusedError(bad, f"update carries groups {got}; the run aggregates {list(names)}")
+        coded = compression is not None and compression.active() and expected is not None
         try:
-            groups = decode_groups(gset.groups, limits, expected)
-        except WireError as e:
+            if coded:
+                assert compression is not None and expected is not None
+                wire = decode_groups(gset.groups, limits, groups_wire_spec(expected, compression))
+                groups = {g: decode_group(ts, compression.codec(g), expected[g],
+                                          reference.get(g) if reference else None,
+                                          f"group {show(g)}")
+                          for g, ts in wire.items()}
+            else:
+                groups = decode_groups(gset.groups, limits, expected)
+        except (WireError, CodecError) as e:
             raise RefusedError(bad, str(e)) from None
         return Update(groups, {k: float(v) for k, v in metrics.items()},
                       {gm.name: gm.ByteSize() for gm in gset.groups},

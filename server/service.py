@@ -268,6 +268,8 @@ class FederationService:
                  authenticator: Authenticator | None, limits: Limits) -> None:
         self.c = coordinator
         self.learner_config_json = learner_config_json
+        comp = coordinator.settings.compression
+        self.compression_json = comp.model_dump_json() if comp.active() else ""
         self.auth = authenticator
         self.limits = limits
         self.loop = asyncio.get_running_loop()
@@ -408,7 +410,8 @@ class FederationService:
                             chunk_size=s.chunk_size, heartbeat_interval_s=s.heartbeat_interval_s,
                             learner_config_json=self.learner_config_json, seed=s.seed,
                             client_index=res.index, env_id=s.env,
-                            aggregate=s.aggregate.value).SerializeToString()
+                            aggregate=s.aggregate.value,
+                            compression_json=self.compression_json).SerializeToString()
 
     async def wait_round(self, r: pb.WaitRoundRequest, context: grpc.aio.ServicerContext,
                          identity: str | None) -> bytes | None:

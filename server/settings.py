@@ -79,7 +79,10 @@ CLIENT_LONG_POLL_S = 5.0
 def run_identity(s: ServerSettings) -> dict[str, Any]:
     """What must not change when a run is resumed (the preset only matters through the values
     it gave, which are all here)."""
-    return {"env": s.env, "rounds": s.rounds, "local_steps": s.local_steps,
-            "aggregate": s.aggregate.value, "weighting": s.weighting.value,
-            "robust": s.robust.model_dump_json(), "seed": s.seed,
-            "learner": s.learner_json()}
+    identity = {"env": s.env, "rounds": s.rounds, "local_steps": s.local_steps,
+                "aggregate": s.aggregate.value, "weighting": s.weighting.value,
+                "robust": s.robust.model_dump_json(), "seed": s.seed,
+                "learner": s.learner_json()}
+    if s.compression.active():  # absent when off, so checkpoints from before it still resume
+        identity["compression"] = s.compression.model_dump_json()
+    return identity

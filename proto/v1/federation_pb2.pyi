@@ -92,7 +92,7 @@ class JoinRequest(_message.Message):
     def __init__(self, client_id: _Optional[str] = ..., protocol_version: _Optional[int] = ..., shard_size: _Optional[int] = ..., env_id: _Optional[str] = ..., space: _Optional[_Union[SpaceSpec, _Mapping]] = ..., credentials: _Optional[_Union[Credentials, _Mapping]] = ..., metadata: _Optional[_Mapping[str, str]] = ..., requested_index: _Optional[int] = ..., expert_return: _Optional[float] = ...) -> None: ...
 
 class JoinReply(_message.Message):
-    __slots__ = ("accepted", "session_id", "current_round", "local_steps", "groups", "server_protocol_version", "reason", "chunk_size", "heartbeat_interval_s", "learner_config_json", "seed", "client_index", "env_id", "aggregate")
+    __slots__ = ("accepted", "session_id", "current_round", "local_steps", "groups", "server_protocol_version", "reason", "chunk_size", "heartbeat_interval_s", "learner_config_json", "seed", "client_index", "env_id", "aggregate", "compression_json")
     ACCEPTED_FIELD_NUMBER: _ClassVar[int]
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     CURRENT_ROUND_FIELD_NUMBER: _ClassVar[int]
@@ -107,6 +107,7 @@ class JoinReply(_message.Message):
     CLIENT_INDEX_FIELD_NUMBER: _ClassVar[int]
     ENV_ID_FIELD_NUMBER: _ClassVar[int]
     AGGREGATE_FIELD_NUMBER: _ClassVar[int]
+    COMPRESSION_JSON_FIELD_NUMBER: _ClassVar[int]
     accepted: bool
     session_id: str
     current_round: int
@@ -121,7 +122,8 @@ class JoinReply(_message.Message):
     client_index: int
     env_id: str
     aggregate: str
-    def __init__(self, accepted: _Optional[bool] = ..., session_id: _Optional[str] = ..., current_round: _Optional[int] = ..., local_steps: _Optional[int] = ..., groups: _Optional[_Iterable[str]] = ..., server_protocol_version: _Optional[int] = ..., reason: _Optional[str] = ..., chunk_size: _Optional[int] = ..., heartbeat_interval_s: _Optional[float] = ..., learner_config_json: _Optional[str] = ..., seed: _Optional[int] = ..., client_index: _Optional[int] = ..., env_id: _Optional[str] = ..., aggregate: _Optional[str] = ...) -> None: ...
+    compression_json: str
+    def __init__(self, accepted: _Optional[bool] = ..., session_id: _Optional[str] = ..., current_round: _Optional[int] = ..., local_steps: _Optional[int] = ..., groups: _Optional[_Iterable[str]] = ..., server_protocol_version: _Optional[int] = ..., reason: _Optional[str] = ..., chunk_size: _Optional[int] = ..., heartbeat_interval_s: _Optional[float] = ..., learner_config_json: _Optional[str] = ..., seed: _Optional[int] = ..., client_index: _Optional[int] = ..., env_id: _Optional[str] = ..., aggregate: _Optional[str] = ..., compression_json: _Optional[str] = ...) -> None: ...
 
 class WaitRoundRequest(_message.Message):
     __slots__ = ("session_id", "round", "chunk_index", "wait_timeout_ms")

@@ -201,3 +201,33 @@ def test_sampling_with_clients_joining_mid_run(tmp_path: Path, cluster: Cluster,
         assert sorted(int(i) for i in rng.choice([0, 1, 2], size=2, replace=False)) == r["selected"]
     summary = json.loads((run_dir / "summary.json").read_text())
     assert len(summary["true_return_per_client"]) == 3
+
+
+def test_compressed_updates_network_equals_simulate(tmp_path: Path, cluster: Cluster,
+                                                    read_rows: Rows,
+                                                    bundled: Callable[[str], list[Path]]) -> None:
+    """Each group under its own codec (int8 reward and critic, float16 actor): the clients code,
+    the server decodes against the round's model, and the result is simulate's to 1e-6 (round 1
+    codes the values, round 2 the deltas); the wire carries a quarter (int8) and a half (float16)
+    of the raw bytes, plus the names and headers (a large share of these 16x16 networks)."""
+    shards = bundled(PENDULUM)
+    codecs = {"reward": "int8", "critic": "int8", "actor": "float16"}
+    flags = [f for g, c in codecs.items() for f in (f"--compression.{g}", c)]
+    run_dir = cluster.run(PENDULUM, shards, ["--rounds", "2", "--local-steps", "1", *TINY_SAC,
+                                             *flags], timeout_s=90)
+    sim, out = simulated(tmp_path, shards, PENDULUM, 2, 1, {**TINY_LEARNER,
+                                                             "compression": codecs})
+    assert max_diff(load_tensors(run_dir / "reward.safetensors"),
+                    load_tensors(out / "reward.safetensors")) <= 1e-6
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["true_return_per_client"] == pytest.approx(sim["true_return_per_client"], abs=1e-4)
+    # Compression changed the run: uncompressed, the same seeds end elsewhere.
+    _, plain = simulated(tmp_path / "plain", shards, PENDULUM, 2, 1, TINY_LEARNER)
+    assert max_diff(load_tensors(out / "reward.safetensors"),
+                    load_tensors(plain / "reward.safetensors")) > 1e-6
+    for row in read_rows(run_dir):
+        ratio = row["wire_ratio_in"]
+        assert 0.25 < ratio["critic"] < 0.36 and 0.25 < ratio["reward"] < 0.36
+        assert 0.50 < ratio["actor"] < 0.70
+        assert set(row["received"]["groups"]["reward"]) == set(
+            load_tensors(out / "reward.safetensors")) | {"#int8-scales"}
