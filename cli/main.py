@@ -7,7 +7,7 @@
     fml inspect FILE [--check-env]
     fml demo [--env Pendulum-v1]
     fml credentials init|revoke|show --out DIR
-    fml bench sac-speed | finite | pendulum | poison | paper | theorem1 | load
+    fml bench sac-speed | finite | pendulum | poison | paper | theorem1 | load | compression
 """
 
 from __future__ import annotations
@@ -150,6 +150,10 @@ def _bench(args: argparse.Namespace) -> int:
         from fmlirl.bench.poison import main as poison_main
 
         return poison_main(args.rest)
+    if args.what == "compression":
+        from fmlirl.bench.compression import main as compression_main
+
+        return compression_main(args.rest)
     if args.what == "load":
         from fmlirl.bench.load import main as load_main
 
@@ -218,7 +222,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="benchmarks")
     b.add_argument("what", choices=["sac-speed", "finite", "pendulum", "poison", "paper",
-                                         "theorem1", "load"])
+                                         "theorem1", "load", "compression"])
     b.add_argument("rest", nargs=argparse.REMAINDER)
     b.set_defaults(func=_bench)
     return parser
