@@ -9,8 +9,9 @@ preset, the bundled 3-client shards) with every group's updates under the codec
 server decodes, tests/client/test_network_equivalence.py). A cell is a JSON file under
 ``DOCS/results/compression/cells/``, written when it finishes and skipped when present, so runs
 resume and several processes can share the cells (one per core, disjoint ``--tasks`` or
-``--seeds``). Every run then rewrites ``DOCS/communication-compression.md`` (the table) and
-``DOCS/compression.png`` (the plot) from all cells present.
+``--seeds``). Every run then rewrites the compression section of ``DOCS/communication.md``
+(between :data:`BEGIN` and :data:`END`; appended when absent) and ``DOCS/compression.png`` (the
+plot) from all cells present.
 
 Bytes per update are those of the serialized update (``GroupSet``) of each group, exact for any
 update of the run (the encoded size depends only on names, dtypes and shapes); the return is the
@@ -54,6 +55,8 @@ DETERMINISTIC = ("gridworld-exact", "frozenlake-exact")
 """Tasks whose runs do not depend on the seed: one seed is run."""
 GOAL_RATIO = 2.0
 GOAL_LOSS = 0.01
+BEGIN = "<!-- begin: fml bench compression -->"
+END = "<!-- end: fml bench compression -->"
 
 
 def settings_of(task: str, codec: Codec, seed: int) -> RunSettings:
@@ -116,13 +119,16 @@ def _fmt(x: float) -> str:
     return f"{x:.4g}"
 
 
-def report(docs: Path, command: str) -> list[str]:
-    """The Markdown table (and the plot) of every cell present; returns the table's lines."""
-    cells = load_cells(docs)
+Points = dict[str, list[tuple[str, float, float, float]]]
+"""Per task: (codec, fewer bytes, normalised return, its std) of each codec present."""
+
+
+def table(cells: dict[tuple[str, str], list[dict[str, Any]]]) -> tuple[list[str], Points]:
+    """The Markdown table of ``cells`` and the plot's points."""
     lines = ["| task | codec | bytes per update (reward / critic / actor) | fewer bytes | "
              "true return (mean ± std over seeds) | normalised | return lost | seeds | "
              "goal met |", "|---|---|---|---|---|---|---|---|---|"]
-    points: dict[str, list[tuple[str, float, float, float]]] = {}
+    points: Points = {}
     for task in TASKS:
         base = cells.get((task, "none"))
         for codec in CODECS:
@@ -135,8 +141,8 @@ def report(docs: Path, command: str) -> list[str]:
             rets = [r["true_return_mean"] for r in runs]
             norms = [normalised(r) for r in runs]
             norm = float(np.mean(norms))
-            lost = (float(np.mean([normalised(r) for r in base])) - norm) if base else math.nan
             # "Return lost" is in units of the normalised return (the expert-random gap).
+            lost = (float(np.mean([normalised(r) for r in base])) - norm) if base else math.nan
             met = ("" if codec == "none" else
                    "yes" if ratio >= GOAL_RATIO and lost <= GOAL_LOSS else "no")
             size_txt = " / ".join(f"{sizes[g]:,}" for g in ("reward", "critic", "actor") if g in sizes)
@@ -146,11 +152,23 @@ def report(docs: Path, command: str) -> list[str]:
                          f"{'' if codec == 'none' else f'{lost:+.4f}'} | "
                          f"{','.join(str(r['seed']) for r in runs)} | {met} |")
             points.setdefault(task, []).append((codec, ratio, norm, float(np.std(norms))))
+    return lines, points
+
+
+def report_lines(docs: Path) -> list[str]:
+    """The table of every cell under ``docs`` (nothing written)."""
+    return table(load_cells(docs))[0]
+
+
+def report(docs: Path, command: str) -> list[str]:
+    """The section (header, table, plot link) of every cell present; writes the plot."""
+    cells = load_cells(docs)
+    lines, points = table(cells)
     _plot(points, docs / "compression.png")
     commits = sorted({c["commit"][:7] + ("+dirty" if c["dirty"] else "")
                       for runs in cells.values() for c in runs})
     wall = sum(c["wall_seconds"] for runs in cells.values() for c in runs)
-    head = ["# Update compression: bytes against return", "",
+    head = ["## Measured: bytes against return", "",
             f"Written by `{command}` at commit `{short_commit()}`; cells from commit(s) "
             f"{', '.join(f'`{c}`' for c in commits)}, {wall:.0f} s of one core in all. 3 clients "
             "(the bundled shards, best expert first), dual aggregation, the `cpu` preset of each "
@@ -161,7 +179,7 @@ def report(docs: Path, command: str) -> list[str]:
     return head + lines + ["", "![compression](compression.png)", ""]
 
 
-def _plot(points: dict[str, list[tuple[str, float, float, float]]], path: Path) -> None:
+def _plot(points: Points, path: Path) -> None:
     if not points:
         return
     import matplotlib
@@ -218,9 +236,29 @@ def main(argv: list[str] | None = None) -> int:
                   f"{sum(cell['bytes_per_update'].values()):,} bytes per update, "
                   f"{cell['wall_seconds']:.0f} s", flush=True)
     lines = report(docs, command.strip())
-    out = docs / "communication-compression.md"
-    out.write_text("\n".join(lines))
+    out = docs / "communication.md"
+    write_section(out, lines)
     print("\n".join(lines))
     print(f"wrote {out}")
     return 0
+
+
+def write_section(path: Path, lines: Sequence[str]) -> None:
+    """Replace the text between :data:`BEGIN` and :data:`END` of ``path`` with ``lines``
+    (append the block when the markers are absent; create the file when it is)."""
+    block = "\n".join([BEGIN, *lines, END])
+    text = path.read_text() if path.is_file() else ""
+    if BEGIN in text and END in text:
+        before, rest = text.split(BEGIN, 1)
+        after = rest.split(END, 1)[1]
+        text = before + block + after
+    else:
+        text = (text.rstrip("\n") + "\n\n" if text else "") + block + "\n"
+    path.write_text(text)
+
+
+def section(path: Path) -> str:
+    """The block :func:`write_section` wrote into ``path`` (markers excluded)."""
+    text = path.read_text()
+    return text.split(BEGIN, 1)[1].split(END, 1)[0].strip("\n")
 

@@ -37,6 +37,8 @@ class SimulateSettings(RunSettings):
     out: str = Field("", description="run directory; default runs/<env>-<aggregate>[-<method>]-s<seed>")
     threads: int = Field(1, ge=1, description="torch intra-op threads (small nets run fastest "
                          "on one; the clients of a simulation share the cores anyway)")
+    tensorboard: str = Field("", description="also write each round's row as TensorBoard scalars "
+                             "into this directory (the tensorboard extra); default: off")
 
 
 class ExpertSettings(BaseModel):
@@ -73,7 +75,16 @@ def _simulate(args: argparse.Namespace) -> int:
                                f"{method}-s{settings.seed}")
     run = RunSettings.model_validate(settings.model_dump(include=set(RunSettings.model_fields)))
     tamper = Poisoner(settings.attack, settings.seed) if settings.attack.active() else None
-    result, history = simulate(run, shards, out, tamper=tamper)
+    sink = None
+    if settings.tensorboard:
+        from fmlirl.common.tensorboard import TensorBoardSink
+
+        sink = TensorBoardSink(settings.tensorboard)
+    try:
+        result, history = simulate(run, shards, out, tamper=tamper, on_round=sink)
+    finally:
+        if sink is not None:
+            sink.close()
     convergence_plot(history, result, out / "convergence.png")
     print(json.dumps({k: result[k] for k in ("preset", "true_return_mean", "true_return_per_client",
                                              "expert_return_per_client", "random_return",

@@ -108,6 +108,20 @@ prepare_containers() {
     export FMLTEST_BASE_IMAGE=$base FMLTEST_REQUIRE_DOCKER=1
 }
 
+prepare_browser() {
+    # The status page's test (tests/server/test_ops.py) drives a real headless browser: Debian's
+    # chromium, installed here as root with apt; otherwise that test skips, saying why.
+    if ! command -v chromium >/dev/null; then
+        if [ "$(id -u)" != 0 ] || ! command -v apt-get >/dev/null; then
+            echo "browser: chromium missing (install it as root): the status page test skips"
+            return
+        fi
+        apt-get update -qq
+        DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium >/dev/null
+    fi
+    export FMLTEST_REQUIRE_BROWSER=1
+}
+
 cmd=${1:-demo}
 shift || true
 case "$cmd" in
@@ -122,6 +136,7 @@ case "$cmd" in
         check_wheel
         bash scripts/check_proto.sh
         prepare_containers
+        prepare_browser
         status=0
         "$PY" -m pytest "$@" || status=$?
         exit "$status"

@@ -112,6 +112,10 @@ class Session:
     index: int
     last_seen: float
     left: bool = False
+    round: int = 0
+    """The round of the last training heartbeat, with its local step k of local_steps."""
+    local_step: int = 0
+    local_steps: int = 0
 
 
 @dataclass(frozen=True)
@@ -150,6 +154,11 @@ class Coordinator:
         self.listeners: list[Callable[[], None]] = []
         """Called (from whichever thread made the change) when a round opens or closes and when
         the run finishes; the asyncio servicer wakes its waiting long polls with it."""
+        self.row_listeners: list[Callable[[dict[str, Any]], None]] = []
+        """Called with each round's finished row (its evaluations in), as it goes into
+        metrics.jsonl, under the lock: sinks such as TensorBoard."""
+        self.updates_accepted = 0
+        """Updates counted since this process started."""
         self.epoch = uuid.uuid4().hex[:8]
         self.sessions: dict[str, Session] = {}
         self.evals: dict[int, dict[int, dict[str, float]]] = {}
@@ -235,11 +244,15 @@ class Coordinator:
         return s
 
     def heartbeat(self, session_id: str, round_: int, eval_round: int,
-                  metrics: Mapping[str, float]) -> tuple[int, bool]:
-        """Liveness, progress and evaluation reports; returns (current round, finished)."""
+                  metrics: Mapping[str, float], local_step: int = 0,
+                  local_steps: int = 0) -> tuple[int, bool]:
+        """Liveness, progress (local step k of ``local_steps`` of ``round_``; an evaluation
+        report has none) and evaluation reports; returns (current round, finished)."""
         check_metrics(metrics)
         with self.cond:
             s = self._session(session_id)
+            if local_steps > 0:
+                s.round, s.local_step, s.local_steps = round_, min(local_step, local_steps), local_steps
             log.debug("heartbeat", round=round_, client_id=s.client_id, eval_round=eval_round)
             if eval_round > 0:
                 if eval_round > self.state.round_done:
@@ -357,6 +370,11 @@ class Coordinator:
         row["wall_seconds"] = self._elapsed()
         self.state.history.append(finalize_row(row, evals))
         self.state.pending = None
+        for fn in self.row_listeners:
+            try:
+                fn(row)
+            except Exception as e:  # a sink's failure must not stop the run
+                log.warning("round row sink failed", error=str(e)[:200])
 
     def _elapsed(self) -> float:
         return self.state.elapsed_s + (self.clock() - self.started)
@@ -443,6 +461,69 @@ class Coordinator:
                 self.round.fetches += 1
             return RoundView(True, r, finished, selected, self._evaluate_flag(r), chunks[chunk_index])
 
+    # -- the operators' view ----------------------------------------------------------------
+    def ops_view(self) -> dict[str, Any]:
+        """What an operator watches (the status page, /status.json, Prometheus), one consistent
+        snapshot: the run, the round, each site's state and the learning curve. Small: per
+        round only a few numbers, per site one line, never a model or a client's metrics."""
+        with self.cond:
+            now = self.clock()
+            rnd = self.round
+            live = self.settings.liveness_timeout_s
+            by_index: dict[int, Session] = {}
+            for one in self.sessions.values():
+                old = by_index.get(one.index)
+                if old is None or one.last_seen >= old.last_seen:  # a rejoin's session is newer
+                    by_index[one.index] = one
+            sites = []
+            for entry in sorted(self.state.roster.values(), key=lambda e: e.index):
+                sess = by_index.get(entry.index)
+                if sess is None:
+                    state, seen = "offline", None
+                else:
+                    seen = now - sess.last_seen
+                    if sess.left:
+                        state = "left"
+                    elif seen > live:
+                        state = "silent"
+                    elif rnd is not None and entry.index in rnd.arrived:
+                        state = "pushed"
+                    elif (rnd is not None and entry.index in rnd.selected
+                          and sess.round == rnd.number and sess.local_steps > 0):
+                        state = "training"
+                    else:
+                        state = "waiting"
+                training = (sess is not None and rnd is not None and sess.round == rnd.number
+                            and sess.local_steps > 0)
+                sites.append({
+                    "client_id": entry.client_id, "index": entry.index, "state": state,
+                    "last_seen_s": None if seen is None else round(seen, 3),
+                    "local_step": sess.local_step if training and sess is not None else None,
+                    "local_steps": sess.local_steps if training and sess is not None else None,
+                    "selected": rnd is not None and entry.index in rnd.selected,
+                    "expert_return": entry.expert_return})
+            rows = [*self.state.history, *([self.state.pending] if self.state.pending else [])]
+            history = [{k: r[k] for k in ("round", "round_seconds", "true_return_mean", "updates",
+                                          "bytes_in", "bytes_out", "wire_bytes_in",
+                                          "wire_bytes_out") if k in r}
+                       for r in rows]
+            s = self.settings
+            return {
+                "run": {"env": s.env, "rounds": s.rounds, "local_steps": s.local_steps,
+                        "aggregate": s.aggregate.value, "min_clients": s.min_clients,
+                        "groups": list(self.names), "compression": s.compression.model_dump()},
+                "round": None if rnd is None else {
+                    "number": rnd.number, "selected": list(rnd.selected),
+                    "arrived": sorted(rnd.arrived), "open_s": round(now - rnd.opened, 3),
+                    "deadline_in_s": round(rnd.deadline - now, 3)},
+                "rounds_done": self.state.round_done,
+                "finished": self.state.finished,
+                "training_done": self.training_done,
+                "updates_accepted": self.updates_accepted,
+                "sites": sites,
+                "history": history,
+            }
+
     # -- updates --------------------------------------------------------------------------
     def push(self, session_id: str, round_: int, nonce: str, chunk: pb.PayloadChunk,
              metrics: Mapping[str, float], num_local_steps: int,
@@ -497,6 +578,7 @@ class Coordinator:
                 if still is None:
                     return PushResult(chunk.total, True, duplicate=True)
                 still.fold(s.index, update)
+                self.updates_accepted += 1
                 still.wire_in += still.wire_pending.pop(nonce, 0)
                 log.info("update counted", round=still.number, client_id=s.client_id,
                          index=s.index)

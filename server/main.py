@@ -67,11 +67,25 @@ def serve(settings: ServerSettings) -> int:
     if coordinator.state.finished:
         print(f"fml-server: the run in {settings.run_dir} is already finished")
         return 0
+    sink = None
+    if settings.tensorboard_dir:
+        from fmlirl.common.tensorboard import TensorBoardSink
+
+        sink = TensorBoardSink(settings.tensorboard_dir)
+        coordinator.row_listeners.append(sink)
     server, port = start_server(coordinator, settings.learner_json(), settings.host, settings.port,
                                 security=security)
+    ops = None
     try:
         run_dir = Path(settings.run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
+        if settings.metrics_port >= 0:
+            from fmlirl.server.ops import OpsServer
+
+            ops = OpsServer(coordinator.ops_view, server.service.refused.snapshot,
+                            settings.metrics_host, settings.metrics_port)
+            write_atomic(run_dir / "metrics_port", f"{ops.port}\n")
+            log.info("operators' view", url=f"http://{settings.metrics_host}:{ops.port}/")
         write_atomic(run_dir / "port", f"{port}\n")
         print(f"fml-server: listening on {settings.host}:{port} ({security.describe()})", flush=True)
         log.info("listening", host=settings.host, port=port, security=security.describe(),
@@ -83,6 +97,10 @@ def serve(settings: ServerSettings) -> int:
                          else {}, indent=2))
     finally:
         server.stop(grace=1.0).wait(5)
+        if ops is not None:
+            ops.stop()
+        if sink is not None:
+            sink.close()
     return 0
 
 

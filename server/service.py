@@ -240,6 +240,23 @@ class PenaltyBox:
             del self._sources[k]
 
 
+class Tally:
+    """Counts by key, bumped on the event loop and read from another thread (the operators'
+    view); the keys are few (method x status code)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._counts: dict[tuple[str, str], int] = {}
+
+    def add(self, key: tuple[str, str]) -> None:
+        with self._lock:
+            self._counts[key] = self._counts.get(key, 0) + 1
+
+    def snapshot(self) -> dict[tuple[str, str], int]:
+        with self._lock:
+            return dict(self._counts)
+
+
 class Changes:
     """An asyncio event that the coordinator's changes set, from any thread."""
 
@@ -282,6 +299,8 @@ class FederationService:
         self._chunks: dict[int, tuple[pb.PayloadChunk, bytes]] = {}
         self.folder = ThreadPoolExecutor(1, thread_name_prefix="fmlirl-fold")
         self.refusals = RefusalLog()
+        self.refused = Tally()
+        """Refused calls by (method, status code), for the operators' view."""
         self.box = PenaltyBox()
         self._sweeper = self.loop.create_task(self._sweep_refusals())
         methods: dict[str, tuple[type[Message], Handler]] = {
@@ -347,6 +366,7 @@ class FederationService:
                     await context.write(reply)
             except GateError as e:
                 reason = bounded(e.reason)
+                self.refused.add((method, e.code.name))
                 self.refusals.refused(identity, peer, e.code.name, method=method, reason=reason)
                 if e.code == grpc.StatusCode.INVALID_ARGUMENT:
                     self.box.strike(source_of(identity, peer))
@@ -469,8 +489,8 @@ class FederationService:
     async def heartbeat(self, r: pb.HeartbeatRequest, context: grpc.aio.ServicerContext,
                         identity: str | None) -> bytes:
         self._owner_check(identity, r.session_id)
-        current, finished = self._run(lambda: self.c.heartbeat(r.session_id, r.round, r.eval_round,
-                                                               dict(r.metrics)))
+        current, finished = self._run(lambda: self.c.heartbeat(
+            r.session_id, r.round, r.eval_round, dict(r.metrics), r.local_step, r.local_steps))
         return pb.HeartbeatReply(ok=True, current_round=current, finished=finished).SerializeToString()
 
     async def leave(self, r: pb.LeaveRequest, context: grpc.aio.ServicerContext,

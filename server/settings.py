@@ -45,6 +45,13 @@ class ServerSettings(RunSettings):
     max_payload_sends: int = Field(16, ge=1, le=4096, description="replies carrying a chunk of the "
                                    "global model being sent at once (the rest wait their turn)")
     log_level: str = Field("info", description="structlog level")
+    metrics_port: int = Field(-1, ge=-1, le=65535, description="port of the operators' view "
+                              "(Prometheus /metrics, /status.json, a status page at /); -1 = off, "
+                              "0 = the OS picks (written to RUN_DIR/metrics_port)")
+    metrics_host: str = Field("127.0.0.1", description="address of the operators' view; loopback "
+                              "unless set (it has no authentication)")
+    tensorboard_dir: str = Field("", description="also write each round's row as TensorBoard "
+                                 "scalars here (the tensorboard extra); default: off")
     @model_validator(mode="after")
     def _liveness_above_heartbeats(self) -> ServerSettings:
         # A waiting client calls every long poll, a training one every heartbeat interval: a

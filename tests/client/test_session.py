@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import time
 
-from fmlirl.client.session import Pacemaker, RejoinError, finite_metrics
+import pytest
+import torch
+
+from fmlirl.client.session import ClientError, Pacemaker, RejoinError, Session, finite_metrics
+from fmlirl.common.shards import bundled_shards, load_shard
+from fmlirl.irl.learner import space_spec
+from fmlirl.irl.mdp import GRIDWORLD_ID
+from fmlirl.proto.v1 import federation_pb2 as pb
 
 
 def test_client_drops_non_finite_metrics_before_sending() -> None:
@@ -31,3 +38,46 @@ def test_pacemaker_heartbeats_during_a_long_local_step() -> None:
     assert fake.beats[-1][1:] == (1, 3, 500)
     time.sleep(0.2)
     assert len(fake.beats) == n  # stopped with the block
+
+
+class _FakeStub:
+    """Answers Join with the reply given; records pushed chunks."""
+
+    def __init__(self, reply: object) -> None:
+        self.reply = reply
+        self.pushed: list[object] = []
+
+    def Join(self, req: object, timeout: float, metadata: object) -> object:  # noqa: N802
+        return self.reply
+
+    def PushUpdate(self, msg: object, metadata: object, timeout: float) -> object:  # noqa: N802
+        self.pushed.append(msg)
+        raise AssertionError("nothing should be pushed")
+
+
+def _session(reply: object) -> tuple[Session, _FakeStub]:
+    space = space_spec(GRIDWORLD_ID)
+    shard = load_shard(bundled_shards(GRIDWORLD_ID)[0], space)
+    s = Session("127.0.0.1:9", "c0", shard, space)
+    stub = _FakeStub(reply)
+    s.stub = stub  # type: ignore[assignment]
+    return s, stub
+
+
+def test_client_refuses_a_compression_setting_it_does_not_know() -> None:
+    s, _ = _session(pb.JoinReply(accepted=True, session_id="x",
+                                 compression_json='{"critic": "int4"}'))
+    with pytest.raises(ClientError, match=r"compression setting.*int4"):
+        s.join()
+    s.close()
+
+
+def test_client_stops_on_an_update_its_codec_cannot_carry() -> None:
+    s, stub = _session(pb.JoinReply(accepted=True, session_id="x",
+                                    compression_json='{"critic": "float16"}'))
+    s.join()
+    groups = {"critic": {"q": torch.full((4,), 1e6)}}
+    with pytest.raises(ClientError, match=r"round 3.*float16's range"):
+        s.push(3, groups, {}, 1, reference=None)
+    assert stub.pushed == []
+    s.close()
