@@ -220,6 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)  # small nets: one thread is fastest, and it avoids oversubscription
+    code_state()  # the code this process imported: asked now, before edits made while it runs
     docs = Path(args.docs)
     command = "fml bench compression " + " ".join(argv or [])
     if not args.report_only:

@@ -15,13 +15,12 @@ import re
 import shlex
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 from fmlirl.bench.paper.cells import data_status, run_cells
 from fmlirl.bench.paper.cost import dry_run
 from fmlirl.bench.paper.report import write_reports
-from fmlirl.bench.paper.tiers import EXPERIMENTS, METHODS, TIERS, Cell, exp_cells, with_overrides
+from fmlirl.bench.paper.tiers import EXPERIMENTS, METHODS, TIERS, Cell, exp_cells, resolve_tier
 from fmlirl.common.config import ConfigError
 
 
@@ -48,6 +47,13 @@ def main(argv: list[str] | None = None) -> int:
                    "firl_js (needs --variant)")
     p.add_argument("--variant", help="name of a --set / --extra-methods experiment: its cells "
                    "and reports go to docs/results/<tier>/variants/<name>/, apart from the tier's")
+    p.add_argument("--executor", choices=["local", "ray"], default="local",
+                   help="local: the cells one after another in this process; ray: as Ray tasks, "
+                   "one core each (the ray extra)")
+    p.add_argument("--address", help="--executor ray: the address of a running Ray cluster "
+                   "(default: start a local Ray)")
+    p.add_argument("--ray-cpus", type=int, help="--executor ray without --address: the CPUs of "
+                   "the local Ray (default: all)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     tier = TIERS[args.tier]
@@ -58,12 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.variant:
         if not re.fullmatch(r"[a-z0-9][a-z0-9_.-]{0,63}", args.variant):
             raise ConfigError(f"--variant {args.variant!r}: use lower-case letters, digits, . _ -")
-        if args.overrides:
-            tier = with_overrides(tier, args.overrides)
-        extra = [m for m in dict.fromkeys(args.extra_methods) if m not in tier.methods]
-        if extra:
-            tier = replace(tier, methods=(*tier.methods, *extra),
-                           note=f"{tier.note} Variant: Table I adds {', '.join(extra)}.")
+        tier = resolve_tier(args.tier, args.overrides, args.extra_methods)
         base = f"{base}/variants/{args.variant}"
     exps = list(EXPERIMENTS) if "all" in args.exp else list(args.exp)
     cells_dir = Path(args.cells_dir or f"{base}/cells")
@@ -91,7 +92,16 @@ def main(argv: list[str] | None = None) -> int:
     command = "fml bench paper " + shlex.join(sys.argv[3:] if argv is None else argv)
     t0 = time.perf_counter()
     counts = {"ran": 0, "kept": 0}
-    for exp in [] if args.report_only else exps:
+    if (args.address or args.ray_cpus) and args.executor != "ray":
+        raise ConfigError("--address and --ray-cpus go with --executor ray")
+    if args.executor == "ray" and not args.report_only:
+        from fmlirl.bench.paper.ray_executor import run_cells_ray
+
+        # Every experiment's cells at once (a transfer waits for its source run).
+        counts = run_cells_ray(args.tier, args.overrides, args.extra_methods, every, cells_dir,
+                               command, progress=not args.no_progress, address=args.address,
+                               num_cpus=args.ray_cpus)
+    for exp in [] if args.report_only or args.executor == "ray" else exps:
         c = run_cells(tier, chosen(exp), cells_dir, command,
                       progress=not args.no_progress)
         counts = {k: counts[k] + c[k] for k in counts}

@@ -309,3 +309,16 @@ def with_overrides(tier: Tier, overrides: Sequence[str]) -> Tier:
                    note=f"{tier.note} Variant: {', '.join(overrides)} on every task.")
 
 
+
+
+def resolve_tier(name: str, overrides: Sequence[str] = (), extra_methods: Sequence[str] = ()) -> Tier:
+    """Tier ``name`` with a variant's ``--set`` overrides and ``--extra-methods`` applied: what
+    the command line describes, rebuilt the same way wherever a cell runs (a Ray worker too)."""
+    tier = TIERS[name]
+    if overrides:
+        tier = with_overrides(tier, overrides)
+    extra = [m for m in dict.fromkeys(extra_methods) if m not in tier.methods]
+    if extra:
+        tier = replace(tier, methods=(*tier.methods, *extra),
+                       note=f"{tier.note} Variant: Table I adds {', '.join(extra)}.")
+    return tier

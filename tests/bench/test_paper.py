@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import torch
 
 from fmlirl.bench.paper import cells as cells_mod
 from fmlirl.bench.paper.cells import client_shards, level_paths, level_pools, read_cell, write_cell
@@ -43,6 +44,44 @@ def quick_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     assert main(["--tier", "quick", "--seeds", "0", "--cells-dir", str(cells), "--out", str(out),
                  "--no-progress"]) == 0
     return cells, out
+
+
+TIMING = {"wall_seconds", "finished", "command"}
+"""What a cell record may differ in between two runs of the same code: when and how it ran."""
+
+
+def test_ray_executor_writes_the_local_executors_cells(quick_run: tuple[Path, Path],
+                                                       tmp_path: Path) -> None:
+    """The quick tier, seed 0, as Ray tasks on a local Ray of 2 CPUs: the same cell files, each
+    record equal to the local executor's (bar its timing and command), the learned rewards equal
+    tensor for tensor, bit for bit; a rerun runs nothing."""
+    from fmlirl.common.tensors import load_tensors
+
+    local, _ = quick_run
+    cells = tmp_path / "cells"
+    args = ["--tier", "quick", "--seeds", "0", "--cells-dir", str(cells), "--out",
+            str(tmp_path / "out"), "--no-progress", "--executor", "ray", "--ray-cpus", "2"]
+    assert main(args) == 0
+    def records(root: Path) -> dict[str, Path]:
+        return {str(p.relative_to(root)): p for p in root.rglob("*.json") if "work" not in p.parts}
+
+    ray_cells, local_cells = records(cells), records(local)
+    assert sorted(ray_cells) == sorted(local_cells) and len(ray_cells) > 50
+    rewards = 0
+    for name, path in ray_cells.items():
+        a, b = json.loads(path.read_text()), json.loads(local_cells[name].read_text())
+        assert {k: v for k, v in a.items() if k not in TIMING} == {
+            k: v for k, v in b.items() if k not in TIMING}, name
+        assert "--executor ray" in a["command"]
+        if "reward_file" in a:
+            ra, rb = load_tensors(cells / a["reward_file"]), load_tensors(local / b["reward_file"])
+            assert ra.keys() == rb.keys()
+            assert all(torch.equal(ra[k], rb[k]) for k in ra), name
+            rewards += bool(ra)
+    assert rewards > 20
+    before = {n: p.stat().st_mtime_ns for n, p in ray_cells.items()}
+    assert main(args) == 0  # resumable: every cell is on disk
+    assert {n: p.stat().st_mtime_ns for n, p in records(cells).items()} == before
 
 
 def test_quick_tier_writes_every_report(quick_run: tuple[Path, Path]) -> None:
