@@ -1,0 +1,509 @@
+"""Secure aggregation's arithmetic and cryptography (Bonawitz et al. 2017; SecAgg+'s sparse
+neighbour graph, Bell et al. 2020): fixed-point vectors in Z_(2^64), pairwise and self masks from
+X25519 agreements expanded by ChaCha20, and Shamir t-of-n shares of the mask secrets.
+
+The server learns only the sum of the clients' (weighted, clipped, encoded) vectors:
+
+1. every client i draws two X25519 key pairs per round, ``c`` (to encrypt its shares for the
+   others) and ``s`` (its pairwise masks), and a 32-byte self-mask seed ``b_i``;
+2. it secret-shares ``b_i`` and its ``s`` private key among its neighbours, t of them needed to
+   reconstruct (:func:`share` / :func:`reconstruct`, over the prime field GF(2^521 - 1));
+3. it sends ``y_i = x_i + PRG(b_i) + sum_{j > i} PRG(s_ij) - sum_{j < i} PRG(s_ij)`` (mod 2^64,
+   :func:`mask`), ``s_ij`` the seed agreed between i and j (:func:`pair_seed`): the pairwise
+   masks cancel in the sum of all clients;
+4. for every client that sent ``y``, the server collects t shares of ``b`` and removes
+   ``PRG(b)``; for every neighbour that dropped after the shares went out, t shares of its ``s``
+   key, from which it recomputes and removes the masks it shared with the survivors
+   (:func:`unmask`). A client reveals, for each peer, the share of ``b`` or of ``s``, never both.
+
+Nothing here talks to a network: the protocol's messages are for the server and client to carry.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import math
+import secrets
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric.x25519 import X25519PrivateKey, X25519PublicKey
+from cryptography.hazmat.primitives.ciphers import Cipher, algorithms
+from cryptography.hazmat.primitives.kdf.hkdf import HKDF
+
+WORD_BITS = 64
+"""Z_(2^64): sums wrap modulo 2^64, numpy's uint64 arithmetic."""
+PRIME = (1 << 521) - 1
+"""The Mersenne prime of the Shamir field: a 256-bit secret is one element."""
+SEED_BYTES = 32
+
+
+class SecAggError(ValueError):
+    """A secure-aggregation input is malformed, or a reconstruction cannot be carried out."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Fixed point.
+
+@dataclass(frozen=True)
+class FixedPoint:
+    """Values clipped to [-clip, clip], scaled by 2^frac_bits and rounded, as integers mod 2^64
+    (two's complement). A sum of integer weights w_i times such values decodes exactly while
+    ``sum w_i * clip * 2^frac_bits < 2^63`` (:meth:`capacity`)."""
+
+    clip: float
+    frac_bits: int = 24
+
+    def __post_init__(self) -> None:
+        if not (self.clip > 0 and math.isfinite(self.clip)):
+            raise SecAggError(f"clip must be finite and > 0, got {self.clip}")
+        if not 0 <= self.frac_bits <= 52:
+            raise SecAggError(f"frac_bits must be in 0..52, got {self.frac_bits}")
+
+    @property
+    def resolution(self) -> float:
+        """The step of the encoding: 2^-frac_bits."""
+        return 2.0 ** -self.frac_bits
+
+    def capacity(self) -> int:
+        """The largest total weight whose weighted sum cannot overflow."""
+        peak = math.ceil(self.clip * (1 << self.frac_bits))  # the largest |code| of one value
+        return ((1 << (WORD_BITS - 1)) - 1) // peak
+
+    def check(self, total_weight: int) -> None:
+        if total_weight > self.capacity():
+            raise SecAggError(f"a total weight of {total_weight} can overflow Z_2^64 with clip "
+                              f"{self.clip:g} and {self.frac_bits} fractional bits (at most "
+                              f"{self.capacity()}); lower the clip or frac_bits")
+
+    def encode(self, x: np.ndarray, weight: int = 1) -> np.ndarray:
+        """``weight * clip(x)`` in fixed point, as uint64 (``weight`` a positive integer)."""
+        if weight < 1 or int(weight) != weight:
+            raise SecAggError(f"weights must be positive integers, got {weight}")
+        v = np.asarray(x, dtype=np.float64)
+        if not np.isfinite(v).all():
+            raise SecAggError("cannot encode non-finite values")
+        q = np.rint(np.clip(v, -self.clip, self.clip) * (1 << self.frac_bits)).astype(np.int64)
+        return (q * np.int64(weight)).astype(np.uint64)  # two's complement: wraps as it should
+
+    def decode(self, total: np.ndarray) -> np.ndarray:
+        """The sum of encoded vectors (uint64) back to floats (not divided by the weights)."""
+        return np.asarray(total, dtype=np.uint64).astype(np.int64).astype(np.float64) \
+            / float(1 << self.frac_bits)
+
+
+# ---------------------------------------------------------------------------------------------
+# Keys, seeds and the PRG.
+
+@dataclass(frozen=True)
+class KeyPair:
+    private: X25519PrivateKey
+    public: bytes
+    """The raw 32-byte public key."""
+
+    @staticmethod
+    def generate() -> KeyPair:
+        k = X25519PrivateKey.generate()
+        return KeyPair(k, k.public_key().public_bytes(serialization.Encoding.Raw,
+                                                      serialization.PublicFormat.Raw))
+
+    def private_bytes(self) -> bytes:
+        return self.private.private_bytes(serialization.Encoding.Raw,
+                                          serialization.PrivateFormat.Raw,
+                                          serialization.NoEncryption())
+
+    @staticmethod
+    def from_private(raw: bytes) -> KeyPair:
+        if len(raw) != 32:
+            raise SecAggError(f"an X25519 private key has 32 bytes, got {len(raw)}")
+        k = X25519PrivateKey.from_private_bytes(raw)
+        return KeyPair(k, k.public_key().public_bytes(serialization.Encoding.Raw,
+                                                      serialization.PublicFormat.Raw))
+
+
+def pair_seed(own: KeyPair, peer_public: bytes, context: bytes, i: int, j: int) -> bytes:
+    """The 32-byte seed that clients i and j agree on (X25519, then HKDF-SHA256 over the
+    round's ``context`` and the unordered pair), the same from either side."""
+    if len(peer_public) != 32:
+        raise SecAggError(f"an X25519 public key has 32 bytes, got {len(peer_public)}")
+    shared = own.private.exchange(X25519PublicKey.from_public_bytes(peer_public))
+    lo, hi = sorted((i, j))
+    info = b"fmlirl-secagg-pair|" + context + b"|" + lo.to_bytes(4, "big") + hi.to_bytes(4, "big")
+    return HKDF(hashes.SHA256(), SEED_BYTES, salt=None, info=info).derive(shared)
+
+
+def prg(seed: bytes, n: int) -> np.ndarray:
+    """``n`` pseudorandom uint64 words: the ChaCha20 keystream of ``seed`` (a fresh key per
+    seed, so a zero nonce)."""
+    if len(seed) != SEED_BYTES:
+        raise SecAggError(f"a mask seed has {SEED_BYTES} bytes, got {len(seed)}")
+    enc = Cipher(algorithms.ChaCha20(seed, b"\0" * 16), mode=None).encryptor()
+    stream = enc.update(b"\0" * (8 * n)) + enc.finalize()
+    return np.frombuffer(stream, dtype="<u8").astype(np.uint64)
+
+
+def new_seed() -> bytes:
+    return secrets.token_bytes(SEED_BYTES)
+
+
+# ---------------------------------------------------------------------------------------------
+# Shamir's secret sharing over GF(PRIME).
+
+def share(secret: bytes, ids: Sequence[int], threshold: int) -> dict[int, int]:
+    """Shares of ``secret`` (at most 64 bytes) for the parties ``ids`` (distinct, >= 1): any
+    ``threshold`` of them reconstruct it, fewer learn nothing."""
+    if not 1 <= threshold <= len(ids):
+        raise SecAggError(f"threshold {threshold} with {len(ids)} parties")
+    if len(set(ids)) != len(ids) or any(x < 1 or x >= PRIME for x in ids):
+        raise SecAggError("share ids must be distinct and in 1..PRIME-1")
+    if len(secret) > 64:
+        raise SecAggError(f"a secret of {len(secret)} bytes does not fit the field")
+    coeffs = [int.from_bytes(secret, "big")] + [secrets.randbelow(PRIME) for _ in range(threshold - 1)]
+
+    def at(x: int) -> int:
+        y = 0
+        for c in reversed(coeffs):
+            y = (y * x + c) % PRIME
+        return y
+
+    return {x: at(x) for x in ids}
+
+
+def reconstruct(shares: Mapping[int, int], threshold: int, size: int = SEED_BYTES) -> bytes:
+    """The secret of ``size`` bytes from at least ``threshold`` shares (Lagrange at 0)."""
+    if len(shares) < threshold:
+        raise SecAggError(f"{len(shares)} shares, {threshold} needed")
+    pts = list(shares.items())[:threshold]
+    secret = 0
+    for i, (xi, yi) in enumerate(pts):
+        num, den = 1, 1
+        for j, (xj, _) in enumerate(pts):
+            if i != j:
+                num = num * (-xj) % PRIME
+                den = den * (xi - xj) % PRIME
+        secret = (secret + yi * num * pow(den, -1, PRIME)) % PRIME
+    if secret >= 1 << (8 * size):
+        raise SecAggError("the shares do not reconstruct a secret of this size (forged or "
+                          "mixed shares)")
+    return secret.to_bytes(size, "big")
+
+
+def share_digest(context: bytes, owner: int, holder: int, kind: str, value: int) -> bytes:
+    """A tag binding a share to its round, owner, holder and kind (``b`` or ``s``), under the
+    round's context: a share replayed from another round or for another party does not verify
+    (:func:`check_share`). The owner publishes the tags of the shares it hands out."""
+    msg = b"|".join([context, owner.to_bytes(4, "big"), holder.to_bytes(4, "big"),
+                     kind.encode(), value.to_bytes(66, "big")])
+    return hashlib.sha256(msg).digest()
+
+
+def check_share(tag: bytes, context: bytes, owner: int, holder: int, kind: str, value: int) -> None:
+    if not hmac.compare_digest(tag, share_digest(context, owner, holder, kind, value)):
+        raise SecAggError(f"the {kind}-share of client {owner} held by {holder} does not match "
+                          "its published tag (forged, replayed or for another round)")
+
+
+# ---------------------------------------------------------------------------------------------
+# Masking and unmasking.
+
+def neighbours(ids: Sequence[int], k: int | None, context: bytes) -> dict[int, list[int]]:
+    """Each client's neighbours: everyone (``k`` None or >= N - 1: SecAgg) or a k-regular-ish
+    graph of the clients on a ring shuffled by the round's ``context`` (SecAgg+: each client
+    masks with its k nearest on the ring, k even)."""
+    ids = sorted(ids)
+    n = len(ids)
+    if k is None or k >= n - 1:
+        return {i: [j for j in ids if j != i] for i in ids}
+    if k < 2 or k % 2:
+        raise SecAggError(f"the neighbour count must be even and >= 2, got {k}")
+    order = sorted(ids, key=lambda i: hashlib.sha256(context + i.to_bytes(4, "big")).digest())
+    pos = {c: p for p, c in enumerate(order)}
+    return {i: sorted({order[(pos[i] + d) % n] for d in range(-k // 2, k // 2 + 1) if d})
+            for i in ids}
+
+
+def mask(x: np.ndarray, me: int, self_seed: bytes, pair_seeds: Mapping[int, bytes]) -> np.ndarray:
+    """``x + PRG(b) + sum_{j > me} PRG(s_j) - sum_{j < me} PRG(s_j)`` mod 2^64."""
+    y = np.asarray(x, dtype=np.uint64).copy()
+    n = y.size
+    y += prg(self_seed, n).reshape(y.shape)
+    for j, seed in pair_seeds.items():
+        if j == me:
+            raise SecAggError("a client does not mask with itself")
+        m = prg(seed, n).reshape(y.shape)
+        if j > me:
+            y += m
+        else:
+            y -= m
+    return y
+
+
+def unmask(total: np.ndarray, survivors: Sequence[int], self_seeds: Mapping[int, bytes],
+           dropped_pairs: Mapping[tuple[int, int], bytes]) -> np.ndarray:
+    """The sum of the survivors' inputs from the sum of their masked inputs ``total``: minus
+    every survivor's self mask (``self_seeds``, reconstructed), and minus the masks each
+    survivor ``i`` shared with a neighbour ``d`` that dropped (``dropped_pairs[(i, d)]``, the
+    seed recomputed from d's reconstructed key), which did not cancel."""
+    y = np.asarray(total, dtype=np.uint64).copy()
+    n = y.size
+    missing = [i for i in survivors if i not in self_seeds]
+    if missing:
+        raise SecAggError(f"no self-mask seed for survivors {missing}")
+    for i in survivors:
+        y -= prg(self_seeds[i], n).reshape(y.shape)
+    for (i, d), seed in dropped_pairs.items():
+        m = prg(seed, n).reshape(y.shape)
+        if d > i:
+            y -= m
+        else:
+            y += m
+    return y
+
+
+# ---------------------------------------------------------------------------------------------
+# One round of the protocol, both sides, as plain messages (the server and client carry them).
+
+def _share_key(own: KeyPair, peer_public: bytes, context: bytes, i: int, j: int) -> bytes:
+    shared = own.private.exchange(X25519PublicKey.from_public_bytes(peer_public))
+    lo, hi = sorted((i, j))
+    info = b"fmlirl-secagg-share|" + context + b"|" + lo.to_bytes(4, "big") + hi.to_bytes(4, "big")
+    return HKDF(hashes.SHA256(), 32, salt=None, info=info).derive(shared)
+
+
+def _aad(context: bytes, owner: int, holder: int) -> bytes:
+    return b"fmlirl-secagg|" + context + b"|" + owner.to_bytes(4, "big") + holder.to_bytes(4, "big")
+
+
+@dataclass(frozen=True)
+class Advert:
+    """Round 0, client -> server: its public keys for this round."""
+
+    index: int
+    c_public: bytes
+    s_public: bytes
+
+
+@dataclass(frozen=True)
+class Shares:
+    """Round 1, client -> server: for each neighbour, its shares encrypted to it (the server
+    forwards them unread), and the tags of every share (the server checks revealed shares)."""
+
+    index: int
+    ciphertexts: dict[int, bytes]
+    tags: dict[tuple[int, str], bytes]
+    """(holder, "b" | "s") -> tag."""
+
+
+@dataclass(frozen=True)
+class Reveal:
+    """Round 3, client -> server: the b-shares of surviving neighbours, the s-shares of dropped
+    ones, never both for one owner."""
+
+    index: int
+    b_shares: dict[int, int]
+    s_shares: dict[int, int]
+
+
+class SecAggClient:
+    """A client's side of one round: keys, shares, the masked input and its reveal."""
+
+    def __init__(self, index: int, context: bytes, threshold: int) -> None:
+        if index < 1:
+            raise SecAggError("client ids are >= 1 (0 is the field's secret point)")
+        self.index, self.context, self.threshold = index, context, threshold
+        self.c, self.s = KeyPair.generate(), KeyPair.generate()
+        self.b = new_seed()
+        self.adverts: dict[int, Advert] = {}
+        self.received: dict[int, tuple[int, int]] = {}
+        """Owner -> (its b-share, its s-share) held by this client (decrypted)."""
+        self.masked_with: list[int] = []
+        self.revealed = False
+
+    def advert(self) -> Advert:
+        return Advert(self.index, self.c.public, self.s.public)
+
+    def make_shares(self, adverts: Mapping[int, Advert], neighbours: Sequence[int]) -> Shares:
+        """Share b and the s key among the neighbours and oneself; encrypt each neighbour's.
+        Once per round: shares drawn again would not match those already handed out."""
+        if self.adverts:
+            raise SecAggError("this client has already made its shares for the round")
+        self.adverts = {j: adverts[j] for j in neighbours}
+        holders = sorted({*neighbours, self.index})
+        if len(holders) < self.threshold:
+            raise SecAggError(f"{len(holders)} holders for a threshold of {self.threshold}")
+        bs = share(self.b, holders, self.threshold)
+        ss = share(self.s.private_bytes(), holders, self.threshold)
+        from cryptography.hazmat.primitives.ciphers.aead import ChaCha20Poly1305
+
+        cts: dict[int, bytes] = {}
+        tags: dict[tuple[int, str], bytes] = {}
+        for j in holders:
+            tags[(j, "b")] = share_digest(self.context, self.index, j, "b", bs[j])
+            tags[(j, "s")] = share_digest(self.context, self.index, j, "s", ss[j])
+            if j == self.index:
+                self.received[self.index] = (bs[j], ss[j])
+                continue
+            key = _share_key(self.c, adverts[j].c_public, self.context, self.index, j)
+            plain = bs[j].to_bytes(66, "big") + ss[j].to_bytes(66, "big")
+            cts[j] = ChaCha20Poly1305(key).encrypt(b"\0" * 12, plain,
+                                                   _aad(self.context, self.index, j))
+        return Shares(self.index, cts, tags)
+
+    def masked_input(self, x: np.ndarray, ciphertexts: Mapping[int, bytes]) -> np.ndarray:
+        """Decrypt the shares the neighbours sent (those that completed round 1) and mask x
+        with them and the self mask."""
+        from cryptography.exceptions import InvalidTag
+        from cryptography.hazmat.primitives.ciphers.aead import ChaCha20Poly1305
+
+        for i, ct in ciphertexts.items():
+            if i not in self.adverts:
+                raise SecAggError(f"shares from client {i}, not a neighbour")
+            key = _share_key(self.c, self.adverts[i].c_public, self.context, i, self.index)
+            try:
+                plain = ChaCha20Poly1305(key).decrypt(b"\0" * 12, ct, _aad(self.context, i, self.index))
+            except InvalidTag:
+                raise SecAggError(f"the shares of client {i} do not decrypt (forged, replayed or "
+                                  "for another round)") from None
+            self.received[i] = (int.from_bytes(plain[:66], "big"), int.from_bytes(plain[66:], "big"))
+        self.masked_with = sorted(ciphertexts)
+        seeds = {i: pair_seed(self.s, self.adverts[i].s_public, self.context, self.index, i)
+                 for i in self.masked_with}
+        return mask(x, self.index, self.b, seeds)
+
+    def reveal(self, survivors: Sequence[int]) -> Reveal:
+        """Round 3: b-shares of the survivors, s-shares of those that masked with us but sent
+        no input. Refuses a survivor set below the threshold, and a second reveal."""
+        if self.revealed:
+            raise SecAggError("this client has already revealed its shares for the round")
+        alive = set(survivors)
+        if len(alive) < self.threshold:
+            raise SecAggError(f"{len(alive)} survivors, below the threshold {self.threshold}")
+        self.revealed = True
+        owners = [*self.masked_with, self.index]
+        return Reveal(self.index,
+                      {o: self.received[o][0] for o in owners if o in alive},
+                      {o: self.received[o][1] for o in owners if o not in alive})
+
+
+class SecAggServer:
+    """The server's side of one round: it forwards, collects and unmasks, and learns only the
+    sum of the survivors' inputs."""
+
+    def __init__(self, context: bytes, threshold: int, neighbour_count: int | None = None) -> None:
+        self.context, self.threshold, self.k = context, threshold, neighbour_count
+        self.adverts: dict[int, Advert] = {}
+        self.graph: dict[int, list[int]] = {}
+        self.shares: dict[int, Shares] = {}
+        self.inputs: dict[int, np.ndarray] = {}
+        self.reveals: dict[int, Reveal] = {}
+        self.length: int | None = None
+
+    def add_advert(self, a: Advert) -> None:
+        if a.index in self.adverts:
+            raise SecAggError(f"client {a.index} advertised twice")
+        if len(a.c_public) != 32 or len(a.s_public) != 32:
+            raise SecAggError(f"client {a.index}: public keys must have 32 bytes")
+        self.adverts[a.index] = a
+
+    def neighbours(self) -> dict[int, list[int]]:
+        self.graph = neighbours(sorted(self.adverts), self.k, self.context)
+        return self.graph
+
+    def add_shares(self, s: Shares) -> None:
+        if s.index not in self.graph:
+            raise SecAggError(f"client {s.index} is not in the round")
+        if s.index in self.shares:
+            raise SecAggError(f"client {s.index} sent its shares twice")
+        want = set(self.graph[s.index])
+        if set(s.ciphertexts) != want:
+            raise SecAggError(f"client {s.index} sent shares for {sorted(s.ciphertexts)}, its "
+                              f"neighbours are {sorted(want)}")
+        holders = {*want, s.index}
+        if set(s.tags) != {(j, k) for j in holders for k in ("b", "s")}:
+            raise SecAggError(f"client {s.index}: share tags do not cover its holders")
+        self.shares[s.index] = s
+
+    def ciphertexts_for(self, j: int) -> dict[int, bytes]:
+        """What client j receives in round 2: the shares its neighbours sent it."""
+        return {i: sh.ciphertexts[j] for i, sh in self.shares.items() if j in sh.ciphertexts}
+
+    def add_input(self, index: int, y: np.ndarray) -> None:
+        y = np.asarray(y)
+        if index not in self.shares:
+            raise SecAggError(f"client {index} sends an input but no shares")
+        if index in self.inputs:
+            raise SecAggError(f"client {index} sent its masked input twice")
+        if y.dtype != np.uint64 or y.ndim != 1:
+            raise SecAggError(f"client {index}: a masked input is a flat uint64 vector")
+        if self.length is None:
+            self.length = y.size
+        elif y.size != self.length:
+            raise SecAggError(f"client {index}: masked input of {y.size} words, the round's "
+                              f"have {self.length}")
+        self.inputs[index] = y
+
+    def survivors(self) -> list[int]:
+        s = sorted(self.inputs)
+        if len(s) < self.threshold:
+            raise SecAggError(f"{len(s)} masked inputs, the threshold is {self.threshold}: the "
+                              "round cannot be unmasked")
+        return s
+
+    def add_reveal(self, r: Reveal) -> None:
+        alive = set(self.inputs)
+        if r.index not in alive:
+            raise SecAggError(f"client {r.index} reveals but sent no input")
+        if r.index in self.reveals:
+            raise SecAggError(f"client {r.index} revealed twice")
+        if set(r.b_shares) & set(r.s_shares):
+            raise SecAggError(f"client {r.index} revealed both shares of one client")
+        if set(r.b_shares) - alive or set(r.s_shares) & alive:
+            raise SecAggError(f"client {r.index}: b-shares only of survivors, s-shares only of "
+                              "dropped clients")
+        for kind, got in (("b", r.b_shares), ("s", r.s_shares)):
+            for owner, value in got.items():
+                sh = self.shares.get(owner)
+                tag = sh.tags.get((r.index, kind)) if sh is not None else None
+                if tag is None:
+                    raise SecAggError(f"client {r.index} holds no {kind}-share of client {owner}")
+                check_share(tag, self.context, owner, r.index, kind, value)
+        self.reveals[r.index] = r
+
+    def result(self) -> np.ndarray:
+        """The sum of the survivors' inputs, mod 2^64."""
+        alive = self.survivors()
+        if self.length is None:
+            raise SecAggError("no inputs")
+        total = np.zeros(self.length, dtype=np.uint64)
+        for i in alive:
+            total += self.inputs[i]
+        b_shares: dict[int, dict[int, int]] = {}
+        s_shares: dict[int, dict[int, int]] = {}
+        for r in self.reveals.values():
+            for o, v in r.b_shares.items():
+                b_shares.setdefault(o, {})[r.index] = v
+            for o, v in r.s_shares.items():
+                s_shares.setdefault(o, {})[r.index] = v
+        def rebuild(kind: str, owner: int, got: Mapping[int, int]) -> bytes:
+            try:
+                return reconstruct(got, self.threshold)
+            except SecAggError as e:
+                raise SecAggError(f"client {owner}'s {kind}: {e}; the round cannot be unmasked "
+                                  "(too many of its neighbours dropped or did not reveal)") from None
+
+        seeds = {i: rebuild("self-mask seed", i, b_shares.get(i, {})) for i in alive}
+        dropped = [d for d in self.shares if d not in self.inputs]
+        pairs: dict[tuple[int, int], bytes] = {}
+        for d in dropped:
+            key = KeyPair.from_private(rebuild("mask key", d, s_shares.get(d, {})))
+            if key.public != self.adverts[d].s_public:
+                raise SecAggError(f"the s-shares of client {d} do not reconstruct its key")
+            for i in alive:
+                # i masked with d iff d's shares reached i (d completed round 1) and they are
+                # neighbours
+                if d in self.graph.get(i, []):
+                    pairs[(i, d)] = pair_seed(key, self.adverts[i].s_public, self.context, d, i)
+        return unmask(total, alive, seeds, pairs)
