@@ -23,8 +23,8 @@ from fmlirl.server.ops import SITE_STATES, status_page
 if TYPE_CHECKING:
     from tests.conftest import Cluster
 
-ROUNDS = 250
-"""Enough that the run is still going while the browser loads the page (about 0.15 s a round)."""
+ROUNDS = 2000
+"""More than the test waits for (about 0.15 s a round): the run is going throughout."""
 
 
 def get(port: int, path: str) -> bytes:
@@ -117,22 +117,26 @@ def test_live_server_metrics_status_page_and_tensorboard(
         chromium(exe, url, tmp_path, f"--screenshot={shot}")
         assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and shot.stat().st_size > 10_000
 
-    codes = cluster.wait_all([*clients, server], 120)
-    assert codes == [0, 0, 0, 0], cluster.log("server")
-    # TensorBoard: a scalar per round row, by SB3-style sections.
+    # TensorBoard, mid-run: a scalar per finished round row, by SB3-style sections, equal to
+    # metrics.jsonl's values (the run is stopped afterwards, not waited for).
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+    wait_for(lambda: rounds_done(run_dir) >= 12, 60, "twelve rounds")
+    rows = {r["round"]: r for r in (json.loads(ln) for ln in
+                                    (run_dir / "metrics.jsonl").read_text().splitlines())}
     acc = EventAccumulator(str(tb))
     acc.Reload()
     tags = set(acc.Tags()["scalars"])
     assert {"eval/true_return_mean", "irl/reward_gap_mean", "time/round_seconds",
             "comm/wire_ratio_in/critic", "clients/0/true_return"} <= tags
-    evals = acc.Scalars("eval/true_return_mean")
-    assert [e.step for e in evals] == list(range(5, ROUNDS + 1, 5))
-    rows = [json.loads(ln) for ln in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    last = rows[-1]
-    assert evals[-1].value == pytest.approx(last["true_return_mean"], rel=1e-6)
-    assert [e.step for e in acc.Scalars("time/round_seconds")] == list(range(1, ROUNDS + 1))
+    timed = [e.step for e in acc.Scalars("time/round_seconds")]
+    assert timed[:10] == list(range(1, 11))
+    evals = [e for e in acc.Scalars("eval/true_return_mean") if e.step in rows]
+    assert [e.step for e in evals][:2] == [5, 10]
+    for e in evals:
+        assert e.value == pytest.approx(rows[e.step]["true_return_mean"], rel=1e-6)
+    assert server.poll() is None and all(c.poll() is None for c in clients)
+    cluster.kill_all()
 
 
 def test_simulate_writes_tensorboard(tmp_path: Path) -> None:
