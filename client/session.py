@@ -44,7 +44,9 @@ from fmlirl.proto.v1 import federation_pb2_grpc as pb_grpc
 
 T = TypeVar("T")
 RETRY = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED,
-         grpc.StatusCode.RESOURCE_EXHAUSTED, grpc.StatusCode.ABORTED)
+         grpc.StatusCode.RESOURCE_EXHAUSTED, grpc.StatusCode.ABORTED, grpc.StatusCode.CANCELLED)
+"""Retried with backoff: the server is away, busy, or ended the call (CANCELLED: a server that
+stops or sheds load cancels open calls; every call is safe to repeat: pushes carry a nonce)."""
 FINAL_REPORT_GIVE_UP_S = 10.0
 """How long the final evaluation report is retried (the finished server lingers only briefly)."""
 WAIT_MARGIN_S = 5.0

@@ -4,10 +4,18 @@ from __future__ import annotations
 
 import time
 
+import grpc
 import pytest
 import torch
 
-from fmlirl.client.session import ClientError, Pacemaker, RejoinError, Session, finite_metrics
+from fmlirl.client.session import (
+    Backoff,
+    ClientError,
+    Pacemaker,
+    RejoinError,
+    Session,
+    finite_metrics,
+)
 from fmlirl.common.shards import bundled_shards, load_shard
 from fmlirl.irl.learner import space_spec
 from fmlirl.irl.mdp import GRIDWORLD_ID
@@ -80,4 +88,37 @@ def test_client_stops_on_an_update_its_codec_cannot_carry() -> None:
     with pytest.raises(ClientError, match=r"round 3.*float16's range"):
         s.push(3, groups, {}, 1, reference=None)
     assert stub.pushed == []
+    s.close()
+
+
+class _Rpc(grpc.RpcError):
+    def __init__(self, code: grpc.StatusCode) -> None:
+        self._code = code
+
+    def code(self) -> grpc.StatusCode:
+        return self._code
+
+    def details(self) -> str:
+        return self._code.name
+
+
+def test_calls_the_server_ended_are_retried_and_refusals_are_not() -> None:
+    s, _ = _session(pb.JoinReply())
+    s.backoff = Backoff(base_s=0.001, cap_s=0.001, give_up_s=5)
+    for code in (grpc.StatusCode.CANCELLED, grpc.StatusCode.UNAVAILABLE,
+                 grpc.StatusCode.RESOURCE_EXHAUSTED):
+        failures = [code, code]
+
+        def flaky(failures: list[grpc.StatusCode] = failures) -> str:
+            if failures:
+                raise _Rpc(failures.pop())
+            return "ok"
+
+        assert s.call(flaky) == "ok" and not failures
+
+    def refused() -> str:
+        raise _Rpc(grpc.StatusCode.INVALID_ARGUMENT)
+
+    with pytest.raises(grpc.RpcError):
+        s.call(refused)
     s.close()
