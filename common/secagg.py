@@ -29,10 +29,12 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric.x25519 import X25519PrivateKey, X25519PublicKey
 from cryptography.hazmat.primitives.ciphers import Cipher, algorithms
 from cryptography.hazmat.primitives.kdf.hkdf import HKDF
+from pydantic import BaseModel, ConfigDict, Field
 
 WORD_BITS = 64
 """Z_(2^64): sums wrap modulo 2^64, numpy's uint64 arithmetic."""
@@ -507,3 +509,118 @@ class SecAggServer:
                 if d in self.graph.get(i, []):
                     pairs[(i, d)] = pair_seed(key, self.adverts[i].s_public, self.context, d, i)
         return unmask(total, alive, seeds, pairs)
+
+
+# ---------------------------------------------------------------------------------------------
+# The run's setting, and a whole round in one process (fml simulate).
+
+class PrivacyConfig(BaseModel):
+    """Privacy of the clients' updates (issue 14). ``secure_aggregation``: the server learns only
+    the weighted sum of each group's updates (SecAgg, or SecAgg+ with ``secagg_neighbours``)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    secure_aggregation: bool = Field(False, description="mask every update so that the server "
+                                     "learns only each group's weighted sum (fml simulate only "
+                                     "so far)")
+    secagg_clip: float = Field(1024.0, gt=0, description="bound on every coded coordinate (the "
+                               "delta from the round's model; the values in round 1): a larger "
+                               "one is refused, not clipped")
+    secagg_frac_bits: int = Field(24, ge=0, le=52, description="fixed-point fractional bits: the "
+                                  "sum's resolution is 2^-bits")
+    secagg_neighbours: int = Field(0, ge=0, description="SecAgg+: masks with this many "
+                                   "neighbours (even); 0 = every other client")
+    secagg_threshold: float = Field(0.5, gt=0, le=1, description="fraction of a client's share "
+                                    "holders (its neighbours and itself) needed to unmask it")
+
+
+def threshold_of(config: PrivacyConfig, clients: int) -> int:
+    """The Shamir threshold: the configured fraction of a client's holders, at least 2 (where
+    there are 2), at most all of them."""
+    k = config.secagg_neighbours
+    holders = clients if not k or k >= clients - 1 else k + 1
+    return max(min(2, holders), min(holders, math.ceil(config.secagg_threshold * holders)))
+
+
+def secure_weighted_sum(vectors: Mapping[int, np.ndarray], config: PrivacyConfig,
+                        context: bytes, drop_after_shares: Sequence[int] = ()) -> np.ndarray:
+    """The protocol of this module in memory: client ``i`` (>= 1) masks ``vectors[i]`` (uint64,
+    already fixed-point and weighted), the server unmasks the sum of those that sent an input.
+    What a networked run will do over the wire; here for ``fml simulate`` and tests."""
+    ids = sorted(vectors)
+    threshold = threshold_of(config, len(ids))
+    server = SecAggServer(context, threshold, config.secagg_neighbours or None)
+    clients = {i: SecAggClient(i, context, threshold) for i in ids}
+    for c in clients.values():
+        server.add_advert(c.advert())
+    graph = server.neighbours()
+    for i, c in clients.items():
+        server.add_shares(c.make_shares(server.adverts, graph[i]))
+    for i, c in clients.items():
+        if i not in drop_after_shares:
+            server.add_input(i, c.masked_input(vectors[i], server.ciphertexts_for(i)))
+    survivors = server.survivors()
+    for i in survivors:
+        server.add_reveal(clients[i].reveal(survivors))
+    return server.result()
+
+
+def secure_mean(client_groups: Sequence[Mapping[str, Mapping[str, torch.Tensor]]],
+                weights: Sequence[float], names: Sequence[str],
+                reference: Mapping[str, Mapping[str, torch.Tensor]] | None,
+                config: PrivacyConfig, context: bytes, clip_norm: float = 0.0,
+                ) -> dict[str, dict[str, torch.Tensor]]:
+    """Each group's weighted mean computed through secure aggregation (in memory): client i
+    codes ``w_i * (x_i - reference)`` (the values in the first round, when ``reference`` is
+    None or lacks the group) in fixed point, after clipping the delta's norm to ``clip_norm``
+    (> 0, rounds with a reference only), and the server decodes only the masked sum.
+
+    Equals the plain weighted mean (:func:`fmlirl.common.aggregation.aggregate`) to the
+    encoding's resolution, 2^-secagg_frac_bits per coordinate. ``weights`` must be integers
+    (:func:`~fmlirl.common.aggregation.aggregation_weights`). A coordinate beyond
+    ``secagg_clip`` is refused (:class:`SecAggError`), never clipped silently.
+    """
+    fp = FixedPoint(config.secagg_clip, config.secagg_frac_bits)
+    ws = [int(w) for w in weights]
+    if [float(w) for w in ws] != [float(w) for w in weights] or min(ws) < 1:
+        raise SecAggError(f"secure aggregation needs positive integer weights, got {list(weights)}")
+    fp.check(sum(ws))
+    out: dict[str, dict[str, torch.Tensor]] = {}
+    for g in names:
+        first = client_groups[0][g]
+        ref = reference.get(g) if reference else None
+        floats = [n for n, t in first.items() if t.is_floating_point()]
+        for n, t in first.items():
+            if not t.is_floating_point() and not all(torch.equal(cg[g][n], t) for cg in client_groups):
+                raise SecAggError(f"group {g!r}: integer tensor {n!r} differs between clients")
+        vectors: dict[int, np.ndarray] = {}
+        for i, cg in enumerate(client_groups):
+            deltas = {n: cg[g][n].detach().to(torch.float64)
+                      - (ref[n].detach().to(torch.float64) if ref is not None else 0.0)
+                      for n in floats}
+            if clip_norm > 0 and ref is not None:
+                norm = math.sqrt(sum(float((d * d).sum()) for d in deltas.values()))
+                if norm > clip_norm:
+                    deltas = {n: d * (clip_norm / norm) for n, d in deltas.items()}
+            flat = (torch.cat([d.reshape(-1) for d in deltas.values()]).numpy() if floats
+                    else np.zeros(0))
+            peak = float(np.abs(flat).max()) if flat.size else 0.0
+            if peak > config.secagg_clip:
+                raise SecAggError(f"client {i}, group {g!r}: a coded coordinate is {peak:.4g}, "
+                                  f"beyond privacy.secagg_clip = {config.secagg_clip:g}; raise it")
+            vectors[i + 1] = fp.encode(flat, ws[i])
+        total = secure_weighted_sum(vectors, config, context + b"|" + g.encode())
+        mean = torch.from_numpy(fp.decode(total) / float(sum(ws)))
+        group: dict[str, torch.Tensor] = {}
+        offset = 0
+        for n, t in first.items():
+            if not t.is_floating_point():
+                group[n] = t.clone()
+                continue
+            part = mean[offset:offset + t.numel()].reshape(t.shape)
+            offset += t.numel()
+            if ref is not None:
+                part = part + ref[n].detach().to(torch.float64)
+            group[n] = part.to(t.dtype)
+        out[g] = group
+    return out

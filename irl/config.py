@@ -16,6 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from fmlirl.common.aggregation import AggregateMode, RobustConfig, Weighting
 from fmlirl.common.compression import CompressionConfig
 from fmlirl.common.config import merge_trees
+from fmlirl.common.secagg import PrivacyConfig
 from fmlirl.irl.mdp import GRIDWORLD_ID
 from fmlirl.irl.presets import DEFAULT_PRESET, PRESETS, Preset, preset_values
 from fmlirl.irl.sac import SACConfig
@@ -152,6 +153,8 @@ class RunSettings(LearnerConfig):
                                            "group's updates on the wire (float16, int8 with a "
                                            "per-tensor scale, of the delta from the round's "
                                            "model); default: none")
+    privacy: PrivacyConfig = Field(PrivacyConfig(), description="privacy of the updates: "
+                                   "secure aggregation (the server sees only sums)")
     seed: int = Field(0, description="run seed; client i uses seed*1000+i")
     eval_every: int = Field(1, ge=1, description="evaluate the true return every this many "
                             "rounds (and after the last)")
@@ -167,6 +170,28 @@ class RunSettings(LearnerConfig):
         if name not in PRESETS or not isinstance(env, str):
             return given  # the field validation names the bad value
         return merge_trees(preset_values(name, env), given)
+
+    @model_validator(mode="after")
+    def _secure_aggregation_hides_single_updates(self) -> RunSettings:
+        if not self.privacy.secure_aggregation:
+            return self
+        robust = [f"robust.{g} = {self.robust.rule(g)}" for g in ("reward", "critic", "actor")
+                  if self.robust.rule(g) != "mean"]
+        if self.robust.clip_factor > 0:
+            robust.append(f"robust.clip_factor = {self.robust.clip_factor:g}")
+        if robust:
+            raise ValueError(f"privacy.secure_aggregation hides every single update from the "
+                             f"server, and {', '.join(robust)} needs them (a median, trimmed "
+                             "mean or the median update norm); use one or the other "
+                             "(robust.clip_norm, applied by each client, works with it)")
+        if self.compression.active():
+            raise ValueError("privacy.secure_aggregation sums fixed-point integers; "
+                             f"compression ({self.compression.model_dump_json()}) does not go "
+                             "into that field yet (docs/communication.md): use one or the other")
+        k = self.privacy.secagg_neighbours
+        if k and (k < 2 or k % 2):
+            raise ValueError(f"privacy.secagg_neighbours must be 0 or even and >= 2, got {k}")
+        return self
 
     def learner(self) -> LearnerConfig:
         """The learner sections: what every client's learner is built from."""

@@ -29,6 +29,7 @@ from fmlirl.common.aggregation import (
 )
 from fmlirl.common.compression import roundtrip_groups
 from fmlirl.common.config import ConfigError
+from fmlirl.common.secagg import secure_mean
 from fmlirl.common.shards import Shard
 from fmlirl.common.tensors import save_tensors
 from fmlirl.irl import soft
@@ -100,7 +101,12 @@ def run_round(learners: Sequence[Learner], settings: RunSettings, reference: Gro
             updates[i] = tamper(i, round_, updates[i], start[i])
         if settings.compression.active():  # what the server decodes of each coded update
             updates = [roundtrip_groups(u, settings.compression, reference) for u in updates]
-        merged = aggregate(updates, weights, names, settings.robust, reference)
+        if settings.privacy.secure_aggregation:
+            merged = secure_mean(updates, weights, names, reference, settings.privacy,
+                                 f"simulate|seed={settings.seed}|round={round_}".encode(),
+                                 settings.robust.clip_norm)
+        else:
+            merged = aggregate(updates, weights, names, settings.robust, reference)
         for learner in learners:
             learner.set_groups(merged)
     return means

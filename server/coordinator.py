@@ -133,6 +133,10 @@ class Coordinator:
         if settings.aggregate is AggregateMode.CENTRALIZED:
             raise ValueError("aggregate=centralized pools every shard in one learner: it is not a "
                              "federation; run it with `fml simulate --aggregate centralized`")
+        if settings.privacy.secure_aggregation:
+            raise ValueError("privacy.secure_aggregation is not carried over the network yet "
+                             "(issue 14): the server would see every update; run it in one "
+                             "process with `fml simulate --privacy.secure-aggregation`")
         self.settings, self.space, self.clock = settings, space, clock
         # What every update must look like comes from the learner the settings describe, not
         # from the first update that arrives (which could otherwise impose its shapes on a run).

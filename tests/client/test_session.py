@@ -122,3 +122,25 @@ def test_calls_the_server_ended_are_retried_and_refusals_are_not() -> None:
     with pytest.raises(grpc.RpcError):
         s.call(refused)
     s.close()
+
+
+@pytest.mark.parametrize("env_id", [GRIDWORLD_ID, "Pendulum-v1"])
+def test_what_a_client_reports_is_what_docs_privacy_lists(env_id: str) -> None:
+    """docs/privacy.md: evaluations leave a client as eval/* metrics (and final/* after the last
+    round), training means as irl/* and sac/* (the latter checked over the network in
+    test_network_equivalence.check_wire_record), the join as its declared fields."""
+    from fmlirl.irl.config import LearnerConfig
+    from fmlirl.irl.learner import federated_learner, run_local_steps
+
+    space = space_spec(env_id)
+    shard = load_shard(bundled_shards(env_id)[0], space)
+    config = LearnerConfig.model_validate({"irl": {"eval_episodes": 1, "env_steps": 50,
+                                                   "agent_trajectories": 1},
+                                           "sac": {"hidden": (8, 8), "start_steps": 10}})
+    learner = federated_learner(env_id, [shard], config, 0, 0)
+    assert learner.evaluate() and all(k.startswith("eval/") for k in learner.evaluate())
+    means = run_local_steps(learner, 1)
+    assert means and all(k.startswith(("irl/", "sac/")) for k in means)
+    assert set(pb.JoinRequest.DESCRIPTOR.fields_by_name) == {
+        "client_id", "protocol_version", "shard_size", "env_id", "space", "credentials",
+        "metadata", "requested_index", "expert_return"}

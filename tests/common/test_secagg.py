@@ -4,8 +4,11 @@ neighbour graph, and hostile shares and inputs refused."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
+import torch
 
 from fmlirl.common.secagg import (
     FixedPoint,
@@ -228,3 +231,84 @@ def test_shares_from_another_round_or_sender_do_not_decrypt() -> None:
         clients[1].masked_input(xs[1], {2: cts[3]})
     with pytest.raises(SecAggError, match="not a neighbour"):
         clients[1].masked_input(xs[1], {42: cts[2]})
+
+
+# ---------------------------------------------------------------------------------------------
+# In fml simulate.
+
+def test_simulate_with_secure_aggregation_equals_the_plain_mean() -> None:
+    """The gridworld, 3 clients, weights by demonstration count: every round's aggregate goes
+    through masked fixed-point sums, and the run ends where the plain mean's does, to the
+    encoding's resolution (2^-24 a coordinate a round)."""
+    from fmlirl.common.shards import bundled_shards, load_shard
+    from fmlirl.irl.config import RunSettings
+    from fmlirl.irl.federation import build_learners, simulate
+    from fmlirl.irl.learner import space_spec
+    from fmlirl.irl.mdp import GRIDWORLD_ID
+
+    shards = [load_shard(p, space_spec(GRIDWORLD_ID)) for p in bundled_shards(GRIDWORLD_ID)]
+    base = {"env": GRIDWORLD_ID, "rounds": 4, "local_steps": 2, "weighting": "demos"}
+    runs = {}
+    for on in (False, True):
+        settings = RunSettings.model_validate({**base, "privacy": {"secure_aggregation": on}})
+        summary, _ = simulate(settings, shards, progress=False)
+        runs[on] = summary["true_return_per_client"]
+    assert runs[True] == pytest.approx(runs[False], abs=1e-6)
+    # The aggregate itself, one round: secure_mean against aggregate, with a reference (the
+    # deltas coded) and without (the values).
+    from fmlirl.common.aggregation import aggregate
+    from fmlirl.common.secagg import PrivacyConfig, secure_mean
+    from fmlirl.irl.learner import run_local_steps
+
+    learners = build_learners(RunSettings.model_validate(base), shards)
+    reference = learners[0].get_groups(["reward", "critic"])
+    for lr in learners:
+        run_local_steps(lr, 2)
+    updates = [lr.get_groups(["reward", "critic"]) for lr in learners]
+    assert not torch.equal(updates[0]["reward"]["theta"], updates[2]["reward"]["theta"])
+    plain = aggregate(updates, [1.0, 2.0, 3.0], ["reward", "critic"])
+    for ref in (None, reference):
+        masked = secure_mean(updates, [1, 2, 3], ["reward", "critic"], ref, PrivacyConfig(), CTX)
+        for g in plain:
+            for n in plain[g]:
+                assert float((plain[g][n] - masked[g][n]).abs().max()) <= 2 ** -24
+
+
+def test_secure_aggregation_settings_refuse_what_needs_single_updates() -> None:
+    from pydantic import ValidationError
+
+    from fmlirl.irl.config import RunSettings
+
+    with pytest.raises(ValidationError, match=r"robust.critic = median"):
+        RunSettings.model_validate({"privacy": {"secure_aggregation": True},
+                                    "robust": {"critic": "median"}})
+    with pytest.raises(ValidationError, match=r"robust.clip_factor"):
+        RunSettings.model_validate({"privacy": {"secure_aggregation": True},
+                                    "robust": {"clip_factor": 2.0}})
+    with pytest.raises(ValidationError, match=r"compression"):
+        RunSettings.model_validate({"privacy": {"secure_aggregation": True},
+                                    "compression": {"critic": "int8"}})
+    RunSettings.model_validate({"privacy": {"secure_aggregation": True},
+                                "robust": {"clip_norm": 5.0}})
+
+
+def test_secure_mean_refuses_a_coordinate_beyond_its_clip() -> None:
+    from fmlirl.common.secagg import PrivacyConfig, secure_mean
+
+    ups = [{"g": {"w": torch.full((3,), v)}} for v in (1.0, 2000.0)]
+    with pytest.raises(SecAggError, match=r"beyond privacy.secagg_clip"):
+        secure_mean(ups, [1, 1], ["g"], None, PrivacyConfig(), CTX)
+    with pytest.raises(SecAggError, match="integer weights"):
+        secure_mean(ups[:1] * 2, [0.5, 0.5], ["g"], None, PrivacyConfig(), CTX)
+
+
+def test_the_server_refuses_secure_aggregation_until_the_protocol_carries_it(tmp_path: Path) -> None:
+    from fmlirl.irl.learner import space_spec
+    from fmlirl.server.coordinator import Coordinator
+    from fmlirl.server.settings import ServerSettings
+
+    settings = ServerSettings.model_validate({"privacy": {"secure_aggregation": True},
+                                              "run_dir": str(tmp_path)})
+    with pytest.raises(ValueError, match="not carried over the network yet"):
+        Coordinator(settings, space_spec(settings.env))
+    assert not any(tmp_path.iterdir())  # refused before anything is written
