@@ -25,7 +25,7 @@ import hashlib
 import hmac
 import math
 import secrets
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -107,10 +107,13 @@ class KeyPair:
     """The raw 32-byte public key."""
 
     @staticmethod
+    def of(private: X25519PrivateKey) -> KeyPair:
+        return KeyPair(private, private.public_key().public_bytes(
+            serialization.Encoding.Raw, serialization.PublicFormat.Raw))
+
+    @staticmethod
     def generate() -> KeyPair:
-        k = X25519PrivateKey.generate()
-        return KeyPair(k, k.public_key().public_bytes(serialization.Encoding.Raw,
-                                                      serialization.PublicFormat.Raw))
+        return KeyPair.of(X25519PrivateKey.generate())
 
     def private_bytes(self) -> bytes:
         return self.private.private_bytes(serialization.Encoding.Raw,
@@ -121,20 +124,23 @@ class KeyPair:
     def from_private(raw: bytes) -> KeyPair:
         if len(raw) != 32:
             raise SecAggError(f"an X25519 private key has 32 bytes, got {len(raw)}")
-        k = X25519PrivateKey.from_private_bytes(raw)
-        return KeyPair(k, k.public_key().public_bytes(serialization.Encoding.Raw,
-                                                      serialization.PublicFormat.Raw))
+        return KeyPair.of(X25519PrivateKey.from_private_bytes(raw))
 
 
-def pair_seed(own: KeyPair, peer_public: bytes, context: bytes, i: int, j: int) -> bytes:
-    """The 32-byte seed that clients i and j agree on (X25519, then HKDF-SHA256 over the
-    round's ``context`` and the unordered pair), the same from either side."""
+def _agree(own: KeyPair, peer_public: bytes, label: bytes, context: bytes, i: int, j: int) -> bytes:
+    """32 bytes that clients i and j derive alike: X25519 of their keys, then HKDF-SHA256 over
+    ``label``, the round's ``context`` and the unordered pair."""
     if len(peer_public) != 32:
         raise SecAggError(f"an X25519 public key has 32 bytes, got {len(peer_public)}")
     shared = own.private.exchange(X25519PublicKey.from_public_bytes(peer_public))
     lo, hi = sorted((i, j))
-    info = b"fmlirl-secagg-pair|" + context + b"|" + lo.to_bytes(4, "big") + hi.to_bytes(4, "big")
-    return HKDF(hashes.SHA256(), SEED_BYTES, salt=None, info=info).derive(shared)
+    info = label + b"|" + context + b"|" + lo.to_bytes(4, "big") + hi.to_bytes(4, "big")
+    return HKDF(hashes.SHA256(), 32, salt=None, info=info).derive(shared)
+
+
+def pair_seed(own: KeyPair, peer_public: bytes, context: bytes, i: int, j: int) -> bytes:
+    """The 32-byte mask seed that clients i and j agree on, the same from either side."""
+    return _agree(own, peer_public, b"fmlirl-secagg-pair", context, i, j)
 
 
 def prg(seed: bytes, n: int) -> np.ndarray:
@@ -269,10 +275,7 @@ def unmask(total: np.ndarray, survivors: Sequence[int], self_seeds: Mapping[int,
 # One round of the protocol, both sides, as plain messages (the server and client carry them).
 
 def _share_key(own: KeyPair, peer_public: bytes, context: bytes, i: int, j: int) -> bytes:
-    shared = own.private.exchange(X25519PublicKey.from_public_bytes(peer_public))
-    lo, hi = sorted((i, j))
-    info = b"fmlirl-secagg-share|" + context + b"|" + lo.to_bytes(4, "big") + hi.to_bytes(4, "big")
-    return HKDF(hashes.SHA256(), 32, salt=None, info=info).derive(shared)
+    return _agree(own, peer_public, b"fmlirl-secagg-share", context, i, j)
 
 
 def _aad(context: bytes, owner: int, holder: int) -> bytes:
@@ -542,15 +545,15 @@ def threshold_of(config: PrivacyConfig, clients: int) -> int:
     return max(min(2, holders), min(holders, math.ceil(config.secagg_threshold * holders)))
 
 
-def secure_weighted_sum(vectors: Mapping[int, np.ndarray], config: PrivacyConfig,
-                        context: bytes, drop_after_shares: Sequence[int] = ()) -> np.ndarray:
-    """The protocol of this module in memory: client ``i`` (>= 1) masks ``vectors[i]`` (uint64,
-    already fixed-point and weighted), the server unmasks the sum of those that sent an input.
-    What a networked run will do over the wire; here for ``fml simulate`` and tests."""
-    ids = sorted(vectors)
-    threshold = threshold_of(config, len(ids))
-    server = SecAggServer(context, threshold, config.secagg_neighbours or None)
-    clients = {i: SecAggClient(i, context, threshold) for i in ids}
+def run_in_memory(vectors: Mapping[int, np.ndarray], context: bytes, threshold: int,
+                  neighbour_count: int | None = None, drop_after_shares: Collection[int] = (),
+                  drop_after_input: Collection[int] = ()) -> tuple[np.ndarray, list[int]]:
+    """One whole round of this module's protocol in memory: client ``i`` (>= 1) masks
+    ``vectors[i]`` (uint64, already fixed-point and weighted); those in ``drop_after_shares``
+    send no input, those in ``drop_after_input`` do not reveal. Returns the server's unmasked
+    sum of the survivors' inputs and the survivors. What a networked run will do over the wire."""
+    server = SecAggServer(context, threshold, neighbour_count)
+    clients = {i: SecAggClient(i, context, threshold) for i in sorted(vectors)}
     for c in clients.values():
         server.add_advert(c.advert())
     graph = server.neighbours()
@@ -561,8 +564,16 @@ def secure_weighted_sum(vectors: Mapping[int, np.ndarray], config: PrivacyConfig
             server.add_input(i, c.masked_input(vectors[i], server.ciphertexts_for(i)))
     survivors = server.survivors()
     for i in survivors:
-        server.add_reveal(clients[i].reveal(survivors))
-    return server.result()
+        if i not in drop_after_input:
+            server.add_reveal(clients[i].reveal(survivors))
+    return server.result(), survivors
+
+
+def secure_weighted_sum(vectors: Mapping[int, np.ndarray], config: PrivacyConfig,
+                        context: bytes) -> np.ndarray:
+    """:func:`run_in_memory` with the run's threshold and neighbours (``fml simulate``)."""
+    return run_in_memory(vectors, context, threshold_of(config, len(vectors)),
+                         config.secagg_neighbours or None)[0]
 
 
 def secure_mean(client_groups: Sequence[Mapping[str, Mapping[str, torch.Tensor]]],

@@ -482,6 +482,9 @@ class Coordinator:
             sites = []
             for entry in sorted(self.state.roster.values(), key=lambda e: e.index):
                 sess = by_index.get(entry.index)
+                # Its heartbeats report local steps of the open round.
+                training = (sess is not None and rnd is not None and sess.round == rnd.number
+                            and sess.local_steps > 0)
                 if sess is None:
                     state, seen = "offline", None
                 else:
@@ -492,18 +495,15 @@ class Coordinator:
                         state = "silent"
                     elif rnd is not None and entry.index in rnd.arrived:
                         state = "pushed"
-                    elif (rnd is not None and entry.index in rnd.selected
-                          and sess.round == rnd.number and sess.local_steps > 0):
+                    elif training and rnd is not None and entry.index in rnd.selected:
                         state = "training"
                     else:
                         state = "waiting"
-                training = (sess is not None and rnd is not None and sess.round == rnd.number
-                            and sess.local_steps > 0)
                 sites.append({
                     "client_id": entry.client_id, "index": entry.index, "state": state,
                     "last_seen_s": None if seen is None else round(seen, 3),
-                    "local_step": sess.local_step if training and sess is not None else None,
-                    "local_steps": sess.local_steps if training and sess is not None else None,
+                    "local_step": sess.local_step if training and sess else None,
+                    "local_steps": sess.local_steps if training and sess else None,
                     "selected": rnd is not None and entry.index in rnd.selected,
                     "expert_return": entry.expert_return})
             rows = [*self.state.history, *([self.state.pending] if self.state.pending else [])]

@@ -162,10 +162,8 @@ class OpenRound:
         got = [g.name for g in gset.groups]
         if sorted(got) != sorted(names):
             raise RefusedError(bad, f"update carries groups {got}; the run aggregates {list(names)}")
-        coded = compression is not None and compression.active() and expected is not None
         try:
-            if coded:
-                assert compression is not None and expected is not None
+            if compression is not None and compression.active() and expected is not None:
                 wire = decode_groups(gset.groups, limits, groups_wire_spec(expected, compression))
                 groups = {g: decode_group(ts, compression.codec(g), expected[g],
                                           reference.get(g) if reference else None,

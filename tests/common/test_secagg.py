@@ -21,6 +21,7 @@ from fmlirl.common.secagg import (
     pair_seed,
     prg,
     reconstruct,
+    run_in_memory,
     share,
 )
 
@@ -88,24 +89,8 @@ def run_round(xs: dict[int, np.ndarray], threshold: int, k: int | None = None,
               drop_after_shares: set[int] | None = None,
               drop_after_input: set[int] | None = None) -> tuple[np.ndarray, list[int]]:
     """A whole round in memory; returns the server's result and the survivors."""
-    drop_after_shares = drop_after_shares or set()
-    drop_after_input = drop_after_input or set()
-    server = SecAggServer(CTX, threshold, k)
-    clients = {i: SecAggClient(i, CTX, threshold) for i in xs}
-    for c in clients.values():
-        server.add_advert(c.advert())
-    graph = server.neighbours()
-    for i, c in clients.items():
-        server.add_shares(c.make_shares(server.adverts, graph[i]))
-    for i, c in clients.items():
-        if i in drop_after_shares:
-            continue
-        server.add_input(i, c.masked_input(xs[i], server.ciphertexts_for(i)))
-    survivors = server.survivors()
-    for i in survivors:
-        if i not in drop_after_input:
-            server.add_reveal(clients[i].reveal(survivors))
-    return server.result(), survivors
+    return run_in_memory(xs, CTX, threshold, k, drop_after_shares or set(),
+                         drop_after_input or set())
 
 
 def test_round_sums_exactly() -> None:
