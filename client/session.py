@@ -21,12 +21,22 @@ from functools import partial
 from typing import TypeVar
 
 import grpc
+import numpy as np
+import torch
 
 from fmlirl.client.security import ClientSecurity
 from fmlirl.common.aggregation import Groups
 from fmlirl.common.compression import CodecError, CompressionConfig, encode_groups_for_wire
 from fmlirl.common.grpc_options import client_channel_options
 from fmlirl.common.logs import get_logger
+from fmlirl.common.secagg import (
+    MASKED,
+    Advert,
+    PrivacyConfig,
+    SecAggClient,
+    SecAggError,
+    encode_update,
+)
 from fmlirl.common.shards import Shard, SpaceSpec
 from fmlirl.common.wire import (
     PROTOCOL_VERSION,
@@ -110,6 +120,8 @@ class Session:
         self.session_id = ""
         self.join_reply = pb.JoinReply()
         self.compression = CompressionConfig()
+        self.privacy = PrivacyConfig()
+        self.clip_norm = 0.0
 
     def close(self) -> None:
         self.channel.close()
@@ -152,6 +164,13 @@ class Session:
         except ValueError as e:  # pydantic's ValidationError is a ValueError
             raise ClientError(f"the server's compression setting is not one this client knows "
                               f"({reply.compression_json[:200]!r}): {e}") from None
+        try:
+            self.privacy = (PrivacyConfig.model_validate_json(reply.privacy_json)
+                            if reply.privacy_json else PrivacyConfig())
+        except ValueError as e:
+            raise ClientError(f"the server's privacy setting is not one this client knows "
+                              f"({reply.privacy_json[:200]!r}): {e}") from None
+        self.clip_norm = reply.clip_norm
         self.session_id = reply.session_id
         self.requested_index = reply.client_index  # a rejoin keeps the same seed slot
         self.join_reply = reply
@@ -217,6 +236,16 @@ class Session:
                 return True
             i = reply.next_chunk_index
         return True
+
+    def secagg(self, req: pb.SecAggRequest, wait_ms: int = 5000) -> pb.SecAggReply:
+        """One secure-aggregation step, asked again (the same request: a duplicate for the
+        server) until the server has what the next step needs or says the round is lost to us."""
+        req.session_id, req.wait_timeout_ms = self.session_id, wait_ms
+        while True:
+            reply: pb.SecAggReply = self.call(partial(self.stub.SecAgg, req, metadata=self.md,
+                                                      timeout=wait_ms / 1000 + WAIT_MARGIN_S))
+            if reply.ready or reply.abandoned:
+                return reply
 
     def heartbeat(self, round_: int, k: int, steps: int, env_steps: int,
                   metrics: dict[str, float] | None = None, eval_round: int = 0,
@@ -324,15 +353,132 @@ def _one_round(session: Session, learner: Learner, names: list[str],
         return -1
     if not head.selected:
         return r + 1
-    steps = head.local_steps
-    blog.info("training", local_steps=steps)
+    if session.privacy.secure_aggregation:
+        _secure_round(session, learner, names, head, groups)
+        return r + 1
+    means = _train(session, learner, r, head.local_steps)
+    ok = session.push(r, learner.get_groups(names) if names else {}, means, head.local_steps,
+                      reference=groups)
+    blog.info("pushed", counted=ok)
+    return r + 1
+
+
+def _train(session: Session, learner: Learner, r: int, steps: int) -> dict[str, float]:
+    """The round's T local steps, with progress heartbeats; the steps' mean metrics."""
+    log.info("training", round=r, client_id=session.client_id, local_steps=steps)
     with Pacemaker(session, r, steps, session.join_reply.heartbeat_interval_s) as pace:
         def progress(k: int) -> None:
             pace.progress = (k, learner.env_steps)
             session.heartbeat(r, k, steps, learner.env_steps)
 
-        means = run_local_steps(learner, steps, after_step=progress)
-    ok = session.push(r, learner.get_groups(names) if names else {}, means, steps,
-                      reference=groups)
-    blog.info("pushed", counted=ok)
-    return r + 1
+        return run_local_steps(learner, steps, after_step=progress)
+
+
+class SecureStep:
+    """One selected client's secure aggregation of one round (common/secagg.py), step by step:
+    :meth:`share` (keys, then shares: right after the round is fetched, when everyone is
+    online), :meth:`push` (the masked update, after the local steps) and :meth:`reveal` (the
+    shares the server needs to unmask the survivors' sum). Each returns False where the server
+    says the round goes on without this client (it missed a step's deadline, or the round was
+    abandoned), or a peer's share does not decrypt: the rest of the round is then skipped."""
+
+    def __init__(self, session: Session, head: pb.RoundChunk) -> None:
+        self.session, self.round = session, head.round
+        self.local_steps = head.local_steps
+        self.me = session.join_reply.client_index + 1
+        self.sa = SecAggClient(self.me, bytes(head.secagg_context), threshold=0)
+        self.weight = 0
+        self.ciphertexts: dict[int, bytes] = {}
+        self.log = log.bind(round=head.round, client_id=session.client_id)
+
+    def _lost(self, step: str, reason: str) -> bool:
+        self.log.warning("secure aggregation goes on without us", step=step, reason=reason)
+        return False
+
+    def share(self) -> bool:
+        r, sa = self.round, self.sa
+        keys = pb.SecAggKeys(index=self.me, c_public=sa.c.public, s_public=sa.s.public)
+        adv = self.session.secagg(pb.SecAggRequest(round=r, step=pb.SECAGG_ADVERTISE, keys=keys))
+        if adv.abandoned:
+            return self._lost("advertise", adv.reason)
+        sa.threshold, self.weight = adv.threshold, int(adv.weight)
+        adverts = {k.index: Advert(k.index, bytes(k.c_public), bytes(k.s_public))
+                   for k in adv.neighbours}
+        try:
+            shares = sa.make_shares(adverts, sorted(adverts))
+        except SecAggError as e:
+            return self._lost("share", f"the server's keys cannot be shared over: {e}")
+        sh = self.session.secagg(pb.SecAggRequest(
+            round=r, step=pb.SECAGG_SHARE,
+            ciphertexts=[pb.SecAggCiphertext(peer=j, data=d)
+                         for j, d in sorted(shares.ciphertexts.items())],
+            tags=[pb.SecAggTag(holder=j, kind=k, digest=d)
+                  for (j, k), d in sorted(shares.tags.items())]))
+        if sh.abandoned:
+            return self._lost("share", sh.reason)
+        self.ciphertexts = {c.peer: bytes(c.data) for c in sh.ciphertexts}
+        return True
+
+    def masked(self, groups: Groups, names: list[str], reference: Groups | None) -> Groups:
+        """The update as it travels: each group's floating coordinates as one masked int64
+        vector ``#masked`` (the weighted delta from ``reference`` in fixed point, masked), its
+        integer tensors in the clear. Raises :class:`ClientError` for an update the run's
+        encoding cannot carry (a coordinate beyond ``privacy.secagg_clip``) and
+        :class:`SecAggError` for a neighbour's share that does not decrypt."""
+        s = self.session
+        try:
+            coded = encode_update(groups, names, reference or None, self.weight, s.privacy,
+                                  s.clip_norm)
+        except SecAggError as e:
+            raise ClientError(f"round {self.round}: the update cannot be securely aggregated: "
+                              f"{e}") from None
+        vec = self.sa.masked_input(np.concatenate([coded[g] for g in names]), self.ciphertexts)
+        wire: Groups = {}
+        offset = 0
+        for g in names:
+            n = coded[g].size
+            wire[g] = {MASKED: torch.from_numpy(vec[offset:offset + n].view(np.int64).copy()),
+                       **{k: t for k, t in groups[g].items() if not t.is_floating_point()}}
+            offset += n
+        return wire
+
+    def push(self, groups: Groups, names: list[str], reference: Groups | None,
+             metrics: dict[str, float]) -> bool:
+        try:
+            wire = self.masked(groups, names, reference)
+        except SecAggError as e:  # a neighbour's share did not decrypt: we cannot mask with it
+            return self._lost("push", str(e))
+        if not self.session.push(self.round, wire, metrics, self.local_steps):
+            return self._lost("push", "the masked update was refused")
+        return True
+
+    def reveal(self) -> bool:
+        r = self.round
+        poll = self.session.secagg(pb.SecAggRequest(round=r, step=pb.SECAGG_REVEAL, poll=True))
+        if poll.abandoned:
+            return self._lost("reveal", poll.reason)
+        try:
+            rev = self.sa.reveal(list(poll.survivors))
+        except SecAggError as e:
+            return self._lost("reveal", str(e))
+
+        def values(shares: dict[int, int]) -> list[pb.SecAggShareValue]:
+            return [pb.SecAggShareValue(owner=o, value=v.to_bytes(66, "big"))
+                    for o, v in sorted(shares.items())]
+
+        done = self.session.secagg(pb.SecAggRequest(
+            round=r, step=pb.SECAGG_REVEAL, b_shares=values(rev.b_shares),
+            s_shares=values(rev.s_shares)))
+        return not done.abandoned or self._lost("reveal", done.reason)
+
+
+def _secure_round(session: Session, learner: Learner, names: list[str], head: pb.RoundChunk,
+                  reference: Groups) -> None:
+    """A selected client's round under secure aggregation: keys and shares, the local steps,
+    the masked update, the reveal (:class:`SecureStep`)."""
+    step = SecureStep(session, head)
+    if not step.share():
+        return
+    means = _train(session, learner, head.round, head.local_steps)
+    if step.push(learner.get_groups(names), names, reference, means) and step.reveal():
+        step.log.info("pushed", secure=True)

@@ -576,62 +576,123 @@ def secure_weighted_sum(vectors: Mapping[int, np.ndarray], config: PrivacyConfig
                          config.secagg_neighbours or None)[0]
 
 
+Template = Mapping[str, Mapping[str, tuple[torch.dtype, Sequence[int]]]]
+"""What a set of groups looks like: group -> tensor name -> (torch dtype, shape), in order."""
+MASKED = "#masked"
+"""The one tensor of a group's masked update on the wire: its floating coordinates, fixed point
+and masked, as int64 words (the integer tensors travel beside it in the clear)."""
+
+
+def template_of(groups: Mapping[str, Mapping[str, torch.Tensor]],
+                names: Sequence[str]) -> dict[str, dict[str, tuple[torch.dtype, tuple[int, ...]]]]:
+    return {g: {n: (t.dtype, tuple(t.shape)) for n, t in groups[g].items()} for g in names}
+
+
+def float_count(template: Template, group: str) -> int:
+    """Coordinates of ``group`` that secure aggregation sums: its floating tensors'."""
+    return sum(math.prod(sh) for d, sh in template[group].values() if d.is_floating_point)
+
+
+def check_weights(weights: Sequence[float], fp: FixedPoint) -> list[int]:
+    """The weights as integers (secure aggregation sums integer multiples), their total within
+    the encoding's capacity."""
+    ws = [int(w) for w in weights]
+    if [float(w) for w in ws] != [float(w) for w in weights] or (ws and min(ws) < 1):
+        raise SecAggError(f"secure aggregation needs positive integer weights, got {list(weights)}")
+    fp.check(sum(ws))
+    return ws
+
+
+def encode_update(groups: Mapping[str, Mapping[str, torch.Tensor]], names: Sequence[str],
+                  reference: Mapping[str, Mapping[str, torch.Tensor]] | None, weight: int,
+                  config: PrivacyConfig, clip_norm: float = 0.0, who: str = "this client",
+                  ) -> dict[str, np.ndarray]:
+    """What one client contributes to each group's secure sum, before masking: ``weight *
+    (x - reference)`` (the values when ``reference`` is None or lacks the group) over the
+    group's floating tensors in order, in fixed point (uint64). With ``clip_norm`` > 0 the
+    delta's norm is clipped to it first (rounds with a reference only). A coordinate beyond
+    ``secagg_clip`` is refused (:class:`SecAggError`, naming ``who`` and the group), never
+    clipped silently."""
+    fp = FixedPoint(config.secagg_clip, config.secagg_frac_bits)
+    out: dict[str, np.ndarray] = {}
+    for g in names:
+        ref = reference.get(g) if reference else None
+        deltas = {n: t.detach().to(torch.float64)
+                  - (ref[n].detach().to(torch.float64) if ref is not None else 0.0)
+                  for n, t in groups[g].items() if t.is_floating_point()}
+        if clip_norm > 0 and ref is not None:
+            norm = math.sqrt(sum(float((d * d).sum()) for d in deltas.values()))
+            if norm > clip_norm:
+                deltas = {n: d * (clip_norm / norm) for n, d in deltas.items()}
+        flat = (torch.cat([d.reshape(-1) for d in deltas.values()]).numpy() if deltas
+                else np.zeros(0))
+        peak = float(np.abs(flat).max()) if flat.size else 0.0
+        if peak > config.secagg_clip:
+            raise SecAggError(f"{who}, group {g!r}: a coded coordinate is {peak:.4g}, beyond "
+                              f"privacy.secagg_clip = {config.secagg_clip:g}; raise it")
+        out[g] = fp.encode(flat, weight)
+    return out
+
+
+def decode_mean(totals: Mapping[str, np.ndarray], total_weight: int, template: Template,
+                ints: Mapping[str, Mapping[str, torch.Tensor]],
+                reference: Mapping[str, Mapping[str, torch.Tensor]] | None,
+                config: PrivacyConfig) -> dict[str, dict[str, torch.Tensor]]:
+    """Each group's weighted mean from the unmasked sums of :func:`encode_update`'s vectors
+    (``totals``) and the clients' total weight: the decoded sum over the total, plus the
+    reference where the deltas were coded, cast to the template's dtypes; integer tensors
+    from ``ints`` (they must agree between clients and travel in the clear)."""
+    fp = FixedPoint(config.secagg_clip, config.secagg_frac_bits)
+    out: dict[str, dict[str, torch.Tensor]] = {}
+    for g, spec in template.items():
+        want = float_count(template, g)
+        total = np.asarray(totals[g])
+        if total.size != want:
+            raise SecAggError(f"group {g!r}: a sum of {total.size} coordinates, the group has {want}")
+        mean = torch.from_numpy(fp.decode(total) / float(total_weight))
+        ref = reference.get(g) if reference else None
+        group: dict[str, torch.Tensor] = {}
+        offset = 0
+        for n, (dtype, shape) in spec.items():
+            if not dtype.is_floating_point:
+                group[n] = ints[g][n].clone()
+                continue
+            size = math.prod(shape)
+            part = mean[offset:offset + size].reshape(tuple(shape))
+            offset += size
+            if ref is not None:
+                part = part + ref[n].detach().to(torch.float64)
+            group[n] = part.to(dtype)
+        out[g] = group
+    return out
+
+
 def secure_mean(client_groups: Sequence[Mapping[str, Mapping[str, torch.Tensor]]],
                 weights: Sequence[float], names: Sequence[str],
                 reference: Mapping[str, Mapping[str, torch.Tensor]] | None,
                 config: PrivacyConfig, context: bytes, clip_norm: float = 0.0,
                 ) -> dict[str, dict[str, torch.Tensor]]:
     """Each group's weighted mean computed through secure aggregation (in memory): client i
-    codes ``w_i * (x_i - reference)`` (the values in the first round, when ``reference`` is
-    None or lacks the group) in fixed point, after clipping the delta's norm to ``clip_norm``
-    (> 0, rounds with a reference only), and the server decodes only the masked sum.
+    contributes :func:`encode_update` of its groups, the whole protocol runs once per group,
+    and the server decodes only the masked sums (:func:`decode_mean`); what ``fml-server``
+    computes from the same updates over the network.
 
     Equals the plain weighted mean (:func:`fmlirl.common.aggregation.aggregate`) to the
     encoding's resolution, 2^-secagg_frac_bits per coordinate. ``weights`` must be integers
     (:func:`~fmlirl.common.aggregation.aggregation_weights`). A coordinate beyond
     ``secagg_clip`` is refused (:class:`SecAggError`), never clipped silently.
     """
-    fp = FixedPoint(config.secagg_clip, config.secagg_frac_bits)
-    ws = [int(w) for w in weights]
-    if [float(w) for w in ws] != [float(w) for w in weights] or min(ws) < 1:
-        raise SecAggError(f"secure aggregation needs positive integer weights, got {list(weights)}")
-    fp.check(sum(ws))
-    out: dict[str, dict[str, torch.Tensor]] = {}
+    ws = check_weights(weights, FixedPoint(config.secagg_clip, config.secagg_frac_bits))
+    template = template_of(client_groups[0], names)
+    ints: dict[str, dict[str, torch.Tensor]] = {}
     for g in names:
-        first = client_groups[0][g]
-        ref = reference.get(g) if reference else None
-        floats = [n for n, t in first.items() if t.is_floating_point()]
-        for n, t in first.items():
-            if not t.is_floating_point() and not all(torch.equal(cg[g][n], t) for cg in client_groups):
+        ints[g] = {n: t for n, t in client_groups[0][g].items() if not t.is_floating_point()}
+        for n, t in ints[g].items():
+            if not all(torch.equal(cg[g][n], t) for cg in client_groups):
                 raise SecAggError(f"group {g!r}: integer tensor {n!r} differs between clients")
-        vectors: dict[int, np.ndarray] = {}
-        for i, cg in enumerate(client_groups):
-            deltas = {n: cg[g][n].detach().to(torch.float64)
-                      - (ref[n].detach().to(torch.float64) if ref is not None else 0.0)
-                      for n in floats}
-            if clip_norm > 0 and ref is not None:
-                norm = math.sqrt(sum(float((d * d).sum()) for d in deltas.values()))
-                if norm > clip_norm:
-                    deltas = {n: d * (clip_norm / norm) for n, d in deltas.items()}
-            flat = (torch.cat([d.reshape(-1) for d in deltas.values()]).numpy() if floats
-                    else np.zeros(0))
-            peak = float(np.abs(flat).max()) if flat.size else 0.0
-            if peak > config.secagg_clip:
-                raise SecAggError(f"client {i}, group {g!r}: a coded coordinate is {peak:.4g}, "
-                                  f"beyond privacy.secagg_clip = {config.secagg_clip:g}; raise it")
-            vectors[i + 1] = fp.encode(flat, ws[i])
-        total = secure_weighted_sum(vectors, config, context + b"|" + g.encode())
-        mean = torch.from_numpy(fp.decode(total) / float(sum(ws)))
-        group: dict[str, torch.Tensor] = {}
-        offset = 0
-        for n, t in first.items():
-            if not t.is_floating_point():
-                group[n] = t.clone()
-                continue
-            part = mean[offset:offset + t.numel()].reshape(t.shape)
-            offset += t.numel()
-            if ref is not None:
-                part = part + ref[n].detach().to(torch.float64)
-            group[n] = part.to(t.dtype)
-        out[g] = group
-    return out
+    coded = [encode_update(cg, names, reference, ws[i], config, clip_norm, f"client {i}")
+             for i, cg in enumerate(client_groups)]
+    totals = {g: secure_weighted_sum({i + 1: c[g] for i, c in enumerate(coded)}, config,
+                                     context + b"|" + g.encode())
+              for g in names}
+    return decode_mean(totals, sum(ws), template, ints, reference, config)

@@ -9,7 +9,9 @@ the global model untouched. Reply objects only describe successes.
 
 from __future__ import annotations
 
+import hashlib
 import math
+import secrets
 import threading
 import time
 import uuid
@@ -30,6 +32,14 @@ from fmlirl.common.aggregation import (
 )
 from fmlirl.common.compression import groups_wire_spec
 from fmlirl.common.logs import get_logger
+from fmlirl.common.secagg import (
+    MASKED,
+    FixedPoint,
+    SecAggError,
+    check_weights,
+    decode_mean,
+    float_count,
+)
 from fmlirl.common.shards import Shard, SpaceSpec
 from fmlirl.common.wire import (
     DTYPES,
@@ -56,6 +66,7 @@ from fmlirl.server.rounds import (
     RoundView,
     check_metrics,
 )
+from fmlirl.server.secround import Phase, SecureRound
 from fmlirl.server.settings import ServerSettings, run_identity
 
 __all__ = ["NOT_OPEN", "Code", "Coordinator", "JoinResult", "RefusedError", "expected_groups"]
@@ -133,22 +144,28 @@ class Coordinator:
         if settings.aggregate is AggregateMode.CENTRALIZED:
             raise ValueError("aggregate=centralized pools every shard in one learner: it is not a "
                              "federation; run it with `fml simulate --aggregate centralized`")
-        if settings.privacy.secure_aggregation:
-            raise ValueError("privacy.secure_aggregation is not carried over the network yet "
-                             "(issue 14): the server would see every update; run it in one "
-                             "process with `fml simulate --privacy.secure-aggregation`")
         self.settings, self.space, self.clock = settings, space, clock
+        self.secure = settings.privacy.secure_aggregation
         # What every update must look like comes from the learner the settings describe, not
         # from the first update that arrives (which could otherwise impose its shapes on a run).
         self.spec = expected_groups(settings.env, settings.learner())
         self.names = groups_for_mode(settings.aggregate, tuple(self.spec))
+        self.template = {g: {n: (DTYPES[d] if isinstance(d, str) else d, tuple(sh))
+                             for n, (d, sh) in self.spec[g].items()} for g in self.names}
+        # Under secure aggregation an update is each group's masked vector (int64 words, one
+        # per floating coordinate) and its integer tensors in the clear.
+        self.masked_spec: GroupsSpec = {
+            g: {MASKED: ("int64", [float_count(self.template, g)]),
+                **{n: v for n, v in self.spec[g].items() if not self.template[g][n][0].is_floating_point}}
+            for g in self.names}
+        wire_spec = (self.masked_spec if self.secure
+                     else groups_wire_spec(self._expected(), settings.compression))
         # An upload chunk is at most the chunk size announced at join, and a whole update at most
         # the run's groups serialized (plus room for names and headers): both checked before
         # anything is buffered.
         self.limits = limits or WireLimits(
             max_chunk_bytes=settings.chunk_size,
-            max_payload_bytes=update_bytes_bound(
-                groups_wire_spec(self._expected(), settings.compression), self.names))
+            max_payload_bytes=update_bytes_bound(wire_spec, self.names))
         self.raw_bytes = raw_bytes(self.spec, self.names)
         self.run_dir = Path(settings.run_dir)
         self.cond = threading.Condition()
@@ -324,15 +341,62 @@ class Coordinator:
                                                          self.global_groups.get(g))
                                       for g in self.names},
                                 model=self.global_groups)
+            if self.secure:
+                self.round.secure = self._secure_round(r, active, w, now)
             log.info("round open", round=r, selected=active)
             self._changed(rounds=True)
             return r
 
+    def _secure_round(self, r: int, selected: Sequence[int], weights: Sequence[float],
+                      now: float) -> SecureRound:
+        p = self.settings.privacy
+        # A context no other round or run shares: every agreement, share and tag is bound to it.
+        context = hashlib.sha256(f"fmlirl-secagg|{self.epoch}|round={r}|".encode()
+                                 + secrets.token_bytes(16)).digest()
+        ids = [i + 1 for i in selected]
+        sec = SecureRound(context, p, ids, {}, self.settings.secagg_timeout_s,
+                          now + self.settings.round_deadline_s, now)
+        try:
+            ws = check_weights(weights, FixedPoint(p.secagg_clip, p.secagg_frac_bits))
+        except SecAggError as e:
+            sec.phase, sec.reason = Phase.ABANDONED, str(e)
+            log.error("secure aggregation cannot sum this round", round=r, reason=str(e))
+            return sec
+        sec.weights = dict(zip(ids, ws, strict=True))
+        return sec
+
     def round_complete(self) -> bool:
-        """Whether the open round has every selected update or is past its deadline."""
+        """Whether the open round has every selected update or is past its deadline (under
+        secure aggregation: whether its protocol is done or abandoned, after moving it on)."""
         rnd = self.round
+        if rnd is not None and rnd.secure is not None:
+            if rnd.secure.advance(self.clock()):
+                self._changed(rounds=True)  # the steps' long polls wait for it
+            return rnd.secure.finished
         return rnd is not None and (len(rnd.arrived) == len(rnd.selected)
                                     or self.clock() >= rnd.deadline)
+
+    def secagg_step(self, session_id: str, round_: int,
+                    request: pb.SecAggRequest) -> pb.SecAggReply:
+        """Record one secure-aggregation step of a client and answer it (see
+        :meth:`SecureRound.step`); moves the round's protocol on when the step completes it."""
+        with self.cond:
+            s = self._session(session_id)
+            rnd = self.round
+            if rnd is None or rnd.number != round_ or rnd.secure is None:
+                if not self.secure:
+                    raise RefusedError(Code.FAILED_PRECONDITION, "this run does not use secure "
+                                       "aggregation")
+                kind = "stale" if round_ <= self.state.round_done else "future"
+                if kind == "stale":
+                    return pb.SecAggReply(abandoned=True, reason=f"round {round_} is over")
+                return pb.SecAggReply(ready=False, reason=NOT_OPEN)
+            reply = rnd.secure.step(s.index + 1, request)
+            if rnd.secure.advance(self.clock()):
+                self._changed(rounds=True)
+                if not reply.ready and not reply.abandoned:  # this step completed the phase
+                    reply = rnd.secure.step(s.index + 1, request)
+            return reply
 
     def close_round(self) -> dict[str, Any]:
         """Set the new global state from the arrived updates, checkpoint; returns the round's row.
@@ -344,18 +408,29 @@ class Coordinator:
             rnd = self.round
             if rnd is None:
                 raise RuntimeError("no round is open")
-            if rnd.arrived and self.names:
+            arrived = rnd.arrived
+            sec = rnd.secure
+            if sec is not None:
+                if sec.phase is Phase.DONE and sec.total is not None:
+                    self.global_groups = self._unmasked_mean(rnd, sec, sec.total)
+                else:  # abandoned (or closed while running): nothing was aggregated
+                    arrived = {}
+                    if not sec.finished:
+                        sec.phase, sec.reason = Phase.ABANDONED, "the round closed first"
+            elif rnd.arrived and self.names:
                 self.global_groups = {g: rnd.sums[g].result() for g in self.names}
-            missing = [i for i in rnd.selected if i not in rnd.arrived]
+            missing = [i for i in rnd.selected if i not in arrived]
             blog = log.bind(round=rnd.number)
             if missing:
                 blog.warning("round closed with missing updates", missing=missing,
-                             arrived=sorted(rnd.arrived))
-            row = round_row(rnd.number, self.settings.local_steps, rnd.arrived, rnd.selected,
+                             arrived=sorted(arrived))
+            row = round_row(rnd.number, self.settings.local_steps, arrived, rnd.selected,
                             missing, rnd.bytes_in,
                             {g: b * rnd.fetches for g, b in rnd.group_bytes.items()},
                             rnd.received, sorted(rnd.metric_keys), self.clock() - rnd.opened,
                             wire=(rnd.wire_in, rnd.wire_out, rnd.fetches, self.raw_bytes))
+            if sec is not None:
+                row["secagg"] = sec.summary()
             if self.state.pending is not None:
                 self._finalize_pending()
             self.state.pending = row
@@ -366,6 +441,17 @@ class Coordinator:
             blog.info("round closed", updates=len(rnd.arrived))
             self._changed(rounds=True)
             return row
+
+    def _unmasked_mean(self, rnd: OpenRound, sec: SecureRound, total: np.ndarray) -> Groups:
+        """The groups' weighted mean from the unmasked sum of the survivors' inputs: what
+        :func:`fmlirl.common.secagg.secure_mean` gives ``fml simulate`` for the same updates."""
+        totals, offset = {}, 0
+        for g in self.names:
+            n = float_count(self.template, g)
+            totals[g] = total[offset:offset + n]
+            offset += n
+        return decode_mean(totals, sec.total_weight(), self.template, rnd.ints, rnd.model or None,
+                           self.settings.privacy)
 
     def _finalize_pending(self) -> None:
         row = self.state.pending
@@ -463,7 +549,10 @@ class Coordinator:
                 raise RefusedError(Code.INVALID_ARGUMENT, f"chunk {chunk_index} of {len(chunks)}")
             if chunk_index == len(chunks) - 1 and not finished and self.round is not None:
                 self.round.fetches += 1
-            return RoundView(True, r, finished, selected, self._evaluate_flag(r), chunks[chunk_index])
+            context = (self.round.secure.context if not finished and self.round is not None
+                       and self.round.secure is not None else b"")
+            return RoundView(True, r, finished, selected, self._evaluate_flag(r), chunks[chunk_index],
+                             secagg_context=context)
 
     # -- the operators' view ----------------------------------------------------------------
     def ops_view(self) -> dict[str, Any]:
@@ -572,9 +661,14 @@ class Coordinator:
             with self.cond:
                 self._drop_upload(rnd, nonce)
             # rnd.model is the round's own (global_groups is replaced, never changed, at a close)
-            update = OpenRound.validate(asm.result(), metrics, num_local_steps, self.names,
-                                        self.settings.local_steps, self._expected(), self.limits,
-                                        self.settings.compression, rnd.model)
+            if self.secure:  # each group's masked vector and its integer tensors
+                update = OpenRound.validate(asm.result(), metrics, num_local_steps, self.names,
+                                            self.settings.local_steps, self.masked_spec,
+                                            self.limits)
+            else:
+                update = OpenRound.validate(asm.result(), metrics, num_local_steps, self.names,
+                                            self.settings.local_steps, self._expected(),
+                                            self.limits, self.settings.compression, rnd.model)
             with self.cond:
                 # The round may have closed meanwhile (its deadline passed: refused as stale) or
                 # counted this nonce; round numbers only grow, so the same number is the same round.
@@ -582,6 +676,8 @@ class Coordinator:
                 if still is None:
                     return PushResult(chunk.total, True, duplicate=True)
                 still.fold(s.index, update)
+                if still.secure is not None and still.secure.advance(self.clock()):
+                    self._changed(rounds=True)
                 self.updates_accepted += 1
                 still.wire_in += still.wire_pending.pop(nonce, 0)
                 log.info("update counted", round=still.number, client_id=s.client_id,
@@ -610,6 +706,8 @@ class Coordinator:
         if s.index in rnd.arrived:
             raise RefusedError(Code.FAILED_PRECONDITION, f"round {round_} already counted an update "
                                f"of client {s.index}")
+        if rnd.secure is not None:
+            rnd.secure.check_input(s.index + 1)
         return s, rnd
 
     @staticmethod

@@ -9,7 +9,9 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
+from typing import TYPE_CHECKING
 
+import numpy as np
 import torch
 from google.protobuf.message import DecodeError
 
@@ -20,6 +22,7 @@ from fmlirl.common.compression import (
     decode_group,
     groups_wire_spec,
 )
+from fmlirl.common.secagg import MASKED
 from fmlirl.common.wire import (
     GroupsSpec,
     Reassembler,
@@ -29,6 +32,9 @@ from fmlirl.common.wire import (
     show,
 )
 from fmlirl.proto.v1 import federation_pb2 as pb
+
+if TYPE_CHECKING:
+    from fmlirl.server.secround import SecureRound
 
 MAX_METRICS = 128
 """Metrics one update or heartbeat may carry."""
@@ -78,6 +84,7 @@ class RoundView:
     evaluate: bool = False
     chunk: pb.PayloadChunk | None = None
     reason: str = ""
+    secagg_context: bytes = b""
 
 
 @dataclass(frozen=True)
@@ -136,6 +143,9 @@ class OpenRound:
     received: dict[str, list[str]] = field(default_factory=dict)
     metric_keys: set[str] = field(default_factory=set)
     ints: Groups = field(default_factory=dict)
+    secure: SecureRound | None = None
+    """Secure aggregation's state (``privacy.secure_aggregation``): updates arrive masked, and
+    only their sum is ever decoded."""
 
     @staticmethod
     def validate(payload: bytes, metrics: Mapping[str, float], num_local_steps: int,
@@ -181,19 +191,26 @@ class OpenRound:
         """Add client ``index``'s validated update to the round; returns its groups.
 
         Raises :class:`RefusedError` (INVALID_ARGUMENT) and changes nothing when its integer
-        tensors differ from those of the updates already folded.
+        tensors differ from those of the updates already folded. Under secure aggregation the
+        update is each group's masked vector (``#masked``) and its integer tensors: the vectors,
+        in the run's group order, go to the round's :class:`SecureRound` as one input.
         """
         groups = update.groups
         for g, ts in groups.items():
             for n, t in ts.items():
                 ref = self.ints.get(g, {}).get(n)
-                if not t.is_floating_point() and ref is not None and not torch.equal(t, ref):
+                if (n != MASKED and not t.is_floating_point() and ref is not None
+                        and not torch.equal(t, ref)):
                     raise RefusedError(Code.INVALID_ARGUMENT, f"group {g!r}, integer tensor {n!r} "
                                        "differs between clients")
+        if self.secure is not None:
+            self.secure.add_input(index + 1, np.concatenate(
+                [groups[g][MASKED].numpy().view(np.uint64) for g in self.sums]))
         for g, ts in groups.items():
             self.ints.setdefault(g, {}).update(
-                {n: t for n, t in ts.items() if not t.is_floating_point()})
-            self.sums[g].add(ts, self.weights[index])
+                {n: t for n, t in ts.items() if n != MASKED and not t.is_floating_point()})
+            if self.secure is None:
+                self.sums[g].add(ts, self.weights[index])
         self.arrived[index] = dict(update.metrics)
         self.metric_keys.update(update.metrics)
         for g, size in update.group_bytes.items():

@@ -287,6 +287,8 @@ class FederationService:
         self.learner_config_json = learner_config_json
         comp = coordinator.settings.compression
         self.compression_json = comp.model_dump_json() if comp.active() else ""
+        priv = coordinator.settings.privacy
+        self.privacy_json = priv.model_dump_json() if priv.secure_aggregation else ""
         self.auth = authenticator
         self.limits = limits
         self.loop = asyncio.get_running_loop()
@@ -309,6 +311,7 @@ class FederationService:
             "PushUpdate": (pb.UpdateChunk, self.push_update),
             "Heartbeat": (pb.HeartbeatRequest, self.heartbeat),
             "Leave": (pb.LeaveRequest, self.leave),
+            "SecAgg": (pb.SecAggRequest, self.secagg),
         }
         self.handler = grpc.method_handlers_generic_handler(SERVICE_NAME, {
             name: grpc.stream_stream_rpc_method_handler(self._gate(name, req, fn))
@@ -431,7 +434,9 @@ class FederationService:
                             learner_config_json=self.learner_config_json, seed=s.seed,
                             client_index=res.index, env_id=s.env,
                             aggregate=s.aggregate.value,
-                            compression_json=self.compression_json).SerializeToString()
+                            compression_json=self.compression_json,
+                            privacy_json=self.privacy_json,
+                            clip_norm=s.robust.clip_norm).SerializeToString()
 
     async def wait_round(self, r: pb.WaitRoundRequest, context: grpc.aio.ServicerContext,
                          identity: str | None) -> bytes | None:
@@ -447,7 +452,8 @@ class FederationService:
                 await asyncio.wait_for(changed.wait(), left)
         reply = pb.RoundChunk(ready=v.ready, round=v.round, local_steps=self.c.settings.local_steps,
                               finished=v.finished, groups=list(self.c.names),
-                              reason=v.reason, selected=v.selected, evaluate=v.evaluate)
+                              reason=v.reason, selected=v.selected, evaluate=v.evaluate,
+                              secagg_context=v.secagg_context)
         if v.chunk is None:
             return reply.SerializeToString()
         data = reply.SerializeToString() + self._chunk_field(v.chunk)
@@ -485,6 +491,21 @@ class FederationService:
                                 r.num_local_steps, wire_bytes=r.ByteSize() + GRPC_PREFIX)))
         return pb.PushReply(accepted=True, next_chunk_index=res.next_chunk_index,
                             complete=res.complete, duplicate=res.duplicate).SerializeToString()
+
+    async def secagg(self, r: pb.SecAggRequest, context: grpc.aio.ServicerContext,
+                     identity: str | None) -> bytes:
+        """One secure-aggregation step: recorded at once (a repeat is a duplicate), then held
+        like a long poll until what the next step needs is there."""
+        self._owner_check(identity, r.session_id)
+        end = self.loop.time() + max(0.0, min(r.wait_timeout_ms / 1000.0, MAX_WAIT_S))
+        while True:
+            changed = self.changes.event  # taken before looking, so no change is missed
+            v: pb.SecAggReply = self._run(lambda: self.c.secagg_step(r.session_id, r.round, r))
+            left = end - self.loop.time()
+            if v.ready or v.abandoned or left <= 0:
+                return v.SerializeToString()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(changed.wait(), left)
 
     async def heartbeat(self, r: pb.HeartbeatRequest, context: grpc.aio.ServicerContext,
                         identity: str | None) -> bytes:

@@ -52,6 +52,21 @@ class ServerSettings(RunSettings):
                               "unless set (it has no authentication)")
     tensorboard_dir: str = Field("", description="also write each round's row as TensorBoard "
                                  "scalars here (the tensorboard extra); default: off")
+    secagg_timeout_s: float = Field(60.0, gt=0, description="secure aggregation: how long the "
+                                    "key, share and reveal steps each wait for the clients still "
+                                    "in the round (the masked updates wait until the round's "
+                                    "deadline)")
+
+    @model_validator(mode="after")
+    def _secure_aggregation_needs_two(self) -> ServerSettings:
+        if self.privacy.secure_aggregation and (
+                self.min_clients < 2 or self.clients_per_round == 1):
+            raise ValueError("privacy.secure_aggregation sums the updates of at least 2 clients "
+                             "(the sum of one is its update): set min_clients >= 2 (it is "
+                             f"{self.min_clients}) and clients_per_round 0 or >= 2 (it is "
+                             f"{self.clients_per_round})")
+        return self
+
     @model_validator(mode="after")
     def _liveness_above_heartbeats(self) -> ServerSettings:
         # A waiting client calls every long poll, a training one every heartbeat interval: a
@@ -92,4 +107,6 @@ def run_identity(s: ServerSettings) -> dict[str, Any]:
                 "learner": s.learner_json()}
     if s.compression.active():  # absent when off, so checkpoints from before it still resume
         identity["compression"] = s.compression.model_dump_json()
+    if s.privacy.secure_aggregation:  # likewise
+        identity["privacy"] = s.privacy.model_dump_json()
     return identity

@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n fmlirl/proto/v1/federation.proto\x12\tfmlirl.v1\"B\n\x06Tensor\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05\x64type\x18\x02 \x01(\t\x12\r\n\x05shape\x18\x03 \x03(\x03\x12\x0c\n\x04\x64\x61ta\x18\x04 \x01(\x0c\"9\n\x05Group\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\"\n\x07tensors\x18\x02 \x03(\x0b\x32\x11.fmlirl.v1.Tensor\",\n\x08GroupSet\x12 \n\x06groups\x18\x01 \x03(\x0b\x32\x10.fmlirl.v1.Group\"^\n\x0cPayloadChunk\x12\r\n\x05index\x18\x01 \x01(\r\x12\r\n\x05total\x18\x02 \x01(\r\x12\x12\n\ntotal_size\x18\x03 \x01(\x04\x12\x0e\n\x06sha256\x18\x04 \x01(\x0c\x12\x0c\n\x04\x64\x61ta\x18\x05 \x01(\x0c\";\n\tSpaceSpec\x12\x0c\n\x04kind\x18\x01 \x01(\t\x12\x0f\n\x07obs_dim\x18\x02 \x01(\r\x12\x0f\n\x07\x61\x63t_dim\x18\x03 \x01(\r\"\x1c\n\x0b\x43redentials\x12\r\n\x05token\x18\x01 \x01(\t\"\xf9\x02\n\x0bJoinRequest\x12\x11\n\tclient_id\x18\x01 \x01(\t\x12\x18\n\x10protocol_version\x18\x02 \x01(\r\x12\x12\n\nshard_size\x18\x03 \x01(\x04\x12\x0e\n\x06\x65nv_id\x18\x04 \x01(\t\x12#\n\x05space\x18\x05 \x01(\x0b\x32\x14.fmlirl.v1.SpaceSpec\x12+\n\x0b\x63redentials\x18\x06 \x01(\x0b\x32\x16.fmlirl.v1.Credentials\x12\x36\n\x08metadata\x18\x07 \x03(\x0b\x32$.fmlirl.v1.JoinRequest.MetadataEntry\x12\x1c\n\x0frequested_index\x18\x08 \x01(\rH\x00\x88\x01\x01\x12\x1a\n\rexpert_return\x18\t \x01(\x01H\x01\x88\x01\x01\x1a/\n\rMetadataEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\x42\x12\n\x10_requested_indexB\x10\n\x0e_expert_return\"\xce\x02\n\tJoinReply\x12\x10\n\x08\x61\x63\x63\x65pted\x18\x01 \x01(\x08\x12\x12\n\nsession_id\x18\x02 \x01(\t\x12\x15\n\rcurrent_round\x18\x03 \x01(\x04\x12\x13\n\x0blocal_steps\x18\x04 \x01(\r\x12\x0e\n\x06groups\x18\x05 \x03(\t\x12\x1f\n\x17server_protocol_version\x18\x06 \x01(\r\x12\x0e\n\x06reason\x18\x07 \x01(\t\x12\x12\n\nchunk_size\x18\x08 \x01(\r\x12\x1c\n\x14heartbeat_interval_s\x18\t \x01(\x01\x12\x1b\n\x13learner_config_json\x18\n \x01(\t\x12\x0c\n\x04seed\x18\x0b \x01(\x04\x12\x14\n\x0c\x63lient_index\x18\x0c \x01(\r\x12\x0e\n\x06\x65nv_id\x18\r \x01(\t\x12\x11\n\taggregate\x18\x0e \x01(\t\x12\x18\n\x10\x63ompression_json\x18\x0f \x01(\t\"c\n\x10WaitRoundRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\r\n\x05round\x18\x02 \x01(\x04\x12\x13\n\x0b\x63hunk_index\x18\x03 \x01(\r\x12\x17\n\x0fwait_timeout_ms\x18\x04 \x01(\r\"\xbd\x01\n\nRoundChunk\x12\r\n\x05ready\x18\x01 \x01(\x08\x12\r\n\x05round\x18\x02 \x01(\x04\x12\x13\n\x0blocal_steps\x18\x03 \x01(\r\x12\x10\n\x08\x66inished\x18\x04 \x01(\x08\x12\x0e\n\x06groups\x18\x05 \x03(\t\x12&\n\x05\x63hunk\x18\x06 \x01(\x0b\x32\x17.fmlirl.v1.PayloadChunk\x12\x0e\n\x06reason\x18\x07 \x01(\t\x12\x10\n\x08selected\x18\x08 \x01(\x08\x12\x10\n\x08\x65valuate\x18\t \x01(\x08\"\xe6\x01\n\x0bUpdateChunk\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\r\n\x05round\x18\x02 \x01(\x04\x12\r\n\x05nonce\x18\x03 \x01(\t\x12&\n\x05\x63hunk\x18\x04 \x01(\x0b\x32\x17.fmlirl.v1.PayloadChunk\x12\x34\n\x07metrics\x18\x05 \x03(\x0b\x32#.fmlirl.v1.UpdateChunk.MetricsEntry\x12\x17\n\x0fnum_local_steps\x18\x06 \x01(\x04\x1a.\n\x0cMetricsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"l\n\tPushReply\x12\x10\n\x08\x61\x63\x63\x65pted\x18\x01 \x01(\x08\x12\x0e\n\x06reason\x18\x02 \x01(\t\x12\x18\n\x10next_chunk_index\x18\x03 \x01(\r\x12\x10\n\x08\x63omplete\x18\x04 \x01(\x08\x12\x11\n\tduplicate\x18\x05 \x01(\x08\"\xf0\x01\n\x10HeartbeatRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\r\n\x05round\x18\x02 \x01(\x04\x12\x12\n\nlocal_step\x18\x03 \x01(\r\x12\x13\n\x0blocal_steps\x18\x04 \x01(\r\x12\x11\n\tenv_steps\x18\x05 \x01(\x04\x12\x39\n\x07metrics\x18\x06 \x03(\x0b\x32(.fmlirl.v1.HeartbeatRequest.MetricsEntry\x12\x12\n\neval_round\x18\x07 \x01(\x04\x1a.\n\x0cMetricsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"e\n\x0eHeartbeatReply\x12\n\n\x02ok\x18\x01 \x01(\x08\x12\x15\n\rcurrent_round\x18\x02 \x01(\x04\x12\x10\n\x08\x66inished\x18\x03 \x01(\x08\x12\x0e\n\x06rejoin\x18\x04 \x01(\x08\x12\x0e\n\x06reason\x18\x05 \x01(\t\"2\n\x0cLeaveRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x0e\n\x06reason\x18\x02 \x01(\t\"\x18\n\nLeaveReply\x12\n\n\x02ok\x18\x01 \x01(\x08\x32\xbd\x02\n\nFederation\x12\x34\n\x04Join\x12\x16.fmlirl.v1.JoinRequest\x1a\x14.fmlirl.v1.JoinReply\x12?\n\tWaitRound\x12\x1b.fmlirl.v1.WaitRoundRequest\x1a\x15.fmlirl.v1.RoundChunk\x12:\n\nPushUpdate\x12\x16.fmlirl.v1.UpdateChunk\x1a\x14.fmlirl.v1.PushReply\x12\x43\n\tHeartbeat\x12\x1b.fmlirl.v1.HeartbeatRequest\x1a\x19.fmlirl.v1.HeartbeatReply\x12\x37\n\x05Leave\x12\x17.fmlirl.v1.LeaveRequest\x1a\x15.fmlirl.v1.LeaveReplyb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n fmlirl/proto/v1/federation.proto\x12\tfmlirl.v1\"B\n\x06Tensor\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05\x64type\x18\x02 \x01(\t\x12\r\n\x05shape\x18\x03 \x03(\x03\x12\x0c\n\x04\x64\x61ta\x18\x04 \x01(\x0c\"9\n\x05Group\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\"\n\x07tensors\x18\x02 \x03(\x0b\x32\x11.fmlirl.v1.Tensor\",\n\x08GroupSet\x12 \n\x06groups\x18\x01 \x03(\x0b\x32\x10.fmlirl.v1.Group\"^\n\x0cPayloadChunk\x12\r\n\x05index\x18\x01 \x01(\r\x12\r\n\x05total\x18\x02 \x01(\r\x12\x12\n\ntotal_size\x18\x03 \x01(\x04\x12\x0e\n\x06sha256\x18\x04 \x01(\x0c\x12\x0c\n\x04\x64\x61ta\x18\x05 \x01(\x0c\";\n\tSpaceSpec\x12\x0c\n\x04kind\x18\x01 \x01(\t\x12\x0f\n\x07obs_dim\x18\x02 \x01(\r\x12\x0f\n\x07\x61\x63t_dim\x18\x03 \x01(\r\"\x1c\n\x0b\x43redentials\x12\r\n\x05token\x18\x01 \x01(\t\"\xf9\x02\n\x0bJoinRequest\x12\x11\n\tclient_id\x18\x01 \x01(\t\x12\x18\n\x10protocol_version\x18\x02 \x01(\r\x12\x12\n\nshard_size\x18\x03 \x01(\x04\x12\x0e\n\x06\x65nv_id\x18\x04 \x01(\t\x12#\n\x05space\x18\x05 \x01(\x0b\x32\x14.fmlirl.v1.SpaceSpec\x12+\n\x0b\x63redentials\x18\x06 \x01(\x0b\x32\x16.fmlirl.v1.Credentials\x12\x36\n\x08metadata\x18\x07 \x03(\x0b\x32$.fmlirl.v1.JoinRequest.MetadataEntry\x12\x1c\n\x0frequested_index\x18\x08 \x01(\rH\x00\x88\x01\x01\x12\x1a\n\rexpert_return\x18\t \x01(\x01H\x01\x88\x01\x01\x1a/\n\rMetadataEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\x42\x12\n\x10_requested_indexB\x10\n\x0e_expert_return\"\xf7\x02\n\tJoinReply\x12\x10\n\x08\x61\x63\x63\x65pted\x18\x01 \x01(\x08\x12\x12\n\nsession_id\x18\x02 \x01(\t\x12\x15\n\rcurrent_round\x18\x03 \x01(\x04\x12\x13\n\x0blocal_steps\x18\x04 \x01(\r\x12\x0e\n\x06groups\x18\x05 \x03(\t\x12\x1f\n\x17server_protocol_version\x18\x06 \x01(\r\x12\x0e\n\x06reason\x18\x07 \x01(\t\x12\x12\n\nchunk_size\x18\x08 \x01(\r\x12\x1c\n\x14heartbeat_interval_s\x18\t \x01(\x01\x12\x1b\n\x13learner_config_json\x18\n \x01(\t\x12\x0c\n\x04seed\x18\x0b \x01(\x04\x12\x14\n\x0c\x63lient_index\x18\x0c \x01(\r\x12\x0e\n\x06\x65nv_id\x18\r \x01(\t\x12\x11\n\taggregate\x18\x0e \x01(\t\x12\x18\n\x10\x63ompression_json\x18\x0f \x01(\t\x12\x14\n\x0cprivacy_json\x18\x10 \x01(\t\x12\x11\n\tclip_norm\x18\x11 \x01(\x01\"c\n\x10WaitRoundRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\r\n\x05round\x18\x02 \x01(\x04\x12\x13\n\x0b\x63hunk_index\x18\x03 \x01(\r\x12\x17\n\x0fwait_timeout_ms\x18\x04 \x01(\r\"\xd5\x01\n\nRoundChunk\x12\r\n\x05ready\x18\x01 \x01(\x08\x12\r\n\x05round\x18\x02 \x01(\x04\x12\x13\n\x0blocal_steps\x18\x03 \x01(\r\x12\x10\n\x08\x66inished\x18\x04 \x01(\x08\x12\x0e\n\x06groups\x18\x05 \x03(\t\x12&\n\x05\x63hunk\x18\x06 \x01(\x0b\x32\x17.fmlirl.v1.PayloadChunk\x12\x0e\n\x06reason\x18\x07 \x01(\t\x12\x10\n\x08selected\x18\x08 \x01(\x08\x12\x10\n\x08\x65valuate\x18\t \x01(\x08\x12\x16\n\x0esecagg_context\x18\n \x01(\x0c\"\xe6\x01\n\x0bUpdateChunk\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\r\n\x05round\x18\x02 \x01(\x04\x12\r\n\x05nonce\x18\x03 \x01(\t\x12&\n\x05\x63hunk\x18\x04 \x01(\x0b\x32\x17.fmlirl.v1.PayloadChunk\x12\x34\n\x07metrics\x18\x05 \x03(\x0b\x32#.fmlirl.v1.UpdateChunk.MetricsEntry\x12\x17\n\x0fnum_local_steps\x18\x06 \x01(\x04\x1a.\n\x0cMetricsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"l\n\tPushReply\x12\x10\n\x08\x61\x63\x63\x65pted\x18\x01 \x01(\x08\x12\x0e\n\x06reason\x18\x02 \x01(\t\x12\x18\n\x10next_chunk_index\x18\x03 \x01(\r\x12\x10\n\x08\x63omplete\x18\x04 \x01(\x08\x12\x11\n\tduplicate\x18\x05 \x01(\x08\"\xf0\x01\n\x10HeartbeatRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\r\n\x05round\x18\x02 \x01(\x04\x12\x12\n\nlocal_step\x18\x03 \x01(\r\x12\x13\n\x0blocal_steps\x18\x04 \x01(\r\x12\x11\n\tenv_steps\x18\x05 \x01(\x04\x12\x39\n\x07metrics\x18\x06 \x03(\x0b\x32(.fmlirl.v1.HeartbeatRequest.MetricsEntry\x12\x12\n\neval_round\x18\x07 \x01(\x04\x1a.\n\x0cMetricsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"e\n\x0eHeartbeatReply\x12\n\n\x02ok\x18\x01 \x01(\x08\x12\x15\n\rcurrent_round\x18\x02 \x01(\x04\x12\x10\n\x08\x66inished\x18\x03 \x01(\x08\x12\x0e\n\x06rejoin\x18\x04 \x01(\x08\x12\x0e\n\x06reason\x18\x05 \x01(\t\"2\n\x0cLeaveRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x0e\n\x06reason\x18\x02 \x01(\t\"\x18\n\nLeaveReply\x12\n\n\x02ok\x18\x01 \x01(\x08\"?\n\nSecAggKeys\x12\r\n\x05index\x18\x01 \x01(\r\x12\x10\n\x08\x63_public\x18\x02 \x01(\x0c\x12\x10\n\x08s_public\x18\x03 \x01(\x0c\".\n\x10SecAggCiphertext\x12\x0c\n\x04peer\x18\x01 \x01(\r\x12\x0c\n\x04\x64\x61ta\x18\x02 \x01(\x0c\"9\n\tSecAggTag\x12\x0e\n\x06holder\x18\x01 \x01(\r\x12\x0c\n\x04kind\x18\x02 \x01(\t\x12\x0e\n\x06\x64igest\x18\x03 \x01(\x0c\"0\n\x10SecAggShareValue\x12\r\n\x05owner\x18\x01 \x01(\r\x12\r\n\x05value\x18\x02 \x01(\x0c\"\xd7\x02\n\rSecAggRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\r\n\x05round\x18\x02 \x01(\x04\x12#\n\x04step\x18\x03 \x01(\x0e\x32\x15.fmlirl.v1.SecAggStep\x12\x17\n\x0fwait_timeout_ms\x18\x04 \x01(\r\x12#\n\x04keys\x18\x05 \x01(\x0b\x32\x15.fmlirl.v1.SecAggKeys\x12\x30\n\x0b\x63iphertexts\x18\x06 \x03(\x0b\x32\x1b.fmlirl.v1.SecAggCiphertext\x12\"\n\x04tags\x18\x07 \x03(\x0b\x32\x14.fmlirl.v1.SecAggTag\x12\x0c\n\x04poll\x18\x08 \x01(\x08\x12-\n\x08\x62_shares\x18\t \x03(\x0b\x32\x1b.fmlirl.v1.SecAggShareValue\x12-\n\x08s_shares\x18\n \x03(\x0b\x32\x1b.fmlirl.v1.SecAggShareValue\"\xd2\x01\n\x0bSecAggReply\x12\r\n\x05ready\x18\x01 \x01(\x08\x12\x11\n\tabandoned\x18\x02 \x01(\x08\x12\x0e\n\x06reason\x18\x03 \x01(\t\x12)\n\nneighbours\x18\x04 \x03(\x0b\x32\x15.fmlirl.v1.SecAggKeys\x12\x11\n\tthreshold\x18\x05 \x01(\r\x12\x0e\n\x06weight\x18\x06 \x01(\x04\x12\x30\n\x0b\x63iphertexts\x18\x07 \x03(\x0b\x32\x1b.fmlirl.v1.SecAggCiphertext\x12\x11\n\tsurvivors\x18\x08 \x03(\r*d\n\nSecAggStep\x12\x1b\n\x17SECAGG_STEP_UNSPECIFIED\x10\x00\x12\x14\n\x10SECAGG_ADVERTISE\x10\x01\x12\x10\n\x0cSECAGG_SHARE\x10\x02\x12\x11\n\rSECAGG_REVEAL\x10\x03\x32\xf9\x02\n\nFederation\x12\x34\n\x04Join\x12\x16.fmlirl.v1.JoinRequest\x1a\x14.fmlirl.v1.JoinReply\x12?\n\tWaitRound\x12\x1b.fmlirl.v1.WaitRoundRequest\x1a\x15.fmlirl.v1.RoundChunk\x12:\n\nPushUpdate\x12\x16.fmlirl.v1.UpdateChunk\x1a\x14.fmlirl.v1.PushReply\x12\x43\n\tHeartbeat\x12\x1b.fmlirl.v1.HeartbeatRequest\x1a\x19.fmlirl.v1.HeartbeatReply\x12\x37\n\x05Leave\x12\x17.fmlirl.v1.LeaveRequest\x1a\x15.fmlirl.v1.LeaveReply\x12:\n\x06SecAgg\x12\x18.fmlirl.v1.SecAggRequest\x1a\x16.fmlirl.v1.SecAggReplyb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -37,6 +37,8 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_UPDATECHUNK_METRICSENTRY']._serialized_options = b'8\001'
   _globals['_HEARTBEATREQUEST_METRICSENTRY']._loaded_options = None
   _globals['_HEARTBEATREQUEST_METRICSENTRY']._serialized_options = b'8\001'
+  _globals['_SECAGGSTEP']._serialized_start=3030
+  _globals['_SECAGGSTEP']._serialized_end=3130
   _globals['_TENSOR']._serialized_start=47
   _globals['_TENSOR']._serialized_end=113
   _globals['_GROUP']._serialized_start=115
@@ -54,27 +56,39 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_JOINREQUEST_METADATAENTRY']._serialized_start=700
   _globals['_JOINREQUEST_METADATAENTRY']._serialized_end=747
   _globals['_JOINREPLY']._serialized_start=788
-  _globals['_JOINREPLY']._serialized_end=1122
-  _globals['_WAITROUNDREQUEST']._serialized_start=1124
-  _globals['_WAITROUNDREQUEST']._serialized_end=1223
-  _globals['_ROUNDCHUNK']._serialized_start=1226
-  _globals['_ROUNDCHUNK']._serialized_end=1415
-  _globals['_UPDATECHUNK']._serialized_start=1418
-  _globals['_UPDATECHUNK']._serialized_end=1648
-  _globals['_UPDATECHUNK_METRICSENTRY']._serialized_start=1602
-  _globals['_UPDATECHUNK_METRICSENTRY']._serialized_end=1648
-  _globals['_PUSHREPLY']._serialized_start=1650
-  _globals['_PUSHREPLY']._serialized_end=1758
-  _globals['_HEARTBEATREQUEST']._serialized_start=1761
-  _globals['_HEARTBEATREQUEST']._serialized_end=2001
-  _globals['_HEARTBEATREQUEST_METRICSENTRY']._serialized_start=1602
-  _globals['_HEARTBEATREQUEST_METRICSENTRY']._serialized_end=1648
-  _globals['_HEARTBEATREPLY']._serialized_start=2003
-  _globals['_HEARTBEATREPLY']._serialized_end=2104
-  _globals['_LEAVEREQUEST']._serialized_start=2106
-  _globals['_LEAVEREQUEST']._serialized_end=2156
-  _globals['_LEAVEREPLY']._serialized_start=2158
-  _globals['_LEAVEREPLY']._serialized_end=2182
-  _globals['_FEDERATION']._serialized_start=2185
-  _globals['_FEDERATION']._serialized_end=2502
+  _globals['_JOINREPLY']._serialized_end=1163
+  _globals['_WAITROUNDREQUEST']._serialized_start=1165
+  _globals['_WAITROUNDREQUEST']._serialized_end=1264
+  _globals['_ROUNDCHUNK']._serialized_start=1267
+  _globals['_ROUNDCHUNK']._serialized_end=1480
+  _globals['_UPDATECHUNK']._serialized_start=1483
+  _globals['_UPDATECHUNK']._serialized_end=1713
+  _globals['_UPDATECHUNK_METRICSENTRY']._serialized_start=1667
+  _globals['_UPDATECHUNK_METRICSENTRY']._serialized_end=1713
+  _globals['_PUSHREPLY']._serialized_start=1715
+  _globals['_PUSHREPLY']._serialized_end=1823
+  _globals['_HEARTBEATREQUEST']._serialized_start=1826
+  _globals['_HEARTBEATREQUEST']._serialized_end=2066
+  _globals['_HEARTBEATREQUEST_METRICSENTRY']._serialized_start=1667
+  _globals['_HEARTBEATREQUEST_METRICSENTRY']._serialized_end=1713
+  _globals['_HEARTBEATREPLY']._serialized_start=2068
+  _globals['_HEARTBEATREPLY']._serialized_end=2169
+  _globals['_LEAVEREQUEST']._serialized_start=2171
+  _globals['_LEAVEREQUEST']._serialized_end=2221
+  _globals['_LEAVEREPLY']._serialized_start=2223
+  _globals['_LEAVEREPLY']._serialized_end=2247
+  _globals['_SECAGGKEYS']._serialized_start=2249
+  _globals['_SECAGGKEYS']._serialized_end=2312
+  _globals['_SECAGGCIPHERTEXT']._serialized_start=2314
+  _globals['_SECAGGCIPHERTEXT']._serialized_end=2360
+  _globals['_SECAGGTAG']._serialized_start=2362
+  _globals['_SECAGGTAG']._serialized_end=2419
+  _globals['_SECAGGSHAREVALUE']._serialized_start=2421
+  _globals['_SECAGGSHAREVALUE']._serialized_end=2469
+  _globals['_SECAGGREQUEST']._serialized_start=2472
+  _globals['_SECAGGREQUEST']._serialized_end=2815
+  _globals['_SECAGGREPLY']._serialized_start=2818
+  _globals['_SECAGGREPLY']._serialized_end=3028
+  _globals['_FEDERATION']._serialized_start=3133
+  _globals['_FEDERATION']._serialized_end=3510
 # @@protoc_insertion_point(module_scope)

@@ -1,10 +1,22 @@
 from google.protobuf.internal import containers as _containers
+from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
 from google.protobuf import descriptor as _descriptor
 from google.protobuf import message as _message
 from collections.abc import Iterable as _Iterable, Mapping as _Mapping
 from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 
 DESCRIPTOR: _descriptor.FileDescriptor
+
+class SecAggStep(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    SECAGG_STEP_UNSPECIFIED: _ClassVar[SecAggStep]
+    SECAGG_ADVERTISE: _ClassVar[SecAggStep]
+    SECAGG_SHARE: _ClassVar[SecAggStep]
+    SECAGG_REVEAL: _ClassVar[SecAggStep]
+SECAGG_STEP_UNSPECIFIED: SecAggStep
+SECAGG_ADVERTISE: SecAggStep
+SECAGG_SHARE: SecAggStep
+SECAGG_REVEAL: SecAggStep
 
 class Tensor(_message.Message):
     __slots__ = ("name", "dtype", "shape", "data")
@@ -92,7 +104,7 @@ class JoinRequest(_message.Message):
     def __init__(self, client_id: _Optional[str] = ..., protocol_version: _Optional[int] = ..., shard_size: _Optional[int] = ..., env_id: _Optional[str] = ..., space: _Optional[_Union[SpaceSpec, _Mapping]] = ..., credentials: _Optional[_Union[Credentials, _Mapping]] = ..., metadata: _Optional[_Mapping[str, str]] = ..., requested_index: _Optional[int] = ..., expert_return: _Optional[float] = ...) -> None: ...
 
 class JoinReply(_message.Message):
-    __slots__ = ("accepted", "session_id", "current_round", "local_steps", "groups", "server_protocol_version", "reason", "chunk_size", "heartbeat_interval_s", "learner_config_json", "seed", "client_index", "env_id", "aggregate", "compression_json")
+    __slots__ = ("accepted", "session_id", "current_round", "local_steps", "groups", "server_protocol_version", "reason", "chunk_size", "heartbeat_interval_s", "learner_config_json", "seed", "client_index", "env_id", "aggregate", "compression_json", "privacy_json", "clip_norm")
     ACCEPTED_FIELD_NUMBER: _ClassVar[int]
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     CURRENT_ROUND_FIELD_NUMBER: _ClassVar[int]
@@ -108,6 +120,8 @@ class JoinReply(_message.Message):
     ENV_ID_FIELD_NUMBER: _ClassVar[int]
     AGGREGATE_FIELD_NUMBER: _ClassVar[int]
     COMPRESSION_JSON_FIELD_NUMBER: _ClassVar[int]
+    PRIVACY_JSON_FIELD_NUMBER: _ClassVar[int]
+    CLIP_NORM_FIELD_NUMBER: _ClassVar[int]
     accepted: bool
     session_id: str
     current_round: int
@@ -123,7 +137,9 @@ class JoinReply(_message.Message):
     env_id: str
     aggregate: str
     compression_json: str
-    def __init__(self, accepted: _Optional[bool] = ..., session_id: _Optional[str] = ..., current_round: _Optional[int] = ..., local_steps: _Optional[int] = ..., groups: _Optional[_Iterable[str]] = ..., server_protocol_version: _Optional[int] = ..., reason: _Optional[str] = ..., chunk_size: _Optional[int] = ..., heartbeat_interval_s: _Optional[float] = ..., learner_config_json: _Optional[str] = ..., seed: _Optional[int] = ..., client_index: _Optional[int] = ..., env_id: _Optional[str] = ..., aggregate: _Optional[str] = ..., compression_json: _Optional[str] = ...) -> None: ...
+    privacy_json: str
+    clip_norm: float
+    def __init__(self, accepted: _Optional[bool] = ..., session_id: _Optional[str] = ..., current_round: _Optional[int] = ..., local_steps: _Optional[int] = ..., groups: _Optional[_Iterable[str]] = ..., server_protocol_version: _Optional[int] = ..., reason: _Optional[str] = ..., chunk_size: _Optional[int] = ..., heartbeat_interval_s: _Optional[float] = ..., learner_config_json: _Optional[str] = ..., seed: _Optional[int] = ..., client_index: _Optional[int] = ..., env_id: _Optional[str] = ..., aggregate: _Optional[str] = ..., compression_json: _Optional[str] = ..., privacy_json: _Optional[str] = ..., clip_norm: _Optional[float] = ...) -> None: ...
 
 class WaitRoundRequest(_message.Message):
     __slots__ = ("session_id", "round", "chunk_index", "wait_timeout_ms")
@@ -138,7 +154,7 @@ class WaitRoundRequest(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., round: _Optional[int] = ..., chunk_index: _Optional[int] = ..., wait_timeout_ms: _Optional[int] = ...) -> None: ...
 
 class RoundChunk(_message.Message):
-    __slots__ = ("ready", "round", "local_steps", "finished", "groups", "chunk", "reason", "selected", "evaluate")
+    __slots__ = ("ready", "round", "local_steps", "finished", "groups", "chunk", "reason", "selected", "evaluate", "secagg_context")
     READY_FIELD_NUMBER: _ClassVar[int]
     ROUND_FIELD_NUMBER: _ClassVar[int]
     LOCAL_STEPS_FIELD_NUMBER: _ClassVar[int]
@@ -148,6 +164,7 @@ class RoundChunk(_message.Message):
     REASON_FIELD_NUMBER: _ClassVar[int]
     SELECTED_FIELD_NUMBER: _ClassVar[int]
     EVALUATE_FIELD_NUMBER: _ClassVar[int]
+    SECAGG_CONTEXT_FIELD_NUMBER: _ClassVar[int]
     ready: bool
     round: int
     local_steps: int
@@ -157,7 +174,8 @@ class RoundChunk(_message.Message):
     reason: str
     selected: bool
     evaluate: bool
-    def __init__(self, ready: _Optional[bool] = ..., round: _Optional[int] = ..., local_steps: _Optional[int] = ..., finished: _Optional[bool] = ..., groups: _Optional[_Iterable[str]] = ..., chunk: _Optional[_Union[PayloadChunk, _Mapping]] = ..., reason: _Optional[str] = ..., selected: _Optional[bool] = ..., evaluate: _Optional[bool] = ...) -> None: ...
+    secagg_context: bytes
+    def __init__(self, ready: _Optional[bool] = ..., round: _Optional[int] = ..., local_steps: _Optional[int] = ..., finished: _Optional[bool] = ..., groups: _Optional[_Iterable[str]] = ..., chunk: _Optional[_Union[PayloadChunk, _Mapping]] = ..., reason: _Optional[str] = ..., selected: _Optional[bool] = ..., evaluate: _Optional[bool] = ..., secagg_context: _Optional[bytes] = ...) -> None: ...
 
 class UpdateChunk(_message.Message):
     __slots__ = ("session_id", "round", "nonce", "chunk", "metrics", "num_local_steps")
@@ -248,3 +266,83 @@ class LeaveReply(_message.Message):
     OK_FIELD_NUMBER: _ClassVar[int]
     ok: bool
     def __init__(self, ok: _Optional[bool] = ...) -> None: ...
+
+class SecAggKeys(_message.Message):
+    __slots__ = ("index", "c_public", "s_public")
+    INDEX_FIELD_NUMBER: _ClassVar[int]
+    C_PUBLIC_FIELD_NUMBER: _ClassVar[int]
+    S_PUBLIC_FIELD_NUMBER: _ClassVar[int]
+    index: int
+    c_public: bytes
+    s_public: bytes
+    def __init__(self, index: _Optional[int] = ..., c_public: _Optional[bytes] = ..., s_public: _Optional[bytes] = ...) -> None: ...
+
+class SecAggCiphertext(_message.Message):
+    __slots__ = ("peer", "data")
+    PEER_FIELD_NUMBER: _ClassVar[int]
+    DATA_FIELD_NUMBER: _ClassVar[int]
+    peer: int
+    data: bytes
+    def __init__(self, peer: _Optional[int] = ..., data: _Optional[bytes] = ...) -> None: ...
+
+class SecAggTag(_message.Message):
+    __slots__ = ("holder", "kind", "digest")
+    HOLDER_FIELD_NUMBER: _ClassVar[int]
+    KIND_FIELD_NUMBER: _ClassVar[int]
+    DIGEST_FIELD_NUMBER: _ClassVar[int]
+    holder: int
+    kind: str
+    digest: bytes
+    def __init__(self, holder: _Optional[int] = ..., kind: _Optional[str] = ..., digest: _Optional[bytes] = ...) -> None: ...
+
+class SecAggShareValue(_message.Message):
+    __slots__ = ("owner", "value")
+    OWNER_FIELD_NUMBER: _ClassVar[int]
+    VALUE_FIELD_NUMBER: _ClassVar[int]
+    owner: int
+    value: bytes
+    def __init__(self, owner: _Optional[int] = ..., value: _Optional[bytes] = ...) -> None: ...
+
+class SecAggRequest(_message.Message):
+    __slots__ = ("session_id", "round", "step", "wait_timeout_ms", "keys", "ciphertexts", "tags", "poll", "b_shares", "s_shares")
+    SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    ROUND_FIELD_NUMBER: _ClassVar[int]
+    STEP_FIELD_NUMBER: _ClassVar[int]
+    WAIT_TIMEOUT_MS_FIELD_NUMBER: _ClassVar[int]
+    KEYS_FIELD_NUMBER: _ClassVar[int]
+    CIPHERTEXTS_FIELD_NUMBER: _ClassVar[int]
+    TAGS_FIELD_NUMBER: _ClassVar[int]
+    POLL_FIELD_NUMBER: _ClassVar[int]
+    B_SHARES_FIELD_NUMBER: _ClassVar[int]
+    S_SHARES_FIELD_NUMBER: _ClassVar[int]
+    session_id: str
+    round: int
+    step: SecAggStep
+    wait_timeout_ms: int
+    keys: SecAggKeys
+    ciphertexts: _containers.RepeatedCompositeFieldContainer[SecAggCiphertext]
+    tags: _containers.RepeatedCompositeFieldContainer[SecAggTag]
+    poll: bool
+    b_shares: _containers.RepeatedCompositeFieldContainer[SecAggShareValue]
+    s_shares: _containers.RepeatedCompositeFieldContainer[SecAggShareValue]
+    def __init__(self, session_id: _Optional[str] = ..., round: _Optional[int] = ..., step: _Optional[_Union[SecAggStep, str]] = ..., wait_timeout_ms: _Optional[int] = ..., keys: _Optional[_Union[SecAggKeys, _Mapping]] = ..., ciphertexts: _Optional[_Iterable[_Union[SecAggCiphertext, _Mapping]]] = ..., tags: _Optional[_Iterable[_Union[SecAggTag, _Mapping]]] = ..., poll: _Optional[bool] = ..., b_shares: _Optional[_Iterable[_Union[SecAggShareValue, _Mapping]]] = ..., s_shares: _Optional[_Iterable[_Union[SecAggShareValue, _Mapping]]] = ...) -> None: ...
+
+class SecAggReply(_message.Message):
+    __slots__ = ("ready", "abandoned", "reason", "neighbours", "threshold", "weight", "ciphertexts", "survivors")
+    READY_FIELD_NUMBER: _ClassVar[int]
+    ABANDONED_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
+    NEIGHBOURS_FIELD_NUMBER: _ClassVar[int]
+    THRESHOLD_FIELD_NUMBER: _ClassVar[int]
+    WEIGHT_FIELD_NUMBER: _ClassVar[int]
+    CIPHERTEXTS_FIELD_NUMBER: _ClassVar[int]
+    SURVIVORS_FIELD_NUMBER: _ClassVar[int]
+    ready: bool
+    abandoned: bool
+    reason: str
+    neighbours: _containers.RepeatedCompositeFieldContainer[SecAggKeys]
+    threshold: int
+    weight: int
+    ciphertexts: _containers.RepeatedCompositeFieldContainer[SecAggCiphertext]
+    survivors: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, ready: _Optional[bool] = ..., abandoned: _Optional[bool] = ..., reason: _Optional[str] = ..., neighbours: _Optional[_Iterable[_Union[SecAggKeys, _Mapping]]] = ..., threshold: _Optional[int] = ..., weight: _Optional[int] = ..., ciphertexts: _Optional[_Iterable[_Union[SecAggCiphertext, _Mapping]]] = ..., survivors: _Optional[_Iterable[int]] = ...) -> None: ...

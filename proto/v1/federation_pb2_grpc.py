@@ -59,6 +59,11 @@ class FederationStub:
                 request_serializer=fmlirl_dot_proto_dot_v1_dot_federation__pb2.LeaveRequest.SerializeToString,
                 response_deserializer=fmlirl_dot_proto_dot_v1_dot_federation__pb2.LeaveReply.FromString,
                 _registered_method=True)
+        self.SecAgg = channel.unary_unary(
+                '/fmlirl.v1.Federation/SecAgg',
+                request_serializer=fmlirl_dot_proto_dot_v1_dot_federation__pb2.SecAggRequest.SerializeToString,
+                response_deserializer=fmlirl_dot_proto_dot_v1_dot_federation__pb2.SecAggReply.FromString,
+                _registered_method=True)
 
 
 class FederationServicer:
@@ -99,6 +104,14 @@ class FederationServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def SecAgg(self, request, context):
+        """Secure aggregation's steps within a round (privacy.secure_aggregation): send one step's
+        message and long-poll for what the next step needs; idempotent per (round, step).
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_FederationServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -126,6 +139,11 @@ def add_FederationServicer_to_server(servicer, server):
                     servicer.Leave,
                     request_deserializer=fmlirl_dot_proto_dot_v1_dot_federation__pb2.LeaveRequest.FromString,
                     response_serializer=fmlirl_dot_proto_dot_v1_dot_federation__pb2.LeaveReply.SerializeToString,
+            ),
+            'SecAgg': grpc.unary_unary_rpc_method_handler(
+                    servicer.SecAgg,
+                    request_deserializer=fmlirl_dot_proto_dot_v1_dot_federation__pb2.SecAggRequest.FromString,
+                    response_serializer=fmlirl_dot_proto_dot_v1_dot_federation__pb2.SecAggReply.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -263,6 +281,33 @@ class Federation:
             '/fmlirl.v1.Federation/Leave',
             fmlirl_dot_proto_dot_v1_dot_federation__pb2.LeaveRequest.SerializeToString,
             fmlirl_dot_proto_dot_v1_dot_federation__pb2.LeaveReply.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def SecAgg(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/fmlirl.v1.Federation/SecAgg',
+            fmlirl_dot_proto_dot_v1_dot_federation__pb2.SecAggRequest.SerializeToString,
+            fmlirl_dot_proto_dot_v1_dot_federation__pb2.SecAggReply.FromString,
             options,
             channel_credentials,
             insecure,

@@ -287,13 +287,13 @@ def test_secure_mean_refuses_a_coordinate_beyond_its_clip() -> None:
         secure_mean(ups[:1] * 2, [0.5, 0.5], ["g"], None, PrivacyConfig(), CTX)
 
 
-def test_the_server_refuses_secure_aggregation_until_the_protocol_carries_it(tmp_path: Path) -> None:
-    from fmlirl.irl.learner import space_spec
-    from fmlirl.server.coordinator import Coordinator
+def test_the_server_needs_two_clients_for_secure_aggregation(tmp_path: Path) -> None:
+    from pydantic import ValidationError
+
     from fmlirl.server.settings import ServerSettings
 
-    settings = ServerSettings.model_validate({"privacy": {"secure_aggregation": True},
-                                              "run_dir": str(tmp_path)})
-    with pytest.raises(ValueError, match="not carried over the network yet"):
-        Coordinator(settings, space_spec(settings.env))
-    assert not any(tmp_path.iterdir())  # refused before anything is written
+    for bad in ({"min_clients": 1}, {"min_clients": 3, "clients_per_round": 1}):
+        with pytest.raises(ValidationError, match="at least 2 clients"):
+            ServerSettings.model_validate({"privacy": {"secure_aggregation": True},
+                                           "run_dir": str(tmp_path), **bad})
+    ServerSettings.model_validate({"privacy": {"secure_aggregation": True}, "min_clients": 2})
