@@ -75,6 +75,15 @@ def finite_metrics(metrics: dict[str, float]) -> dict[str, float]:
     return {k: float(v) for k, v in metrics.items() if k not in bad}
 
 
+def _private(reply: pb.JoinReply) -> bool:
+    """Whether the run protects the demonstrations with differential privacy (its learner
+    settings' dp section; a reply this client cannot read counts as private)."""
+    try:
+        return LearnerConfig.model_validate_json(reply.learner_config_json).dp.enabled
+    except ValueError:
+        return True
+
+
 class RejoinError(Exception):
     """The server does not know our session (it restarted, or dropped us): join again."""
 
@@ -154,10 +163,16 @@ class Session:
                              space=pb.SpaceSpec(kind=sp.kind, obs_dim=sp.obs_dim, act_dim=sp.act_dim))
         if self.requested_index is not None:
             req.requested_index = self.requested_index
-        mean_return = self.shard.meta.get("mean_return")
-        if isinstance(mean_return, int | float):
-            req.expert_return = float(mean_return)
         reply = self.call(lambda: self.stub.Join(req, timeout=self.rpc_timeout_s, metadata=self.md))
+        # The shard's mean return is a statistic of the demonstrations: it is sent (joining
+        # again, which is idempotent) only once the reply says the run is not differentially
+        # private.
+        mean_return = self.shard.meta.get("mean_return")
+        if isinstance(mean_return, int | float) and not _private(reply):
+            req.expert_return = float(mean_return)
+            req.requested_index = reply.client_index
+            reply = self.call(lambda: self.stub.Join(req, timeout=self.rpc_timeout_s,
+                                                     metadata=self.md))
         try:
             self.compression = (CompressionConfig.model_validate_json(reply.compression_json)
                                 if reply.compression_json else CompressionConfig())

@@ -27,6 +27,7 @@ import math
 import secrets
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import torch
@@ -524,8 +525,7 @@ class PrivacyConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     secure_aggregation: bool = Field(False, description="mask every update so that the server "
-                                     "learns only each group's weighted sum (fml simulate only "
-                                     "so far)")
+                                     "learns only each group's weighted sum")
     secagg_clip: float = Field(1024.0, gt=0, description="bound on every coded coordinate (the "
                                "delta from the round's model; the values in round 1): a larger "
                                "one is refused, not clipped")
@@ -535,6 +535,12 @@ class PrivacyConfig(BaseModel):
                                    "neighbours (even); 0 = every other client")
     secagg_threshold: float = Field(0.5, gt=0, le=1, description="fraction of a client's share "
                                     "holders (its neighbours and itself) needed to unmask it")
+    dp_epsilon: float = Field(0.0, ge=0, description="differential privacy of each client's "
+                              "demonstrations: the run's target epsilon (0 = off); the noise "
+                              "multiplier of dp.* is calibrated to it before the run starts")
+    dp_delta: float = Field(1e-5, gt=0, lt=1, description="the target's delta")
+    dp_accountant: Literal["rdp", "pld"] = Field("rdp", description="dp-accounting's RDP or "
+                                                 "PLD accountant")
 
 
 def threshold_of(config: PrivacyConfig, clients: int) -> int:

@@ -17,6 +17,7 @@ from fmlirl.common.aggregation import AggregateMode, RobustConfig, Weighting
 from fmlirl.common.compression import CompressionConfig
 from fmlirl.common.config import merge_trees
 from fmlirl.common.secagg import PrivacyConfig
+from fmlirl.irl.dp import DPConfig, calibrate, spent
 from fmlirl.irl.mdp import GRIDWORLD_ID
 from fmlirl.irl.presets import DEFAULT_PRESET, PRESETS, Preset, preset_values
 from fmlirl.irl.sac import SACConfig
@@ -122,6 +123,8 @@ class LearnerConfig(_Frozen):
     finite: FiniteConfig = FiniteConfig()
     irl: ContinuousConfig = ContinuousConfig()
     sac: SACConfig = SACConfig()
+    dp: DPConfig = Field(DPConfig(), description="DP-SGD on the expert term of every reward step "
+                         "(irl/dp.py); calibrated from privacy.dp_epsilon")
 
 
 DEFAULT_ENV = GRIDWORLD_ID
@@ -191,6 +194,31 @@ class RunSettings(LearnerConfig):
         k = self.privacy.secagg_neighbours
         if k and (k < 2 or k % 2):
             raise ValueError(f"privacy.secagg_neighbours must be 0 or even and >= 2, got {k}")
+        return self
+
+    @model_validator(mode="after")
+    def _calibrate_dp(self) -> RunSettings:
+        """With ``privacy.dp_epsilon``: the noise multiplier that meets it over the run's
+        ``rounds x local_steps`` reward steps (or, when dp.noise_multiplier is given, a check
+        that it does); refused when the target cannot be met or the method has another upper
+        level (its demonstrations enter elsewhere)."""
+        p, dp = self.privacy, self.dp
+        if not (p.dp_epsilon > 0 or dp.enabled):
+            return self
+        if self.irl.method != "mlirl":
+            raise ValueError(f"differential privacy covers ML-IRL's expert term; irl.method = "
+                             f"{self.irl.method} uses the demonstrations elsewhere")
+        if p.dp_epsilon <= 0:
+            return self  # a mechanism without a target: the ledger reports what it spends
+        steps = self.rounds * self.local_steps
+        if not dp.enabled:
+            sigma = calibrate(p.dp_epsilon, p.dp_delta, dp.sample_rate, steps, p.dp_accountant)
+            return self.model_copy(update={"dp": dp.model_copy(update={"noise_multiplier": sigma})})
+        eps = spent(dp, steps, p.dp_delta, p.dp_accountant)
+        if eps > p.dp_epsilon:
+            raise ValueError(f"dp.noise_multiplier = {dp.noise_multiplier:g} spends epsilon "
+                             f"{eps:.4g} over {steps} reward steps, beyond privacy.dp_epsilon = "
+                             f"{p.dp_epsilon:g}; leave it 0 to calibrate it")
         return self
 
     def learner(self) -> LearnerConfig:

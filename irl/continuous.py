@@ -23,6 +23,7 @@ from torch import Tensor, nn
 from fmlirl.common.aggregation import Groups
 from fmlirl.common.shards import Shard
 from fmlirl.irl.config import LearnerConfig
+from fmlirl.irl.dp import noise_generator, poisson_sample, release
 from fmlirl.irl.sac import SAC, ReplayBuffer, evaluate_rollouts
 
 EVAL_SEED = 1_000_003  # evaluation episodes use fixed env seeds, disjoint from training seeds
@@ -85,7 +86,10 @@ class ContinuousLearner:
         if not shards:
             raise ValueError("a learner needs at least one shard")
         L = max(s.observations.shape[1] for s in shards)
-        self.horizon = self.config.irl.horizon or L
+        limit = self.env.spec.max_episode_steps if self.env.spec is not None else None
+        # Under DP the horizon must not come from the demonstrations: the env's time limit.
+        public = limit if self.config.dp.enabled and limit else L
+        self.horizon = self.config.irl.horizon or public
         obs, act, mask = [], [], []
         for s in shards:
             pad = ((0, 0), (0, L - s.observations.shape[1]), (0, 0))
@@ -96,6 +100,8 @@ class ContinuousLearner:
         self.expert_act = torch.as_tensor(np.concatenate(act)[:, : self.horizon], dtype=torch.float32)
         self.expert_mask = torch.as_tensor(np.concatenate(mask)[:, : self.horizon], dtype=torch.float32)
         self.num_demos = int(self.expert_obs.shape[0])
+        if self.config.dp.enabled:  # irl/dp.py: the expert term is released by the Gaussian mechanism
+            self.dp_generator = noise_generator()
 
     def reward_input(self, obs: Tensor, act: Tensor) -> Tensor:
         """What the reward net reads: [s | normalised a], or s for r(s)."""
@@ -169,9 +175,59 @@ class ContinuousLearner:
         self.steps += 1
         return {**metrics, **self.sac.metrics()}
 
+    def expert_gradient(self) -> list[Tensor]:
+        """DP's release of the expert term's gradient, E_expert[grad sum_t w_t r(s_t, a_t)],
+        per reward parameter (irl/dp.py): per-unit gradients of a Poisson sample (torch.func),
+        each clipped, summed, noised."""
+        from torch.func import functional_call, grad, vmap
+
+        dp = self.config.dp
+        obs, act = self.expert_obs, self.expert_act
+        w = self.step_weights(self.expert_mask)
+        if dp.unit == "transition":  # one unit per real step, as a trajectory of length 1
+            real = w.reshape(-1) != 0
+            obs = obs.reshape(-1, 1, obs.shape[-1])[real]
+            act = act.reshape(-1, 1, act.shape[-1])[real]
+            w = w.reshape(-1, 1)[real]
+        idx = poisson_sample(obs.shape[0], dp, self.dp_generator)
+        params = {k: v.detach() for k, v in self.reward_net.named_parameters()}
+
+        def value(p: dict[str, Tensor], o: Tensor, a: Tensor, wt: Tensor) -> Tensor:
+            r = functional_call(self.reward_net, p, (self.reward_input(o, a),))
+            return (r * wt).sum()
+
+        if len(idx):
+            per = vmap(grad(value), in_dims=(None, 0, 0, 0))(params, obs[idx], act[idx], w[idx])
+            rows = torch.cat([per[k].reshape(len(idx), -1) for k in params], 1)
+        else:
+            rows = torch.zeros((0, sum(v.numel() for v in params.values())))
+        flat = release(rows, self.num_demos, dp, self.dp_generator)
+        out, offset = [], 0
+        for v in params.values():
+            out.append(flat[offset:offset + v.numel()].reshape(v.shape).to(v.dtype))
+            offset += v.numel()
+        return out
+
+    def _private_reward_step(self, a_obs: Tensor, a_act: Tensor, a_mask: Tensor) -> dict[str, float]:
+        """:meth:`reward_step` with the expert term released under DP: the agent term's
+        gradient minus the private expert gradient. Reports nothing computed from the
+        demonstrations in the clear (no expert reward, no reward gap)."""
+        r_agent = (self.reward_net(self.reward_input(a_obs, a_act))
+                   * self.step_weights(a_mask)).sum(1).mean()
+        self.reward_opt.zero_grad(set_to_none=True)
+        r_agent.backward()
+        for p, g in zip(self.reward_net.parameters(), self.expert_gradient(), strict=True):
+            p.grad = (p.grad if p.grad is not None else torch.zeros_like(p)) - g
+        grad_norm = torch.sqrt(sum((p.grad.square().sum() for p in self.reward_net.parameters()
+                                    if p.grad is not None), torch.zeros(())))
+        self.reward_opt.step()
+        return {"irl/grad_norm": float(grad_norm), "irl/agent_length": float(a_mask.sum(1).mean())}
+
     def reward_step(self, a_obs: Tensor, a_act: Tensor, a_mask: Tensor) -> dict[str, float]:
         """The upper level on K agent trajectories (K, H, .), mask (K, H): one ML-IRL reward
         step. A hook: GAIL and f-IRL (:mod:`fmlirl.irl.baselines`) replace it."""
+        if self.config.dp.enabled:
+            return self._private_reward_step(a_obs, a_act, a_mask)
         r_expert = (self.reward_net(self.reward_input(self.expert_obs, self.expert_act))
                     * self.step_weights(self.expert_mask)).sum(1).mean()
         r_agent = (self.reward_net(self.reward_input(a_obs, a_act))

@@ -36,7 +36,7 @@ from fmlirl.irl import soft
 from fmlirl.irl.config import RunSettings
 from fmlirl.irl.finite import FiniteLearner
 from fmlirl.irl.learner import Learner, federated_learner, run_local_steps
-from fmlirl.irl.records import add_evaluations, round_row, run_summary
+from fmlirl.irl.records import add_evaluations, privacy_ledger, round_row, run_summary
 
 
 class Tamper(Protocol):
@@ -208,8 +208,9 @@ def simulate(settings: RunSettings, shards: Sequence[Shard], out: Path | None = 
     if tamper is not None:
         _check_tamper(tamper, settings, learners)
     random_return = learners[0].random_return()
+    # Theorem 1's diagnostics read every shard in the clear: not in a run that is private.
     diagnostics = (FiniteDiagnostics(settings, shards) if isinstance(learners[0], FiniteLearner)
-                   else None)
+                   and not settings.dp.enabled else None)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "metrics.jsonl").write_text("")
@@ -226,6 +227,7 @@ def simulate(settings: RunSettings, shards: Sequence[Shard], out: Path | None = 
         if names and len(learners) > 1:
             reference = learners[0].get_groups(names)  # the global model every client now holds
         row = round_row(r, settings.local_steps, dict(enumerate(training)))
+        row.update(privacy_ledger(settings, r))
         if evaluated:
             add_evaluations(row, {i: lr.evaluate() for i, lr in enumerate(learners)})
             if diagnostics is not None:

@@ -18,6 +18,7 @@ from fmlirl.common.aggregation import Groups
 from fmlirl.common.shards import Shard, SpaceSpec
 from fmlirl.irl import soft
 from fmlirl.irl.config import FiniteConfig
+from fmlirl.irl.dp import DPConfig, noise_generator, poisson_sample, release
 from fmlirl.irl.mdp import FiniteMDP, is_gridworld, make_mdp
 
 
@@ -39,7 +40,7 @@ class FiniteLearner:
     group_names: tuple[str, ...] = ("reward", "critic")
 
     def __init__(self, env_id: str, shards: Sequence[Shard], config: FiniteConfig,
-                 seed: int) -> None:
+                 seed: int, dp: DPConfig | None = None) -> None:
         self.mdp = make_mdp(env_id)
         self.config = config
         self.gamma = config.gamma if config.gamma is not None else default_gamma(env_id)
@@ -53,10 +54,29 @@ class FiniteLearner:
             self.phi, self.states, self.actions, self.lengths, self.gamma)
         self.expert_features = self.expert_h.mean(axis=0)
         self.num_demos = int(self.lengths.shape[0])
+        self.dp = dp or DPConfig()
+        if self.dp.enabled:  # irl/dp.py: the expert term is released by the Gaussian mechanism
+            self.dp_generator = noise_generator()
+            self.dp_units = torch.from_numpy(
+                self.expert_h if self.dp.unit == "trajectory" else self._transition_terms())
         self.theta = np.zeros(self.phi.shape[2])
         self.q = np.zeros((self.mdp.n_states, self.mdp.n_actions))
         self.steps = 0  # local steps taken so far, the mT + k of the step-size schedule
         self.env_steps = 0  # the model is known: learning takes no environment steps
+
+    def _transition_terms(self) -> np.ndarray:
+        """Each real transition's term of h(tau): gamma^t phi(s_t, a_t), (n * H, d) (padding
+        rows zero)."""
+        n, H = self.states.shape
+        t = np.arange(H)
+        real = (t[None, :] < self.lengths[:, None]).astype(np.float64)
+        terms = self.phi[self.states, self.actions] * (self.gamma ** t * real)[:, :, None]
+        return terms.reshape(n * H, -1)
+
+    def expert_term(self) -> np.ndarray:
+        """DP's release of the expert term of eq. (10)-(11) (irl/dp.py)."""
+        idx = poisson_sample(self.dp_units.shape[0], self.dp, self.dp_generator)
+        return release(self.dp_units[idx], self.num_demos, self.dp, self.dp_generator).numpy()
 
     @property
     def policy(self) -> np.ndarray:
@@ -73,14 +93,16 @@ class FiniteLearner:
         if self.config.gradient == "exact":  # (10)
             d = soft.state_action_occupancy(
                 self.mdp.P, policy, self.mdp.eta, self.gamma, self.horizon)
-            g = soft.reward_gradient(self.phi, self.expert_features, d)
+            expert = self.expert_term() if self.dp.enabled else self.expert_features
+            g = soft.reward_gradient(self.phi, expert, d)
         else:  # (11), averaged over a batch of expert and agent trajectories
             n = self.config.trajectories
             idx = self.rng.integers(0, self.num_demos, size=n)
             s, a = self.mdp.sample_trajectories(policy, n, self.horizon, self.rng)
             agent_h = soft.discounted_feature_sums(
                 self.phi, s, a, np.full(n, self.horizon), self.gamma)
-            g = self.expert_h[idx].mean(axis=0) - agent_h.mean(axis=0)
+            expert = self.expert_term() if self.dp.enabled else self.expert_h[idx].mean(axis=0)
+            g = expert - agent_h.mean(axis=0)
         g = g - self.config.l2 * self.theta
         alpha = (self.config.step_size * (1 - self.gamma)
                  / (self.steps + 1) ** self.config.step_decay)

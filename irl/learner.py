@@ -119,7 +119,8 @@ def make_learner(env_id: str, shards: Sequence[Shard], config: LearnerConfig,
                              "finite MDP (only mlirl)")
         from fmlirl.irl.finite import FiniteLearner
 
-        return FiniteLearner(env_id, shards, config.finite, seed)  # starts at theta = 0, Q = 0
+        # starts at theta = 0, Q = 0
+        return FiniteLearner(env_id, shards, config.finite, seed, dp=config.dp)
     init_seed = seed if init_seed is None else init_seed
     if method == "mlirl":
         from fmlirl.irl.continuous import ContinuousLearner

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from fmlirl.irl.config import RunSettings
+from fmlirl.irl.dp import spent
 
 MEAN_KEYS = ("irl/reward_gap", "irl/reward_loss", "irl/grad_norm")
 """Training metrics whose mean over clients a row carries as ``<key>_mean`` (where the method
@@ -53,6 +54,21 @@ def last_evaluated(history: Sequence[Mapping[str, Any]]) -> Mapping[str, Any] | 
     return next((r for r in reversed(history) if "true_return_mean" in r), None)
 
 
+def privacy_ledger(settings: RunSettings, rounds_done: int) -> dict[str, Any]:
+    """What differential privacy has spent after ``rounds_done`` rounds (empty without DP): each
+    client's (epsilon, delta) for a unit of its demonstrations, from dp-accounting over the
+    ``rounds_done x local_steps`` reward steps a client takes at most (one selected in every
+    round; a client left out of some spends less), and the mechanism."""
+    dp = settings.dp
+    if not dp.enabled:
+        return {}
+    p = settings.privacy
+    steps = rounds_done * settings.local_steps
+    return {"privacy_epsilon": spent(dp, steps, p.dp_delta, p.dp_accountant),
+            "privacy_delta": p.dp_delta, "privacy_steps": steps,
+            "privacy_noise_multiplier": dp.noise_multiplier, "privacy_unit": dp.unit}
+
+
 def run_summary(settings: RunSettings, *, clients: int, learners: Sequence[int],
                 history: Sequence[Mapping[str, Any]], expert_returns: Sequence[float | None],
                 random_return: float | None, env_steps: int, wall_seconds: float) -> dict[str, Any]:
@@ -79,4 +95,5 @@ def run_summary(settings: RunSettings, *, clients: int, learners: Sequence[int],
         "random_return": random_return,
         "env_steps": int(env_steps),
         "wall_seconds": wall_seconds,
+        **privacy_ledger(settings, max((int(r["round"]) for r in history), default=0)),
     }

@@ -54,6 +54,9 @@ class RunState:
     """Wall seconds of the run up to this checkpoint, over all server starts."""
     global_file: str = ""
     """The safetensors file of the global groups at this checkpoint (in the run directory)."""
+    privacy: dict[str, Any] = field(default_factory=dict)
+    """Differential privacy's ledger at this checkpoint (irl.records.privacy_ledger; empty
+    without DP): a resumed run goes on from it."""
 
 
 def remove_stale_temps(run_dir: Path) -> None:

@@ -55,6 +55,7 @@ from fmlirl.common.wire import (
 )
 from fmlirl.irl.config import LearnerConfig
 from fmlirl.irl.learner import make_learner, space_spec
+from fmlirl.irl.records import privacy_ledger
 from fmlirl.proto.v1 import federation_pb2 as pb
 from fmlirl.server.checkpoint import ClientEntry, RunState, load_checkpoint, save_checkpoint
 from fmlirl.server.report import finalize_row, round_row, summary_of
@@ -217,6 +218,8 @@ class Coordinator:
         if expert_return is not None and not math.isfinite(expert_return):
             raise RefusedError(Code.INVALID_ARGUMENT, f"expert_return is {expert_return}; it must be "
                                "finite")
+        if expert_return is not None and self.settings.dp.enabled:
+            expert_return = None  # a statistic of the demonstrations: not kept in a private run
         sp = self.space
         if env_id != sp.env_id or space != (sp.kind, sp.obs_dim, sp.act_dim):
             got = (show(space[0]), space[1], space[2])
@@ -236,6 +239,8 @@ class Coordinator:
             elif requested_index is not None and requested_index != entry.index:
                 raise RefusedError(Code.FAILED_PRECONDITION, f"client {client_id!r} has index "
                               f"{entry.index} in this run, not {requested_index}")
+            if entry.expert_return is None and expert_return is not None:
+                entry.expert_return = expert_return  # sent on a second join (client/session.py)
             if entry.shard_size != shard_size:
                 raise RefusedError(Code.FAILED_PRECONDITION, f"client {client_id!r} joined with "
                               f"{entry.shard_size} demonstrations, now {shard_size}")
@@ -431,6 +436,9 @@ class Coordinator:
                             wire=(rnd.wire_in, rnd.wire_out, rnd.fetches, self.raw_bytes))
             if sec is not None:
                 row["secagg"] = sec.summary()
+            ledger = privacy_ledger(self.settings, rnd.number)
+            row.update(ledger)
+            self.state.privacy = ledger
             if self.state.pending is not None:
                 self._finalize_pending()
             self.state.pending = row

@@ -8,8 +8,6 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from enum import StrEnum
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -32,24 +30,13 @@ from fmlirl.common.wire import (
     show,
 )
 from fmlirl.proto.v1 import federation_pb2 as pb
-
-if TYPE_CHECKING:
-    from fmlirl.server.secround import SecureRound
+from fmlirl.server.refusals import Code, RefusedError
+from fmlirl.server.secround import SecureRound
 
 MAX_METRICS = 128
 """Metrics one update or heartbeat may carry."""
 MAX_METRIC_KEY = 128
 """Characters of one metric's name."""
-
-
-class Code(StrEnum):
-    """Why a request was refused; the names of the gRPC status codes used."""
-
-    INVALID_ARGUMENT = "INVALID_ARGUMENT"
-    FAILED_PRECONDITION = "FAILED_PRECONDITION"
-    NOT_FOUND = "NOT_FOUND"
-    RESOURCE_EXHAUSTED = "RESOURCE_EXHAUSTED"
-    """The server is at a bound (uploads buffered at once); the caller retries later."""
 
 
 def check_metrics(metrics: Mapping[str, float]) -> None:
@@ -63,14 +50,6 @@ def check_metrics(metrics: Mapping[str, float]) -> None:
                                f"(1..{MAX_METRIC_KEY})")
         if not math.isfinite(v):
             raise RefusedError(Code.INVALID_ARGUMENT, f"metric {show(k)} is {v}")
-
-
-class RefusedError(Exception):
-    """A request the coordinator will not carry out; nothing was changed."""
-
-    def __init__(self, code: Code, message: str) -> None:
-        super().__init__(message)
-        self.code = code
 
 
 @dataclass(frozen=True)

@@ -36,7 +36,7 @@ from fmlirl.common.secagg import (
     threshold_of,
 )
 from fmlirl.proto.v1 import federation_pb2 as pb
-from fmlirl.server.rounds import Code, RefusedError
+from fmlirl.server.refusals import Code, RefusedError
 
 log = get_logger("fmlirl.server")
 MIN_SURVIVORS = 2
