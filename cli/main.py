@@ -8,6 +8,7 @@
     fml demo [--env Pendulum-v1]
     fml credentials init|revoke|show --out DIR
     fml bench sac-speed | finite | pendulum | poison | paper | theorem1 | load | compression
+              | privacy
 """
 
 from __future__ import annotations
@@ -161,6 +162,10 @@ def _bench(args: argparse.Namespace) -> int:
         from fmlirl.bench.poison import main as poison_main
 
         return poison_main(args.rest)
+    if args.what == "privacy":
+        from fmlirl.bench.privacy import main as privacy_main
+
+        return privacy_main(args.rest)
     if args.what == "compression":
         from fmlirl.bench.compression import main as compression_main
 
@@ -233,7 +238,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="benchmarks")
     b.add_argument("what", choices=["sac-speed", "finite", "pendulum", "poison", "paper",
-                                         "theorem1", "load", "compression"])
+                                         "theorem1", "load", "compression",
+                                         "privacy"])
     b.add_argument("rest", nargs=argparse.REMAINDER)
     b.set_defaults(func=_bench)
     return parser

@@ -109,7 +109,7 @@ def continuous_expert_shards(env_id: str, out_dir: Path, steps: int = 30_000,
         sac.load_actor(checkpoints[step])
         save_tensors(ckpt_dir / f"{i}_{name}_step{step}.safetensors", checkpoints[step],
                      {"env_id": env_id, "step": str(step), "eval_return": f"{score:.3f}"})
-        obs, act, rew, term, lengths = _rollouts(env, sac, trajectories, max_len,
+        obs, act, rew, term, lengths = rollouts(env, sac, trajectories, max_len,
                                                  seed=seed * 100 + 10 * i)
         meta: dict[str, Any] = {
             "env_id": env_id, "expertise": name, "level": i, "target_fraction": frac,
@@ -269,7 +269,7 @@ def paper_expert_shards(env_id: str, out_dir: Path, levels: int = 5, trajectorie
         for k, (frac, (step, score)) in enumerate(zip(fractions, chosen, strict=True), start=1):
             stem = f"level{k}_{frac:.2f}"
             sac.load_actor(run.checkpoints[step])
-            obs, act, rew, term, lengths = _rollouts(
+            obs, act, rew, term, lengths = rollouts(
                 env, sac, trajectories, max_len, seed=100_000 + 10_000 * seed)
             pool = rew.sum(axis=1).astype(np.float64)
             fresh = np.asarray(evaluate(env_id, sac, 20, seed + PAPER_FRESH_SEED), np.float64)
@@ -352,8 +352,10 @@ def experts_table(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _rollouts(env: Any, sac: Any, n: int, max_len: int, seed: int
-              ) -> tuple[np.ndarray, ...]:
+def rollouts(env: Any, sac: Any, n: int, max_len: int, seed: int
+             ) -> tuple[np.ndarray, ...]:
+    """``n`` episodes of ``sac``'s deterministic (mean) action from the reset seeds ``seed``,
+    ``seed + 1``, ...: (obs, env actions, rewards, terminals, lengths), padded to ``max_len``."""
     obs_dim, act_dim = sac.obs_dim, sac.act_dim
     obs = np.zeros((n, max_len, obs_dim), np.float32)
     act = np.zeros((n, max_len, act_dim), np.float32)
