@@ -244,22 +244,24 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def write_section(path: Path, lines: Sequence[str]) -> None:
-    """Replace the text between :data:`BEGIN` and :data:`END` of ``path`` with ``lines``
-    (append the block when the markers are absent; create the file when it is)."""
-    block = "\n".join([BEGIN, *lines, END])
+def write_section(path: Path, lines: Sequence[str], begin: str = BEGIN, end: str = END) -> None:
+    """Replace the text between the markers ``begin`` and ``end`` (this benchmark's by default)
+    of ``path`` with ``lines`` (append the block when the markers are absent; create the file
+    when it is)."""
+    block = "\n".join([begin, *lines, end])
     text = path.read_text() if path.is_file() else ""
-    if BEGIN in text and END in text:
-        before, rest = text.split(BEGIN, 1)
-        after = rest.split(END, 1)[1]
+    if begin in text and end in text:
+        before, rest = text.split(begin, 1)
+        after = rest.split(end, 1)[1]
         text = before + block + after
     else:
         text = (text.rstrip("\n") + "\n\n" if text else "") + block + "\n"
     path.write_text(text)
 
 
-def section(path: Path) -> str:
-    """The block :func:`write_section` wrote into ``path`` (markers excluded)."""
+def section(path: Path, begin: str = BEGIN, end: str = END) -> str:
+    """The block :func:`write_section` wrote into ``path`` between ``begin`` and ``end``
+    (markers excluded)."""
     text = path.read_text()
-    return text.split(BEGIN, 1)[1].split(END, 1)[0].strip("\n")
+    return text.split(begin, 1)[1].split(end, 1)[0].strip("\n")
 

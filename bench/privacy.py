@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from fmlirl.bench.compression import section, write_section
+from fmlirl.bench.compression import write_section
 from fmlirl.bench.provenance import code_state, short_commit
 from fmlirl.irl.mdp import GRIDWORLD_ID
 
@@ -51,6 +51,8 @@ DELTA = 1e-5
 EPSILONS = (1.0, 3.0, 10.0, math.inf)
 SEEDS = (0, 1, 2)
 CLIENTS = (3, 10, 30, 100)
+SPARSE = 10
+"""SecAgg+'s neighbour count in the cost rows beside the full graph (N > SPARSE + 1)."""
 TASKS: dict[str, dict[str, Any]] = {
     # The clip is each task's a-priori bound on a unit's term where one exists (the gridworld's
     # features: ||h(tau)|| <= 1 / (1 - gamma) = 10), else its typical size at the start (never
@@ -401,27 +403,29 @@ def cost_table(docs: Path) -> list[str]:
     if not p.is_file():
         return []
     doc = json.loads(p.read_text())
-    by = {(r["clients"], r["secure"]): r for r in doc["rows"]}
+    by = {(r["clients"], r["secure"], r.get("neighbours", 0)): r for r in doc["rows"]}
     lines = [f"Secure aggregation's cost, measured by `{doc['command']}` at commit "
              f"`{doc['commit']}`: one round, N lightweight clients in one process over loopback "
              f"gRPC (plaintext), each an update of {doc['rows'][0]['params']:,} float32 "
-             "parameters (the Pendulum cpu preset's reward, critic and actor), every client a "
-             "neighbour of every other (SecAgg). Bytes: every call of the round, both directions, "
-             "serialized. CPU: per-thread CPU seconds in the protocol and the aggregation (the "
-             "server's summed over its threads; a client's the median), not counting gRPC's own "
-             "threads.", "",
-             "| N | bytes per client, plain | secure | x | round wall s, plain | secure | "
-             "server CPU s, plain | secure | client CPU s, plain | secure |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "parameters (the Pendulum cpu preset's reward, critic and actor); SecAgg (every "
+             f"client a neighbour of every other) and SecAgg+ with k = {SPARSE} neighbours. "
+             "Bytes: every call of the round, both directions, serialized. CPU: per-thread CPU "
+             "seconds in the protocol and the aggregation (the server's summed over its threads; "
+             "a client's the median), not counting gRPC's own threads. Round: from its opening to "
+             "its close, all N clients and the server sharing this process (and 2 cores).", "",
+             "| N | aggregation | bytes per client | x plain | round wall s | server CPU s | "
+             "client CPU s |", "|---|---|---|---|---|---|---|"]
     for n in sorted({k[0] for k in by}):
-        a, b = by.get((n, False)), by.get((n, True))
-        if a is None or b is None:
-            continue
-        lines.append(f"| {n} | {a['bytes_per_client']:,.0f} | {b['bytes_per_client']:,.0f} | "
-                     f"{b['bytes_per_client'] / a['bytes_per_client']:.2f} | "
-                     f"{a['round_seconds']:.2f} | {b['round_seconds']:.2f} | "
-                     f"{a['server_cpu_s']:.3f} | {b['server_cpu_s']:.3f} | "
-                     f"{a['client_cpu_s']:.4f} | {b['client_cpu_s']:.4f} |")
+        plain = by.get((n, False, 0))
+        for key, name in (((n, False, 0), "plain"), ((n, True, 0), "SecAgg"),
+                          ((n, True, SPARSE), f"SecAgg+ k={SPARSE}")):
+            r = by.get(key)
+            if r is None:
+                continue
+            x = r["bytes_per_client"] / plain["bytes_per_client"] if plain else math.nan
+            lines.append(f"| {n} | {name} | {r['bytes_per_client']:,.0f} | {x:.2f} | "
+                         f"{r['round_seconds']:.2f} | {r['server_cpu_s']:.3f} | "
+                         f"{r['client_cpu_s']:.4f} |")
     return lines
 
 
@@ -448,9 +452,11 @@ def dropout_table(docs: Path) -> list[str]:
 
 # ---------------------------------------------------------------------------------------------
 
-def report(docs: Path, command: str) -> list[str]:
+def report(docs: Path, command: str, plot: bool = True) -> list[str]:
+    """The section of every result under ``docs``; with ``plot``, writes the utility plot."""
     lines, points = utility_table(docs)
-    plot_utility(points, docs / "privacy-utility.png")
+    if plot:
+        plot_utility(points, docs / "privacy-utility.png")
     cells = sorted((docs / "results" / "privacy" / "cells").glob("*.json"))
     commits = sorted({(lambda c: c["commit"][:7] + ("+dirty" if c["dirty"] else ""))(
         json.loads(p.read_text())) for p in cells})
@@ -504,25 +510,27 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"[{k}/{len(todo)}] {task} eps {_eps_name(eps)} seed {seed}: normalised "
                       f"{normalised(cell):.3f} (sigma {cell['noise_multiplier']:.3g}, spent "
                       f"{cell['privacy_epsilon']}), {cell['wall_seconds']:.0f} s", flush=True)
-        for part, runs in (("cost", [(n, sec, None) for n in args.clients for sec in (False, True)]),
-                           ("dropout", [(10, True, {i: "share" for i in (3, 5, 8)}),
-                                        (10, True, {i: "push" for i in (3, 5, 8)})])):
+        cost_runs = [(n, sec, None, 0) for n in args.clients for sec in (False, True)]
+        cost_runs += [(n, True, None, SPARSE) for n in args.clients if n > SPARSE + 1]
+        for part, runs in (("cost", cost_runs),
+                           ("dropout", [(10, True, {i: "share" for i in (3, 5, 8)}, 6),
+                                        (10, True, {i: "push" for i in (3, 5, 8)}, 6)])):
             if part not in args.part:
                 continue
             rows = []
-            for n, sec, drops in runs:
+            for n, sec, drops, k in runs:
                 with tempfile.TemporaryDirectory() as tmp:
-                    r = cost_round(n, sec, Path(tmp) / "run", drops,
-                                   neighbours=6 if part == "dropout" else 0)
+                    r = cost_round(n, sec, Path(tmp) / "run", drops, neighbours=k)
                 rows.append(r)
-                print(f"{part}: N={n} secure={sec} drops={drops}: {r['bytes_per_client']:,.0f} "
+                print(f"{part}: N={n} secure={sec} k={k} drops={drops}: "
+                      f"{r['bytes_per_client']:,.0f} "
                       f"bytes/client, round {r['round_seconds']} s, server CPU "
                       f"{r['server_cpu_s']:.3f} s, client CPU {r['client_cpu_s']:.4f} s, "
                       f"error {r['max_abs_error']:.3g}", flush=True)
             _write(cost_path(docs, part), {"command": command, "commit": short_commit(),
                                            "dirty": code_state()["dirty"], "rows": rows})
     lines = report(docs, command)
-    write_section(docs / "privacy.md", lines)
+    write_section(docs / "privacy.md", lines, BEGIN, END)
     print("\n".join(lines))
     errs = [r["max_abs_error"] for r in json.loads(cost_path(docs, "dropout").read_text())["rows"]] \
         if cost_path(docs, "dropout").is_file() else []
@@ -531,4 +539,3 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-__all__ = ["main", "section"]

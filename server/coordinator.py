@@ -612,7 +612,9 @@ class Coordinator:
             return {
                 "run": {"env": s.env, "rounds": s.rounds, "local_steps": s.local_steps,
                         "aggregate": s.aggregate.value, "min_clients": s.min_clients,
-                        "groups": list(self.names), "compression": s.compression.model_dump()},
+                        "groups": list(self.names), "compression": s.compression.model_dump(),
+                        "secure_aggregation": s.privacy.secure_aggregation,
+                        "privacy": self.state.privacy},
                 "round": None if rnd is None else {
                     "number": rnd.number, "selected": list(rnd.selected),
                     "arrived": sorted(rnd.arrived), "open_s": round(now - rnd.opened, 3),

@@ -103,6 +103,11 @@ class FederationCollector(Collector):
                                     value=evaluated[-1]["true_return_mean"])
             yield GaugeMetricFamily("fmlirl_true_return_round", "the round of that evaluation",
                                     value=evaluated[-1]["round"])
+        spent = v["run"].get("privacy") or {}
+        if "privacy_epsilon" in spent:
+            yield GaugeMetricFamily("fmlirl_privacy_epsilon", "differential privacy: epsilon "
+                                    "spent per client so far (at privacy_delta)",
+                                    value=spent["privacy_epsilon"])
 
 
 # ---------------------------------------------------------------------------------------------

@@ -58,6 +58,12 @@ def test_the_ledger_is_in_every_row_the_checkpoint_and_the_summary(tmp_path: Pat
     assert summary["privacy_steps"] == 3 and summary["expert_return_per_client"] == [None, None]
     final = read_state(settings.run_dir)
     assert final is not None and final.privacy["privacy_epsilon"] == eps[-1]
+    # The operators' view shows it.
+    from fmlirl.server.ops import FederationCollector
+
+    gauges = {m.name: m.samples[0].value for m in FederationCollector(c2.ops_view, dict).collect()
+              if m.samples}
+    assert gauges["fmlirl_privacy_epsilon"] == eps[-1]
 
 
 @pytest.mark.parametrize("private", [True, False])

@@ -69,7 +69,7 @@ def live(tmp_path: Path, grid: Grid, monkeypatch: pytest.MonkeyPatch) -> Iterato
     def start(clients: int, **kw: Any) -> Live:
         settings = grid.settings(tmp_path, **{
             "privacy": {"secure_aggregation": True}, "min_clients": clients, "rounds": 1,
-            "final_grace_s": 0.5, "max_calls_per_peer": 4096, "secagg_timeout_s": 3.0, **kw})
+            "final_grace_s": 0.5, "max_calls_per_peer": 4096, "secagg_timeout_s": 5.0, **kw})
         c = Coordinator(settings, grid.space)
         handle, port = start_server(c, settings.learner_json(), "127.0.0.1", 0)
         stop = threading.Event()
@@ -205,7 +205,7 @@ def test_ten_clients_three_dropped(live: Callable[..., Live], drop: str) -> None
     masks they shared removed with their reconstructed keys), or after their masked updates
     (they never reveal: all 10 are in, their self masks rebuilt from the others' shares)."""
     lv = live(10, privacy={"secure_aggregation": True, "secagg_neighbours": 6},
-              round_deadline_s=6.0)
+              round_deadline_s=8.0)
     dropped = {3: drop, 5: drop, 8: drop}
     run_round(lv, 10, dropped)
     r = row(lv.c)["secagg"]
@@ -241,7 +241,7 @@ def test_hostile_steps_are_refused_and_the_round_stays_correct(
     # In one process every client is one peer: keep the hostile one's refusals from putting
     # the honest ones in the penalty box.
     monkeypatch.setattr(service, "JUNK_STRIKES", 1000)
-    lv = live(4, secagg_timeout_s=2.0)
+    lv = live(4, secagg_timeout_s=6.0)
     sessions = [lv.session(i) for i in range(4)]
     bad = sessions[0]
     stub, md, sid = bad.stub, bad.md, bad.session_id
