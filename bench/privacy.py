@@ -61,7 +61,12 @@ TASKS: dict[str, dict[str, Any]] = {
     "gridworld": {"env": GRIDWORLD_ID, "dp": {"clip": 10.0, "sample_rate": 0.2}},
     "frozenlake": {"env": "FrozenLake8x8-v1", "dp": {"clip": 50.0, "sample_rate": 0.2}},
     "pendulum": {"env": "Pendulum-v1", "dp": {"clip": 300.0, "sample_rate": 0.2}},
+    # The weaker unit: one transition (its gradient's median norm at the start is 1.6).
+    "pendulum-transition": {"env": "Pendulum-v1",
+                            "dp": {"clip": 2.0, "sample_rate": 0.2, "unit": "transition"}},
 }
+SHARDS_OF = {"pendulum-transition": "pendulum"}
+"""Tasks that learn from another task's shards."""
 TRAJECTORIES = {"gridworld": 200, "frozenlake": 200, "pendulum": 100}
 """Demonstrations per client in the utility cells (the bundled shards have 3 to 5)."""
 
@@ -74,12 +79,14 @@ def _eps_name(eps: float) -> str:
 # Utility against privacy.
 
 def utility_shards(task: str, cache: Path) -> list[Path]:
-    """The 3 clients' shards of ``task`` (best level first), made once into ``cache``: the
+    """The 3 clients' shards of ``task`` (best level first; :data:`SHARDS_OF`), made once into
+    ``cache``: the
     bundled levels' experts (the finite soft-optimal policies; Pendulum's SAC checkpoints) with
     :data:`TRAJECTORIES` trajectories each, from fixed seeds."""
     from fmlirl.common.shards import Shard, save_shard
     from fmlirl.irl.experts import finite_expert_shards
 
+    task = SHARDS_OF.get(task, task)
     env = TASKS[task]["env"]
     out = cache / task
     paths = sorted(out.glob("*.npz"))
@@ -466,7 +473,8 @@ def report(docs: Path, command: str, plot: bool = True) -> list[str]:
                 f"commit(s) {', '.join(f'`{c}`' for c in commits)}. 3 clients (expert, medium, "
                 f"novice; {', '.join(f'{t} {n}' for t, n in TRAJECTORIES.items())} "
                 "trajectories each), dual aggregation, each task's `cpu` preset, DP-SGD on the "
-                "expert term per trajectory (clip and sample rate per task: "
+                "expert term per trajectory, or per transition for pendulum-transition (clip "
+                "and sample rate per task: "
                 + ", ".join(f"{t} C = {v['dp']['clip']:g}, q = {v['dp']['sample_rate']:g}"
                             for t, v in TASKS.items())
                 + "), the noise multiplier calibrated by RDP to the run's rounds x local steps.",
