@@ -45,6 +45,13 @@ SHARE_BYTES = 66
 """A Shamir share on the wire: an element of GF(2^521 - 1), big-endian."""
 
 
+def _same(me: int, what: str, same: bool) -> None:
+    """A step sent again must be the same message (a retry); another is refused."""
+    if not same:
+        raise RefusedError(Code.FAILED_PRECONDITION, f"client {me - 1} sent other {what} for "
+                           "this round already")
+
+
 class Phase(IntEnum):
     ADVERTISE = 1
     SHARE = 2
@@ -183,9 +190,7 @@ class SecureRound:
             raise RefusedError(Code.INVALID_ARGUMENT, "public keys must have 32 bytes")
         have = s.adverts.get(me)
         if have is not None:
-            if (have.c_public, have.s_public) != (keys.c_public, keys.s_public):
-                raise RefusedError(Code.FAILED_PRECONDITION, f"client {me - 1} advertised other "
-                                   "keys for this round already")
+            _same(me, "keys", (have.c_public, have.s_public) == (keys.c_public, keys.s_public))
         elif self.phase is Phase.ADVERTISE:
             s.add_advert(Advert(me, bytes(keys.c_public), bytes(keys.s_public)))
         else:
@@ -211,9 +216,7 @@ class SecureRound:
                                f"{2 * SHARE_BYTES + 16} bytes, a tag 32")
         have = s.shares.get(me)
         if have is not None:
-            if (have.ciphertexts, have.tags) != (cts, tags):
-                raise RefusedError(Code.FAILED_PRECONDITION, f"client {me - 1} sent other shares "
-                                   "for this round already")
+            _same(me, "shares", (have.ciphertexts, have.tags) == (cts, tags))
         elif self.phase is Phase.SHARE:
             try:
                 s.add_shares(Shares(me, cts, tags))
@@ -268,9 +271,7 @@ class SecureRound:
         rev = Reveal(me, values(list(r.b_shares)), values(list(r.s_shares)))
         have = s.reveals.get(me)
         if have is not None:
-            if (have.b_shares, have.s_shares) != (rev.b_shares, rev.s_shares):
-                raise RefusedError(Code.FAILED_PRECONDITION, f"client {me - 1} revealed other "
-                                   "shares for this round already")
+            _same(me, "revealed shares", (have.b_shares, have.s_shares) == (rev.b_shares, rev.s_shares))
         elif self.phase is Phase.REVEAL:
             try:
                 s.add_reveal(rev)

@@ -108,9 +108,13 @@ def play(live: Live, i: int, session: Session, drop: str = "", out: dict[str, bo
         out["reveal"] = step.reveal()
 
 
-def run_round(live: Live, n: int, drops: dict[int, str] | None = None) -> list[Session]:
+def run_round(live: Live, n: int, drops: dict[int, str] | None = None,
+              extra: Callable[[int], dict[str, Any]] | None = None) -> list[Session]:
+    """Round 1 with ``n`` clients playing it (``extra(i)``: more arguments of client i's
+    :func:`play`), until the server has closed it."""
     sessions = [live.session(i) for i in range(n)]
-    threads = [threading.Thread(target=play, args=(live, i, s, (drops or {}).get(i, "")))
+    threads = [threading.Thread(target=play, args=(live, i, s, (drops or {}).get(i, "")),
+                                kwargs=extra(i) if extra else {})
                for i, s in enumerate(sessions)]
     for t in threads:
         t.start()
@@ -341,7 +345,6 @@ def test_a_share_forged_for_one_holder_drops_that_holder_not_the_round(
     from fmlirl.common.secagg import Shares
 
     lv = live(4, round_deadline_s=4.0)
-    sessions = [lv.session(i) for i in range(4)]
 
     def forge(step: SecureStep) -> None:
         honest = step.sa.make_shares
@@ -355,15 +358,7 @@ def test_a_share_forged_for_one_holder_drops_that_holder_not_the_round(
         step.sa.make_shares = make_shares  # type: ignore[method-assign]
 
     outs: list[dict[str, bool]] = [{} for _ in range(4)]
-    threads = [threading.Thread(target=play, args=(lv, i, s), kwargs={
-        "out": outs[i], "tamper": forge if i == 0 else None}) for i, s in enumerate(sessions)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(60)
-    end = time.monotonic() + 30
-    while lv.c.state.round_done < 1 and time.monotonic() < end:
-        time.sleep(0.05)
+    run_round(lv, 4, extra=lambda i: {"out": outs[i], "tamper": forge if i == 0 else None})
     assert outs[1] == {"share": True, "push": False}
     r = row(lv.c)["secagg"]
     assert r["survivors"] == [0, 2, 3] and "abandoned" not in r
