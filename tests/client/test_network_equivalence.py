@@ -233,28 +233,34 @@ def test_compressed_updates_network_equals_simulate(tmp_path: Path, cluster: Clu
             load_tensors(out / "reward.safetensors")) | {"#int8-scales"}
 
 
+@pytest.mark.parametrize("rounds", [1, 2])
 def test_secure_aggregation_network_equals_simulate(tmp_path: Path, cluster: Cluster,
                                                     read_rows: Rows,
-                                                    bundled: Callable[[str], list[Path]]) -> None:
+                                                    bundled: Callable[[str], list[Path]],
+                                                    rounds: int) -> None:
     """``--privacy.secure-aggregation``: fml-server and 3 fml-client processes (mutual TLS) mask
     every group (reward, critic, actor) and the server decodes only their sum; the final reward
-    is simulate's under secure aggregation to 1e-6. Against the plain run: each round's
-    aggregate is the plain mean to the fixed-point resolution (2^-24 a coordinate;
-    tests/server/test_secure_aggregation.py), and the next round's SAC steps from the rounded
-    model amplify it (measured: 3.0e-6 after 2 rounds of 1 local step).
+    is simulate's under secure aggregation to 1e-6. Against the plain run: after one round the
+    aggregate is the plain mean to the fixed-point resolution (2^-24 a coordinate, plus the
+    float32 rounding of the result); a second round's SAC steps from the rounded model amplify
+    that (measured: 3.0e-6 after 2 rounds of 1 local step).
     """
     shards = bundled(PENDULUM)
-    run_dir = cluster.run(PENDULUM, shards, ["--rounds", "2", "--local-steps", "1", *TINY_SAC,
-                                             "--privacy.secure-aggregation"], timeout_s=90)
+    run_dir = cluster.run(PENDULUM, shards, ["--rounds", str(rounds), "--local-steps", "1",
+                                             *TINY_SAC, "--privacy.secure-aggregation"],
+                          timeout_s=90)
     secure = {**TINY_LEARNER, "privacy": {"secure_aggregation": True}}
-    sim, out = simulated(tmp_path, shards, PENDULUM, 2, 1, secure)
+    sim, out = simulated(tmp_path, shards, PENDULUM, rounds, 1, secure)
     net = load_tensors(run_dir / "reward.safetensors")
     assert max_diff(net, load_tensors(out / "reward.safetensors")) <= 1e-6
-    _, plain = simulated(tmp_path / "plain", shards, PENDULUM, 2, 1, TINY_LEARNER)
-    assert 0 < max_diff(net, load_tensors(plain / "reward.safetensors")) <= 1e-5
+    _, plain = simulated(tmp_path / "plain", shards, PENDULUM, rounds, 1, TINY_LEARNER)
+    assert 0 < max_diff(net, load_tensors(plain / "reward.safetensors")) <= (
+        2 ** -23 if rounds == 1 else 1e-5)
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["true_return_per_client"] == pytest.approx(sim["true_return_per_client"], abs=1e-4)
-    for row in read_rows(run_dir):
+    rows = read_rows(run_dir)
+    assert len(rows) == rounds
+    for row in rows:
         assert row["secagg"]["survivors"] == [0, 1, 2] and row["updates"] == 3
         assert {g: set(ts) for g, ts in row["received"]["groups"].items()} == {
             g: {"#masked"} for g in ("reward", "critic", "actor")}
