@@ -216,7 +216,7 @@ def plot_utility(points: dict[str, list[tuple[float, float, float]]], path: Path
                     color=f"C{i}", label=task)
     ax.set_xticks(ticks, [_eps_name(e) for e in EPSILONS])
     ax.axhline(0.0, color="gray", lw=0.6, ls=":")
-    ax.set_xlabel("epsilon per trajectory of a client's demonstrations (delta 1e-5)")
+    ax.set_xlabel("epsilon per trajectory (per transition: pendulum-transition), delta 1e-5")
     ax.set_ylabel("final normalised return (mean ± std, 3 seeds)")
     ax.set_title("F-ML-IRL under DP-SGD of the expert term, 3 clients")
     ax.legend(fontsize=8)
