@@ -23,6 +23,7 @@ from typing import TypeVar
 import grpc
 import numpy as np
 import torch
+from pydantic import BaseModel
 
 from fmlirl.client.security import ClientSecurity
 from fmlirl.common.aggregation import Groups
@@ -31,11 +32,13 @@ from fmlirl.common.grpc_options import client_channel_options
 from fmlirl.common.logs import get_logger
 from fmlirl.common.secagg import (
     MASKED,
+    SHARE_BYTES,
     Advert,
     PrivacyConfig,
     SecAggClient,
     SecAggError,
     encode_update,
+    split,
 )
 from fmlirl.common.shards import Shard, SpaceSpec
 from fmlirl.common.wire import (
@@ -53,6 +56,7 @@ from fmlirl.proto.v1 import federation_pb2 as pb
 from fmlirl.proto.v1 import federation_pb2_grpc as pb_grpc
 
 T = TypeVar("T")
+M = TypeVar("M", bound=BaseModel)
 RETRY = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED,
          grpc.StatusCode.RESOURCE_EXHAUSTED, grpc.StatusCode.ABORTED, grpc.StatusCode.CANCELLED)
 """Retried with backoff: the server is away, busy, or ended the call (CANCELLED: a server that
@@ -82,6 +86,16 @@ def _private(reply: pb.JoinReply) -> bool:
         return LearnerConfig.model_validate_json(reply.learner_config_json).dp.enabled
     except ValueError:
         return True
+
+
+def _run_setting(model: type[M], text: str, what: str) -> M:
+    """A setting the join reply carries as JSON (empty: its defaults); :class:`ClientError` for
+    one this client does not know."""
+    try:
+        return model.model_validate_json(text) if text else model()
+    except ValueError as e:  # pydantic's ValidationError is a ValueError
+        raise ClientError(f"the server's {what} setting is not one this client knows "
+                          f"({text[:200]!r}): {e}") from None
 
 
 class RejoinError(Exception):
@@ -173,18 +187,8 @@ class Session:
             req.requested_index = reply.client_index
             reply = self.call(lambda: self.stub.Join(req, timeout=self.rpc_timeout_s,
                                                      metadata=self.md))
-        try:
-            self.compression = (CompressionConfig.model_validate_json(reply.compression_json)
-                                if reply.compression_json else CompressionConfig())
-        except ValueError as e:  # pydantic's ValidationError is a ValueError
-            raise ClientError(f"the server's compression setting is not one this client knows "
-                              f"({reply.compression_json[:200]!r}): {e}") from None
-        try:
-            self.privacy = (PrivacyConfig.model_validate_json(reply.privacy_json)
-                            if reply.privacy_json else PrivacyConfig())
-        except ValueError as e:
-            raise ClientError(f"the server's privacy setting is not one this client knows "
-                              f"({reply.privacy_json[:200]!r}): {e}") from None
+        self.compression = _run_setting(CompressionConfig, reply.compression_json, "compression")
+        self.privacy = _run_setting(PrivacyConfig, reply.privacy_json, "privacy")
         self.clip_norm = reply.clip_norm
         self.session_id = reply.session_id
         self.requested_index = reply.client_index  # a rejoin keeps the same seed slot
@@ -448,14 +452,10 @@ class SecureStep:
             raise ClientError(f"round {self.round}: the update cannot be securely aggregated: "
                               f"{e}") from None
         vec = self.sa.masked_input(np.concatenate([coded[g] for g in names]), self.ciphertexts)
-        wire: Groups = {}
-        offset = 0
-        for g in names:
-            n = coded[g].size
-            wire[g] = {MASKED: torch.from_numpy(vec[offset:offset + n].view(np.int64).copy()),
-                       **{k: t for k, t in groups[g].items() if not t.is_floating_point()}}
-            offset += n
-        return wire
+        parts = split(vec, {g: coded[g].size for g in names})
+        return {g: {MASKED: torch.from_numpy(parts[g].view(np.int64).copy()),
+                    **{k: t for k, t in groups[g].items() if not t.is_floating_point()}}
+                for g in names}
 
     def push(self, groups: Groups, names: list[str], reference: Groups | None,
              metrics: dict[str, float]) -> bool:
@@ -478,7 +478,7 @@ class SecureStep:
             return self._lost("reveal", str(e))
 
         def values(shares: dict[int, int]) -> list[pb.SecAggShareValue]:
-            return [pb.SecAggShareValue(owner=o, value=v.to_bytes(66, "big"))
+            return [pb.SecAggShareValue(owner=o, value=v.to_bytes(SHARE_BYTES, "big"))
                     for o, v in sorted(shares.items())]
 
         done = self.session.secagg(pb.SecAggRequest(

@@ -42,6 +42,8 @@ WORD_BITS = 64
 PRIME = (1 << 521) - 1
 """The Mersenne prime of the Shamir field: a 256-bit secret is one element."""
 SEED_BYTES = 32
+SHARE_BYTES = 66
+"""A Shamir share as bytes (big-endian): an element of GF(2^521 - 1)."""
 
 
 class SecAggError(ValueError):
@@ -205,7 +207,7 @@ def share_digest(context: bytes, owner: int, holder: int, kind: str, value: int)
     round's context: a share replayed from another round or for another party does not verify
     (:func:`check_share`). The owner publishes the tags of the shares it hands out."""
     msg = b"|".join([context, owner.to_bytes(4, "big"), holder.to_bytes(4, "big"),
-                     kind.encode(), value.to_bytes(66, "big")])
+                     kind.encode(), value.to_bytes(SHARE_BYTES, "big")])
     return hashlib.sha256(msg).digest()
 
 
@@ -353,7 +355,7 @@ class SecAggClient:
                 self.received[self.index] = (bs[j], ss[j])
                 continue
             key = _share_key(self.c, adverts[j].c_public, self.context, self.index, j)
-            plain = bs[j].to_bytes(66, "big") + ss[j].to_bytes(66, "big")
+            plain = bs[j].to_bytes(SHARE_BYTES, "big") + ss[j].to_bytes(SHARE_BYTES, "big")
             cts[j] = ChaCha20Poly1305(key).encrypt(b"\0" * 12, plain,
                                                    _aad(self.context, self.index, j))
         return Shares(self.index, cts, tags)
@@ -373,7 +375,8 @@ class SecAggClient:
             except InvalidTag:
                 raise SecAggError(f"the shares of client {i} do not decrypt (forged, replayed or "
                                   "for another round)") from None
-            self.received[i] = (int.from_bytes(plain[:66], "big"), int.from_bytes(plain[66:], "big"))
+            self.received[i] = (int.from_bytes(plain[:SHARE_BYTES], "big"),
+                                int.from_bytes(plain[SHARE_BYTES:], "big"))
         self.masked_with = sorted(ciphertexts)
         seeds = {i: pair_seed(self.s, self.adverts[i].s_public, self.context, self.index, i)
                  for i in self.masked_with}
@@ -592,6 +595,17 @@ and masked, as int64 words (the integer tensors travel beside it in the clear)."
 def template_of(groups: Mapping[str, Mapping[str, torch.Tensor]],
                 names: Sequence[str]) -> dict[str, dict[str, tuple[torch.dtype, tuple[int, ...]]]]:
     return {g: {n: (t.dtype, tuple(t.shape)) for n, t in groups[g].items()} for g in names}
+
+
+def split(vector: np.ndarray, sizes: Mapping[str, int]) -> dict[str, np.ndarray]:
+    """``vector`` cut into consecutive pieces of ``sizes`` (in their order): the groups of one
+    client's input, or of the unmasked sum, which travel and are summed as one vector."""
+    out: dict[str, np.ndarray] = {}
+    offset = 0
+    for g, n in sizes.items():
+        out[g] = vector[offset:offset + n]
+        offset += n
+    return out
 
 
 def float_count(template: Template, group: str) -> int:

@@ -208,38 +208,32 @@ class ContinuousLearner:
             offset += v.numel()
         return out
 
-    def _private_reward_step(self, a_obs: Tensor, a_act: Tensor, a_mask: Tensor) -> dict[str, float]:
-        """:meth:`reward_step` with the expert term released under DP: the agent term's
-        gradient minus the private expert gradient. Reports nothing computed from the
-        demonstrations in the clear (no expert reward, no reward gap)."""
-        r_agent = (self.reward_net(self.reward_input(a_obs, a_act))
-                   * self.step_weights(a_mask)).sum(1).mean()
-        self.reward_opt.zero_grad(set_to_none=True)
-        r_agent.backward()
-        for p, g in zip(self.reward_net.parameters(), self.expert_gradient(), strict=True):
-            p.grad = (p.grad if p.grad is not None else torch.zeros_like(p)) - g
-        grad_norm = torch.sqrt(sum((p.grad.square().sum() for p in self.reward_net.parameters()
-                                    if p.grad is not None), torch.zeros(())))
-        self.reward_opt.step()
-        return {"irl/grad_norm": float(grad_norm), "irl/agent_length": float(a_mask.sum(1).mean())}
-
     def reward_step(self, a_obs: Tensor, a_act: Tensor, a_mask: Tensor) -> dict[str, float]:
         """The upper level on K agent trajectories (K, H, .), mask (K, H): one ML-IRL reward
-        step. A hook: GAIL and f-IRL (:mod:`fmlirl.irl.baselines`) replace it."""
-        if self.config.dp.enabled:
-            return self._private_reward_step(a_obs, a_act, a_mask)
-        r_expert = (self.reward_net(self.reward_input(self.expert_obs, self.expert_act))
-                    * self.step_weights(self.expert_mask)).sum(1).mean()
+        step. A hook: GAIL and f-IRL (:mod:`fmlirl.irl.baselines`) replace it.
+
+        Under DP the gradient is the agent term's minus the released expert gradient
+        (:meth:`expert_gradient`), and nothing computed from the demonstrations in the clear
+        is reported (no expert reward, no reward gap)."""
+        r_expert = None if self.config.dp.enabled else (
+            self.reward_net(self.reward_input(self.expert_obs, self.expert_act))
+            * self.step_weights(self.expert_mask)).sum(1).mean()
         r_agent = (self.reward_net(self.reward_input(a_obs, a_act))
                    * self.step_weights(a_mask)).sum(1).mean()
-        loss = r_agent - r_expert  # minimised: gradient ascent on the likelihood (10)-(12)
         self.reward_opt.zero_grad(set_to_none=True)
-        loss.backward()
+        metrics: dict[str, float] = {}
+        if r_expert is None:
+            r_agent.backward()
+            for p, g in zip(self.reward_net.parameters(), self.expert_gradient(), strict=True):
+                p.grad = (p.grad if p.grad is not None else torch.zeros_like(p)) - g
+        else:
+            loss = r_agent - r_expert  # minimised: gradient ascent on the likelihood (10)-(12)
+            loss.backward()
+            metrics = {"irl/reward_loss": loss.item(), "irl/reward_gap": -loss.item()}
         grad_norm = torch.sqrt(sum((p.grad.square().sum() for p in self.reward_net.parameters()
                                     if p.grad is not None), torch.zeros(())))
         self.reward_opt.step()
-        return {"irl/reward_loss": loss.item(), "irl/reward_gap": -loss.item(),
-                "irl/grad_norm": float(grad_norm),
+        return {**metrics, "irl/grad_norm": float(grad_norm),
                 "irl/agent_length": float(a_mask.sum(1).mean())}
 
     def get_groups(self, names: Sequence[str] | None = None) -> Groups:

@@ -39,6 +39,7 @@ from fmlirl.common.secagg import (
     check_weights,
     decode_mean,
     float_count,
+    split,
 )
 from fmlirl.common.shards import Shard, SpaceSpec
 from fmlirl.common.wire import (
@@ -392,8 +393,7 @@ class Coordinator:
                 if not self.secure:
                     raise RefusedError(Code.FAILED_PRECONDITION, "this run does not use secure "
                                        "aggregation")
-                kind = "stale" if round_ <= self.state.round_done else "future"
-                if kind == "stale":
+                if round_ <= self.state.round_done:
                     return pb.SecAggReply(abandoned=True, reason=f"round {round_} is over")
                 return pb.SecAggReply(ready=False, reason=NOT_OPEN)
             reply = rnd.secure.step(s.index + 1, request)
@@ -453,11 +453,7 @@ class Coordinator:
     def _unmasked_mean(self, rnd: OpenRound, sec: SecureRound, total: np.ndarray) -> Groups:
         """The groups' weighted mean from the unmasked sum of the survivors' inputs: what
         :func:`fmlirl.common.secagg.secure_mean` gives ``fml simulate`` for the same updates."""
-        totals, offset = {}, 0
-        for g in self.names:
-            n = float_count(self.template, g)
-            totals[g] = total[offset:offset + n]
-            offset += n
+        totals = split(total, {g: float_count(self.template, g) for g in self.names})
         return decode_mean(totals, sec.total_weight(), self.template, rnd.ints, rnd.model or None,
                            self.settings.privacy)
 
@@ -671,14 +667,12 @@ class Coordinator:
             with self.cond:
                 self._drop_upload(rnd, nonce)
             # rnd.model is the round's own (global_groups is replaced, never changed, at a close)
-            if self.secure:  # each group's masked vector and its integer tensors
-                update = OpenRound.validate(asm.result(), metrics, num_local_steps, self.names,
-                                            self.settings.local_steps, self.masked_spec,
-                                            self.limits)
-            else:
-                update = OpenRound.validate(asm.result(), metrics, num_local_steps, self.names,
-                                            self.settings.local_steps, self._expected(),
-                                            self.limits, self.settings.compression, rnd.model)
+            # Under secure aggregation: each group's masked vector and its integer tensors.
+            expected, codecs = ((self.masked_spec, None) if self.secure
+                                else (self._expected(), self.settings.compression))
+            update = OpenRound.validate(asm.result(), metrics, num_local_steps, self.names,
+                                        self.settings.local_steps, expected, self.limits,
+                                        codecs, rnd.model)
             with self.cond:
                 # The round may have closed meanwhile (its deadline passed: refused as stale) or
                 # counted this nonce; round numbers only grow, so the same number is the same round.

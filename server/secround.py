@@ -27,6 +27,7 @@ import numpy as np
 
 from fmlirl.common.logs import get_logger
 from fmlirl.common.secagg import (
+    SHARE_BYTES,
     Advert,
     PrivacyConfig,
     Reveal,
@@ -41,8 +42,6 @@ from fmlirl.server.refusals import Code, RefusedError
 log = get_logger("fmlirl.server")
 MIN_SURVIVORS = 2
 """Fewer inputs than this are not aggregated: the "sum" of one client is its update."""
-SHARE_BYTES = 66
-"""A Shamir share on the wire: an element of GF(2^521 - 1), big-endian."""
 
 
 def _same(me: int, what: str, same: bool) -> None:

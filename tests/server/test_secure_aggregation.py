@@ -22,6 +22,7 @@ from fmlirl.client.session import SecureStep, Session, run_client
 from fmlirl.common.aggregation import Groups, aggregate
 from fmlirl.common.secagg import (
     MASKED,
+    SHARE_BYTES,
     FixedPoint,
     PrivacyConfig,
     SecAggClient,
@@ -314,7 +315,8 @@ def test_hostile_steps_are_refused_and_the_round_stays_correct(
     rev = sa.reveal(list(poll.survivors))
 
     def values(d: dict[int, int]) -> list[pb.SecAggShareValue]:
-        return [pb.SecAggShareValue(owner=o, value=v.to_bytes(66, "big")) for o, v in d.items()]
+        return [pb.SecAggShareValue(owner=o, value=v.to_bytes(SHARE_BYTES, "big"))
+                for o, v in d.items()]
 
     forged = {o: (v + 1) % (1 << 521) for o, v in rev.b_shares.items()}
     assert _code(lambda: secagg(step=pb.SECAGG_REVEAL, b_shares=values(forged),
