@@ -20,6 +20,7 @@ import torch
 
 from fmlirl.client.session import SecureStep, Session, run_client
 from fmlirl.common.aggregation import Groups, aggregate
+from fmlirl.common.grpc_options import client_channel_options
 from fmlirl.common.secagg import (
     MASKED,
     SHARE_BYTES,
@@ -32,6 +33,7 @@ from fmlirl.common.shards import Shard, load_shard
 from fmlirl.common.tensors import load_tensors
 from fmlirl.common.wire import chunk_groups
 from fmlirl.proto.v1 import federation_pb2 as pb
+from fmlirl.proto.v1 import federation_pb2_grpc as pb_grpc
 from fmlirl.server.coordinator import Coordinator
 from fmlirl.server.service import ServerHandle, start_server
 from tests.server.conftest import Grid
@@ -51,6 +53,12 @@ class Live:
 
     def session(self, i: int) -> Session:
         s = Session(self.target, f"client{i}", self.shard, self.c.space, i)
+        # Its own connection, as a client process has: channels of one process share one by
+        # default, and the server would take them for one peer (one upload at a time).
+        s.channel.close()
+        s.channel = grpc.insecure_channel(self.target, options=[
+            *client_channel_options(), ("grpc.use_local_subchannel_pool", 1)])
+        s.stub = pb_grpc.FederationStub(s.channel)
         s.join()
         return s
 
@@ -243,8 +251,8 @@ def test_hostile_steps_are_refused_and_the_round_stays_correct(
     (so its masked update is refused). The aggregate is the plain mean of 0, 1, 2."""
     from fmlirl.server import service
 
-    # In one process every client is one peer: keep the hostile one's refusals from putting
-    # the honest ones in the penalty box.
+    # Without authentication refusals count per host, and every client here is 127.0.0.1: keep
+    # the hostile one's refusals from putting the honest ones in the penalty box.
     monkeypatch.setattr(service, "JUNK_STRIKES", 1000)
     lv = live(4, secagg_timeout_s=6.0)
     sessions = [lv.session(i) for i in range(4)]
