@@ -7,7 +7,7 @@
     fml inspect FILE [--check-env]
     fml demo [--env Pendulum-v1]
     fml credentials init|revoke|show --out DIR
-    fml bench sac-speed | finite | pendulum | poison | paper | theorem1 | load | compression
+    fml bench sac-speed | finite | pendulum | poison | paper | theorem1 | load | compression | throughput
               | privacy
 """
 
@@ -174,6 +174,10 @@ def _bench(args: argparse.Namespace) -> int:
         from fmlirl.bench.load import main as load_main
 
         return load_main(args.rest)
+    if args.what == "throughput":
+        from fmlirl.bench.throughput import main as throughput_main
+
+        return throughput_main(args.rest)
     if args.what == "theorem1":
         from fmlirl.bench.theorem1.cli import main as theorem1_main
 
@@ -239,7 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="benchmarks")
     b.add_argument("what", choices=["sac-speed", "finite", "pendulum", "poison", "paper",
                                          "theorem1", "load", "compression",
-                                         "privacy"])
+                                         "privacy", "throughput"])
     b.add_argument("rest", nargs=argparse.REMAINDER)
     b.set_defaults(func=_bench)
     return parser

@@ -24,7 +24,8 @@ from fmlirl.common.aggregation import Groups
 from fmlirl.common.shards import Shard
 from fmlirl.irl.config import LearnerConfig
 from fmlirl.irl.dp import noise_generator, poisson_sample, release
-from fmlirl.irl.sac import SAC, ReplayBuffer, evaluate_rollouts
+from fmlirl.irl.sac import SAC, Batch, ReplayBuffer, evaluate_rollouts
+from fmlirl.irl.sac_batched import BatchedSAC
 
 EVAL_SEED = 1_000_003  # evaluation episodes use fixed env seeds, disjoint from training seeds
 
@@ -74,9 +75,9 @@ class ContinuousLearner:
             self.reward_net = RewardNet(in_dim, cfg.reward_hidden, cfg.reward_clamp)
         self.reward_opt = torch.optim.Adam(self.reward_net.parameters(), lr=cfg.reward_lr,
                                            weight_decay=cfg.reward_weight_decay)
-        self._obs = np.ravel(self.env.reset(seed=seed)[0]).astype(np.float32)
-        self._sample_envs = [gym.make(env_id) for _ in range(cfg.agent_trajectories)]
-        self._sample_resets = 0
+        self.current_obs = np.ravel(self.env.reset(seed=seed)[0]).astype(np.float32)
+        self.sample_envs = [gym.make(env_id) for _ in range(cfg.agent_trajectories)]
+        self.sample_resets = 0
         self._load_expert(shards)
         self.steps = 0  # local steps done
         self.env_steps = 0  # learning env steps (SAC steps + agent trajectories)
@@ -119,61 +120,24 @@ class ContinuousLearner:
     def train_policy(self, steps: int) -> None:
         """``steps`` env steps of SAC, each followed by its updates on the current reward
         (relabelled at sampling time); the first ``start_steps`` env steps of the learner's
-        life (its ``env_steps``, agent trajectories included) take uniform random actions."""
-        cfg = self.config.sac
-        for _ in range(steps):
-            if self.env_steps < cfg.start_steps:
-                action = (torch.rand(self.act_dim, generator=self.sac.generator) * 2 - 1).numpy()
-            else:
-                action = self.sac.act(self._obs)
-            next_obs, reward, terminated, truncated, _ = self.env.step(self.sac.to_env(action))
-            next_obs = np.ravel(next_obs).astype(np.float32)
-            self.buffer.add(self._obs, action, float(reward), next_obs, bool(terminated))
-            self._obs = (np.ravel(self.env.reset()[0]).astype(np.float32)
-                         if terminated or truncated else next_obs)
-            self.env_steps += 1
-            if self.env_steps >= cfg.start_steps and len(self.buffer) >= cfg.batch_size:
-                for _ in range(cfg.updates_per_step):
-                    batch = self.buffer.sample(cfg.batch_size, self.sac.generator)
-                    with torch.no_grad():  # relabel with the current reward at sampling time
-                        r = self.policy_reward(batch.obs, batch.act)
-                    self.sac.update(batch._replace(reward=r))
+        life (its ``env_steps``, agent trajectories included) take uniform random actions.
+        (:func:`train_policies` for a batch of one.)"""
+        train_policies([self], steps)
 
     def policy_reward(self, obs: Tensor, act: Tensor) -> Tensor:
         """The reward SAC learns from, (B,), for a batch of (s, normalised a): the reward net.
         A hook: GAIL (:mod:`fmlirl.irl.baselines`) relabels with its discriminator instead."""
         return self.reward_net(self.reward_input(obs, act))
 
-    def _agent_trajectories(self) -> tuple[Tensor, Tensor, Tensor]:
-        """K trajectories from the stochastic policy, the K envs stepped in lockstep."""
-        K, H = len(self._sample_envs), self.horizon
-        obs = np.zeros((K, H, self.obs_dim), dtype=np.float32)
-        act = np.zeros((K, H, self.act_dim), dtype=np.float32)
-        mask = np.zeros((K, H), dtype=np.float32)
-        cur = np.stack([np.ravel(e.reset(seed=self.seed * 7 + 100_000 + self._sample_resets + i)[0])
-                        for i, e in enumerate(self._sample_envs)]).astype(np.float32)
-        self._sample_resets += K
-        alive = np.ones(K, dtype=bool)
-        for t in range(H):
-            a = self.sac.act(cur)
-            obs[:, t], act[:, t], mask[:, t] = cur, a, alive
-            for i in np.flatnonzero(alive):
-                o, _, terminated, truncated, _ = self._sample_envs[i].step(self.sac.to_env(a[i]))
-                self.env_steps += 1
-                cur[i] = np.ravel(o)
-                if terminated or truncated:
-                    alive[i] = False
-            if not alive.any():
-                break
-        return torch.from_numpy(obs), torch.from_numpy(act), torch.from_numpy(mask)
-
     # -- the learner interface ---------------------------------------------------------------
     def local_step(self) -> dict[str, float]:
         """One ML-IRL iteration: SAC steps, agent samples, one reward gradient step."""
-        self.train_policy(self.config.irl.env_steps)
-        metrics = self.reward_step(*self._agent_trajectories())
-        self.steps += 1
-        return {**metrics, **self.sac.metrics()}
+        return lockstep_local_step([self])[0]
+
+    def lockstep_key(self) -> tuple[str, str, str]:
+        """Learners with the same key can run their local steps in lockstep
+        (:func:`lockstep_local_step`): the same class, task and configuration."""
+        return (type(self).__qualname__, self.env_id, self.config.model_dump_json())
 
     def expert_gradient(self) -> list[Tensor]:
         """DP's release of the expert term's gradient, E_expert[grad sum_t w_t r(s_t, a_t)],
@@ -298,3 +262,136 @@ def random_policy_return(env_id: str, episodes: int, seed: int) -> float:
     finally:
         env.close()
     return total / episodes
+
+
+# -- a batch of clients in lockstep ---------------------------------------------------------------
+# The functions below run the local steps of several learners of one `lockstep_key` together: every
+# env step acts for all of them in one batched forward pass, and every SAC update is one batched
+# update (fmlirl.irl.sac_batched). Each learner keeps its own environments, buffer, generators and
+# networks, and draws from its own generator in the order it would alone, so a learner's results
+# are the same bits in a batch of one (the daemon, `ContinuousLearner.local_step`) and in a batch
+# of N (`fml simulate`): tests/irl/test_batched.py.
+
+
+def _policy_rewards(learners: Sequence[ContinuousLearner], obs: Tensor, act: Tensor) -> Tensor:
+    """Each learner's relabelling reward (n, B) of its batch (row i of obs, act (n, B, .)).
+    The ML-IRL reward nets run as batched matmuls (the same bits for any n, so also for one
+    learner alone); a learner with its own `policy_reward` (GAIL) runs it."""
+    if any(type(lr).policy_reward is not ContinuousLearner.policy_reward for lr in learners):
+        return torch.stack([lr.policy_reward(o, a) for lr, o, a in zip(learners, obs, act, strict=True)])
+    layers = [[m for m in lr.reward_net.net if isinstance(m, nn.Linear)] for lr in learners]
+    h = learners[0].reward_input(obs, act)
+    for k in range(len(layers[0])):
+        w = torch.stack([lin[k].weight for lin in layers]) if len(learners) > 1 \
+            else layers[0][k].weight.unsqueeze(0)
+        b = torch.stack([lin[k].bias for lin in layers]) if len(learners) > 1 \
+            else layers[0][k].bias.unsqueeze(0)
+        if k < len(layers[0]) - 1:
+            h = torch.baddbmm(b.unsqueeze(1), h, w.transpose(1, 2)).relu()
+        else:  # width 1: a product and a sum over each row (a batched matmul of width 1
+            # rounds differently for one learner than for several)
+            h = torch.mul(h, w).sum(-1).add(b)
+    clamp = learners[0].reward_net.clamp
+    return h.clamp(-clamp, clamp)
+
+
+def train_policies(learners: Sequence[ContinuousLearner], steps: int,
+                   engine: BatchedSAC | None = None) -> None:
+    """`ContinuousLearner.train_policy` of every learner, in lockstep: one env step of each, then
+    the updates of those past ``start_steps`` (one batched update for all of them)."""
+    engine = engine if engine is not None else BatchedSAC()
+    lead = learners[0]
+    cfg, act_dim, batch_size = lead.config.sac, lead.act_dim, lead.config.sac.batch_size
+    for _ in range(steps):
+        acting = [lr for lr in learners if lr.env_steps >= cfg.start_steps]
+        actions: dict[int, np.ndarray] = {}
+        for lr in learners:
+            if lr.env_steps < cfg.start_steps:
+                actions[id(lr)] = (torch.rand(act_dim, generator=lr.sac.generator) * 2 - 1).numpy()
+        if acting:
+            obs = torch.from_numpy(np.stack([lr.current_obs for lr in acting]))[:, None]
+            noise = torch.stack([torch.randn(1, act_dim, generator=lr.sac.generator) for lr in acting])
+            for lr, a in zip(acting, engine.act([lr.sac for lr in acting], obs, noise).numpy(), strict=True):
+                actions[id(lr)] = a[0]
+        for lr in learners:
+            action = actions[id(lr)]
+            next_obs, reward, terminated, truncated, _ = lr.env.step(lr.sac.to_env(action))
+            next_obs = np.ravel(next_obs).astype(np.float32)
+            lr.buffer.add(lr.current_obs, action, float(reward), next_obs, bool(terminated))
+            lr.current_obs = (np.ravel(lr.env.reset()[0]).astype(np.float32)
+                       if terminated or truncated else next_obs)
+            lr.env_steps += 1
+        active = [lr for lr in learners
+                  if lr.env_steps >= cfg.start_steps and len(lr.buffer) >= batch_size]
+        for _ in range(cfg.updates_per_step if active else 0):
+            rows = torch.stack([lr.buffer.sample_rows(batch_size, lr.sac.generator) for lr in active])
+            batch = lead.buffer.split(rows)
+            with torch.no_grad():  # relabel with the current reward at sampling time
+                batch = batch._replace(reward=_policy_rewards(active, batch.obs, batch.act))
+            if len(active) == 1:
+                active[0].sac.update(Batch(*(t[0] for t in batch)))
+            else:
+                noise = torch.stack([torch.randn((2, batch_size, act_dim), generator=lr.sac.generator)
+                                     for lr in active])
+                engine.update([lr.sac for lr in active], batch, noise)
+
+
+def agent_trajectories(learners: Sequence[ContinuousLearner], engine: BatchedSAC | None = None,
+                       ) -> list[tuple[Tensor, Tensor, Tensor]]:
+    """K trajectories of each learner's stochastic policy (obs, act (K, H, .), mask (K, H)),
+    every env of every learner stepped in lockstep; a learner stops once its K have ended."""
+    engine = engine if engine is not None else BatchedSAC()
+    lead = learners[0]
+    K, obs_dim, act_dim = len(lead.sample_envs), lead.obs_dim, lead.act_dim
+    out, cur, alive = [], [], []
+    for lr in learners:
+        H = lr.horizon
+        out.append((np.zeros((K, H, obs_dim), dtype=np.float32), np.zeros((K, H, act_dim), dtype=np.float32),
+                    np.zeros((K, H), dtype=np.float32)))
+        cur.append(np.stack([np.ravel(e.reset(seed=lr.seed * 7 + 100_000 + lr.sample_resets + i)[0])
+                             for i, e in enumerate(lr.sample_envs)]).astype(np.float32))
+        lr.sample_resets += K
+        alive.append(np.ones(K, dtype=bool))
+    for t in range(max(lr.horizon for lr in learners)):
+        live = [i for i, lr in enumerate(learners) if t < lr.horizon and alive[i].any()]
+        if not live:
+            break
+        noise = torch.stack([torch.randn(K, act_dim, generator=learners[i].sac.generator) for i in live])
+        acts = engine.act([learners[i].sac for i in live],
+                          torch.from_numpy(np.stack([cur[i] for i in live])), noise).numpy()
+        for i, a in zip(live, acts, strict=True):
+            lr, (obs, act, mask) = learners[i], out[i]
+            obs[:, t], act[:, t], mask[:, t] = cur[i], a, alive[i]
+            for k in np.flatnonzero(alive[i]):
+                o, _, terminated, truncated, _ = lr.sample_envs[k].step(lr.sac.to_env(a[k]))
+                lr.env_steps += 1
+                cur[i][k] = np.ravel(o)
+                if terminated or truncated:
+                    alive[i][k] = False
+    return [(torch.from_numpy(o), torch.from_numpy(a), torch.from_numpy(m)) for o, a, m in out]
+
+
+def lockstep_local_step(learners: Sequence[ContinuousLearner],
+                        engine: BatchedSAC | None = None) -> list[dict[str, float]]:
+    """One local step (`ContinuousLearner.local_step`) of every learner, in lockstep: SAC steps,
+    agent samples, then each learner's own reward step; each one's metrics."""
+    engine = engine if engine is not None else BatchedSAC()
+    train_policies(learners, learners[0].config.irl.env_steps, engine)
+    out = []
+    for lr, traj in zip(learners, agent_trajectories(learners, engine), strict=True):
+        metrics = lr.reward_step(*traj)
+        lr.steps += 1
+        out.append({**metrics, **lr.sac.metrics()})
+    return out
+
+
+def lockstep_local_steps(learners: Sequence[ContinuousLearner], steps: int) -> list[dict[str, float]]:
+    """``steps`` lockstep local steps; each learner's mean metrics over them (what
+    :func:`fmlirl.irl.learner.run_local_steps` returns for one)."""
+    engine = BatchedSAC()
+    sums: list[dict[str, float]] = [{} for _ in learners]
+    for _ in range(steps):
+        for total, metrics in zip(sums, lockstep_local_step(learners, engine), strict=True):
+            for key, v in metrics.items():
+                total[key] = total.get(key, 0.0) + v / steps
+    return sums

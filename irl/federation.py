@@ -35,7 +35,7 @@ from fmlirl.common.tensors import save_tensors
 from fmlirl.irl import soft
 from fmlirl.irl.config import RunSettings
 from fmlirl.irl.finite import FiniteLearner
-from fmlirl.irl.learner import Learner, federated_learner, run_local_steps
+from fmlirl.irl.learner import Learner, federated_learner, run_clients_local_steps
 from fmlirl.irl.records import add_evaluations, privacy_ledger, round_row, run_summary
 
 
@@ -90,7 +90,7 @@ def run_round(learners: Sequence[Learner], settings: RunSettings, reference: Gro
     federated = bool(names) and len(learners) > 1
     tampered = sorted(i for i in tamper.clients if federated) if tamper is not None else []
     start = {i: learners[i].get_groups(names) for i in tampered}
-    means = [run_local_steps(learner, settings.local_steps) for learner in learners]
+    means = run_clients_local_steps(learners, settings.local_steps)
     if before_aggregation is not None:
         before_aggregation(learners)
     if federated:

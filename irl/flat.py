@@ -58,12 +58,23 @@ class FlatAdam:
 
     def step(self) -> None:
         """One Adam step of every parameter, with the gradients in ``flat.grad``."""
-        adam([self.flat.data], [self.flat.grad], [self.exp_avg], [self.exp_avg_sq], [],
-             [self.step_count], fused=True, amsgrad=False, beta1=0.9, beta2=0.999, lr=self.lr,
-             weight_decay=0.0, eps=1e-8, maximize=False)
+        adam_steps([self], [self.flat.grad])
 
     def rebind(self, flat: FlatParameters) -> None:
         """Step ``flat`` from now on (the same parameters, moved: after a copy of the network)."""
         if len(flat) != len(self.flat):
             raise ValueError(f"{len(flat)} parameters, the moments hold {len(self.flat)}")
         self.flat = flat
+
+
+def adam_steps(opts: Sequence[FlatAdam], grads: Sequence[Tensor]) -> None:
+    """One Adam step of each optimiser in ``opts`` with the flat gradient ``grads[i]`` (any
+    tensor of its vector's size), all in one fused call: the same bits as each ``step()`` alone
+    (the kernel treats every tensor of the list on its own). The learning rate is the first's;
+    a batch of clients shares its configuration."""
+    if len({opt.lr for opt in opts}) > 1:
+        raise ValueError("one fused Adam call needs one learning rate")
+    adam([o.flat.data for o in opts], list(grads), [o.exp_avg for o in opts],
+         [o.exp_avg_sq for o in opts], [], [o.step_count for o in opts], fused=True,
+         amsgrad=False, beta1=0.9, beta2=0.999, lr=opts[0].lr, weight_decay=0.0, eps=1e-8,
+         maximize=False)

@@ -159,3 +159,22 @@ def run_local_steps(learner: Learner, steps: int,
         if after_step is not None:
             after_step(k + 1)
     return sums
+
+
+def run_clients_local_steps(learners: Sequence[Learner], steps: int) -> list[dict[str, float]]:
+    """`run_local_steps` of every learner of a simulation: continuous learners with the same
+    `lockstep_key` run together as one batch (:func:`fmlirl.irl.continuous.lockstep_local_steps`,
+    the same bits per learner as alone), the others one after another."""
+    from fmlirl.irl.continuous import ContinuousLearner, lockstep_local_steps
+
+    groups: dict[tuple[str, ...], list[ContinuousLearner]] = {}
+    out: dict[int, dict[str, float]] = {}
+    for i, learner in enumerate(learners):
+        if isinstance(learner, ContinuousLearner):
+            groups.setdefault(learner.lockstep_key(), []).append(learner)
+        else:
+            out[i] = run_local_steps(learner, steps)
+    index = {id(lr): i for i, lr in enumerate(learners)}
+    for batch in groups.values():
+        out.update(zip((index[id(lr)] for lr in batch), lockstep_local_steps(batch, steps), strict=True))
+    return [out[i] for i in range(len(learners))]

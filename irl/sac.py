@@ -94,12 +94,22 @@ class ReplayBuffer:
 
     def sample(self, batch_size: int, generator: torch.Generator) -> Batch:
         """Sample `batch_size` transitions uniformly with replacement (views of one gather)."""
+        return self.split(self.sample_rows(batch_size, generator))
+
+    def sample_rows(self, batch_size: int, generator: torch.Generator,
+                    out: Tensor | None = None) -> Tensor:
+        """The rows of `sample` (batch_size, width), gathered into ``out`` if given."""
         if self._size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
         idx = torch.randint(self._size, (batch_size,), generator=generator)
-        rows = self._table.index_select(0, idx)
+        return torch.index_select(self._table, 0, idx, out=out) if out is not None \
+            else self._table.index_select(0, idx)
+
+    def split(self, rows: Tensor) -> Batch:
+        """A `Batch` of views of rows (..., width) of this buffer's layout."""
         o, a = self.obs_dim, self.act_dim
-        return Batch(rows[:, :o], rows[:, o : o + a], rows[:, o + a], rows[:, o + a + 1 : -1], rows[:, -1])
+        return Batch(rows[..., :o], rows[..., o : o + a], rows[..., o + a],
+                     rows[..., o + a + 1 : -1], rows[..., -1])
 
 
 def _split_seed(seed: int) -> tuple[int, int]:
@@ -140,7 +150,8 @@ class SAC:
         self._flatten()
         self.actor_opt = FlatAdam(self.actor_flat, config.actor_lr)
         self.critic_opt = FlatAdam(self.critic_flat, config.critic_lr)
-        self._last: UpdateResult | None = None  # tensors of the last update, for metrics()
+        self.last_update: UpdateResult | None = None
+        """Tensors of the last update (views of buffers the next one overwrites), for metrics()."""
 
     def _flatten(self) -> None:
         """Move each network's parameters into its flat vector; (re)build the update."""
@@ -188,7 +199,7 @@ class SAC:
             Q_targ <- Q_targ + tau (Q - Q_targ)
         ``noise`` (2, B, act) is drawn first from `generator`, whichever implementation runs."""
         noise = torch.randn((2, batch.obs.shape[0], self.act_dim), generator=self.generator)
-        self._last = self._update(batch, noise)
+        self.last_update = self._update(batch, noise)
 
     def polyak(self) -> None:
         """Q_targ <- Q_targ + tau (Q - Q_targ), every parameter at once."""
@@ -196,9 +207,9 @@ class SAC:
 
     def metrics(self) -> dict[str, float]:
         """Scalars of the last update (empty before the first); the only place that syncs."""
-        if self._last is None:
+        if self.last_update is None:
             return {}
-        diff, q_pi_min, q, logp = self._last
+        diff, q_pi_min, q, logp = self.last_update
         return {
             "sac/critic_loss": diff.square().mean(1).sum().item(),
             "sac/actor_loss": (self.config.alpha * logp - q_pi_min).mean().item(),

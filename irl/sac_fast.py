@@ -31,7 +31,7 @@ from fmlirl.irl.sac_nets import LOG_STD_MAX, LOG_STD_MIN, LOGP_CONST, Agent, Bat
 
 
 
-def _relu_backward_(g: Tensor, h: Tensor) -> None:
+def relu_backward_(g: Tensor, h: Tensor) -> None:
     """g <- g * (h > 0) in place, for h = relu(x): the gradient through a ReLU. h becomes its sign
     (1 where it was positive, 0 where not): each caller is done with the activation. (-0.0 where
     g < 0 and h = 0: the same value as 0, so every later result is too.)"""
@@ -136,8 +136,7 @@ class _UpdateBuffers:
         self.c_gw, self.c_gb = self.c_grads[:n], self.c_grads[n:]
         self.c_gw_out_member = [self.c_gw[-1][e, :, 0] for e in range(members)]
         self.c_gb_out = self.c_gb[-1].view(-1, 1)
-        # Rows of one member in the actor loss' backward (at most B of them).
-        self.rows_h = [torch.empty(batch, w) for w in hidden]
+        # One member's gradients in the actor loss' backward.
         self.rows_g = [torch.empty(batch, w) for w in hidden]
 
 
@@ -165,7 +164,7 @@ def _critic_backward(buf: _UpdateBuffers, dq: Tensor) -> None:
     layer_in_t = [buf.x_q_members_t, *acts.h_t]
     g = torch.mul(buf.dq_col, net.w_out_row, out=buf.c_g[-1])  # d loss / d last hidden layer
     for k in range(len(net.hidden) - 1, -1, -1):
-        _relu_backward_(g, acts.h[k])
+        relu_backward_(g, acts.h[k])
         torch.bmm(layer_in_t[k], g, out=buf.c_gw[k])
         torch.sum(g, 1, keepdim=True, out=buf.c_gb[k])
         if k > 0:
@@ -174,8 +173,11 @@ def _critic_backward(buf: _UpdateBuffers, dq: Tensor) -> None:
 
 def _min_q_act_grad(buf: _UpdateBuffers, q: Tensor) -> Tensor:
     """d mean_b(-min_e Q_e(obs_b, pi_b)) / d pi into buf.g_act, from the actor loss' forward pass
-    (buf.s_acts, Q values `q`); returns min_e Q_e. Each member is back-propagated only over the
-    rows where it is the minimum (about half), which halves the matmul work."""
+    (buf.s_acts, Q values `q`); returns min_e Q_e. Each member is back-propagated over all B
+    rows with the rows where it is not the minimum zeroed: zeros add nothing, and every matmul
+    keeps its shape, so a batch of clients (:mod:`fmlirl.irl.sac_batched`) gets the same bits.
+    (Selecting the rows would halve this matmul work, but a matmul's rounding depends on its
+    number of rows, and the selection differs per member and client.)"""
     acts, net = buf.s_acts, buf.critic
     q_min = q.amin(0)
     is_min = q == q_min
@@ -183,15 +185,15 @@ def _min_q_act_grad(buf: _UpdateBuffers, q: Tensor) -> Tensor:
     scale = torch.reciprocal(is_min.sum(0).mul_(-q.shape[1]))
     g_act = buf.g_act.zero_()
     for e in range(q.shape[0]):
-        rows = is_min[e].nonzero().squeeze(1)
-        m = rows.shape[0]
-        g = torch.outer(scale.index_select(0, rows), net.w_out[e], out=buf.rows_g[-1][:m])
+        g = torch.outer(is_min[e] * scale, net.w_out[e], out=buf.rows_g[-1])
         for k in range(len(net.hidden) - 1, -1, -1):
-            h_rows = torch.index_select(acts.h_member[e][k], 0, rows, out=buf.rows_h[k][:m])
-            _relu_backward_(g, h_rows)
+            relu_backward_(g, acts.h_member[e][k])
             if k > 0:
-                g = torch.mm(g, net.w_member_t[e][k], out=buf.rows_g[k - 1][:m])
-        g_act.index_add_(0, rows, g.mm(net.w_act_t[e]))
+                g = torch.mm(g, net.w_member_t[e][k], out=buf.rows_g[k - 1])
+        if g_act.shape[1] == 1:  # width 1: a product and a row sum, as the batched update
+            g_act.add_(torch.mul(g, net.w_act_t[e].t()).sum(1, keepdim=True))
+        else:
+            g_act.add_(g.mm(net.w_act_t[e]))
     return q_min
 
 
@@ -211,7 +213,7 @@ def _actor_backward(buf: _UpdateBuffers, alpha: float) -> None:
     torch.sum(buf.g_head, 1, out=grads[2 * n + 1])
     g = torch.mm(buf.g_head_t, buf.head_w, out=buf.a_g[-1])
     for k in range(n - 1, -1, -1):
-        _relu_backward_(g, buf.a_in_obs[k + 1])
+        relu_backward_(g, buf.a_in_obs[k + 1])
         torch.mm(buf.a_g_t[k], buf.a_in_obs[k], out=grads[2 * k])
         torch.sum(g, 0, out=grads[2 * k + 1])
         if k > 0:

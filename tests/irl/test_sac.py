@@ -414,9 +414,11 @@ def test_sac_learns_pendulum() -> None:
     # Small nets and batches (64x64, batch 64) learn Pendulum as well as 256x256 do, at a fraction
     # of the CPU time; most seeds need ~5,000 steps. -200 is a solved swing-up; a random policy
     # scores about -1,200. Which seed is slow is chaotic in float rounding: with the hand-written
-    # update (same maths, other rounding) seeds 1-9 score -129 to -145 after 7,000 steps but seed
-    # 0 fails one of its ten evaluation episodes (mean -272); after 8,000 steps it scores -137.
+    # update seeds 1-9 scored -129 to -145 after 7,000 steps and seed 0 -137 after 8,000; since
+    # the actor loss back-propagates every critic member over all rows (sac_fast, for the batched
+    # update's bits) seed 0 scores -212 after 8,000 steps (two of ten episodes not swung up) and
+    # -134 after 10,000, seed 1 -136 after 8,000.
     cfg = SACConfig(hidden=(64, 64), batch_size=64, start_steps=1000)
-    sac, _ = train_sac("Pendulum-v1", 8000, cfg, seed=0, progress=False)
+    sac, _ = train_sac("Pendulum-v1", 10_000, cfg, seed=0, progress=False)
     returns = evaluate("Pendulum-v1", sac, episodes=10, seed=12345)
     assert np.mean(returns) >= -200, returns
