@@ -42,9 +42,10 @@ class _Stack:
         self.out = [torch.empty((len(agents), *t.shape)) for t in of(agents[0])]
 
     def refresh(self, agents: Sequence[SAC]) -> list[Tensor]:
+        """The stacked tensors, refreshed (call under ``torch.no_grad()``)."""
         parts = [self.of(a) for a in agents]
         for k, out in enumerate(self.out):
-            torch.stack([p[k].detach() for p in parts], out=out)
+            torch.stack([p[k] for p in parts], out=out)
         return self.out
 
 
@@ -121,6 +122,8 @@ class _Buffers:
         self.actor = _Stack(agents, _actor_tensors)
         self.critic = _Stack(agents, _critic_tensors)
         self.target = _Stack(agents, _target_tensors)
+        self.critic_views = _Critic(self.critic.out, o)  # views of the stacked buffers
+        self.target_views = _Critic(self.target.out, o)
         # Actor over the 2B rows [obs; next_obs] of each client; *_obs the first B.
         self.obs2 = torch.empty(n, 2 * batch, o)
         self.a_h = [torch.empty(n, 2 * batch, w) for w in hidden]
@@ -265,14 +268,14 @@ class BatchedSAC:
         noise (n, K, act): ``Actor.forward``'s action by batched matmuls. A batched matmul gives
         each client the same bits whatever n (not those of ``F.linear``, which rounds small
         matmuls differently), so one client acting alone calls this too (with n = 1)."""
-        if len(agents) == 1:
-            actor = [t.detach().unsqueeze(0) for t in _actor_tensors(agents[0])]
-        else:
-            stack = self._actors.get(len(agents))
-            if stack is None:
-                stack = self._actors[len(agents)] = _Stack(agents, _actor_tensors)
-            actor = stack.refresh(agents)
         with torch.no_grad():
+            if len(agents) == 1:
+                actor = [t.unsqueeze(0) for t in _actor_tensors(agents[0])]
+            else:
+                stack = self._actors.get(len(agents))
+                if stack is None:
+                    stack = self._actors[len(agents)] = _Stack(agents, _actor_tensors)
+                actor = stack.refresh(agents)
             h = obs
             for k in range(len(actor) // 2 - 1):
                 h = torch.baddbmm(actor[2 * k + 1].unsqueeze(1), h, actor[2 * k].transpose(1, 2)).relu_()
@@ -294,10 +297,11 @@ class BatchedSAC:
     def _update(self, agents: Sequence[SAC], buf: _Buffers, batch: Batch, noise: Tensor) -> None:
         cfg = agents[0].config
         obs, act, reward, next_obs, terminal = batch
-        n, B, o = buf.n, buf.batch, agents[0].obs_dim
+        n, B = buf.n, buf.batch
         actor = buf.actor.refresh(agents)
-        target = _Critic(buf.target.refresh(agents), o)
-        critic = _Critic(buf.critic.refresh(agents), o)
+        buf.target.refresh(agents)
+        buf.critic.refresh(agents)
+        target, critic = buf.target_views, buf.critic_views
         _actor_forward(buf, actor, obs, next_obs, noise.view(n, 2 * B, -1).transpose(1, 2))
 
         torch.cat([next_obs, buf.pi_next.transpose(1, 2)], 2, out=buf.x_next)
@@ -314,7 +318,7 @@ class BatchedSAC:
             view.copy_(g.view(view.shape))
         adam_steps([a.critic_opt for a in agents], list(buf.c_grad))
 
-        critic = _Critic(buf.critic.refresh(agents), o)  # the updated critic
+        buf.critic.refresh(agents)  # the updated critic (critic's views see it)
         torch.cat([obs, buf.pi_obs.transpose(1, 2)], 2, out=buf.x_pi)
         q_pi = _twin_q_into(_members(buf, buf.x_pi, buf.x_members), critic, buf.s_acts)
         q_pi_min = _min_q_act_grad(buf, critic, q_pi)
