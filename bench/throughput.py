@@ -111,16 +111,18 @@ def table(rows: Sequence[dict[str, Any]], env_steps: int, steps: int, threads: i
     lines = [f"Measured at commit {short_commit()} on {platform.processor() or platform.machine()}, "
              f"torch {torch.__version__}, {threads} torch thread(s); a local step = {env_steps} SAC "
              f"env steps + 1 agent trajectory + 1 reward step, {steps} timed local steps per cell.", "",
-             "| size (batch) | clients N | s per local step (all N) | vs N = 1 | env steps/s per client "
-             "(ours, lockstep) | SB3 SAC env steps/s per client (N separate learners) | ours / SB3 |",
-             "|---|---:|---:|---:|---:|---:|---:|"]
+             "| size (batch) | clients N | s per local step (all N) | vs N = 1 | vs N x (N = 1): "
+             "the batch's gain | env steps/s per client (ours, lockstep) | SB3 SAC env steps/s per "
+             "client (N separate learners) | ours / SB3 |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
     base = {r["size"]: r["seconds_per_local_step"] for r in rows if r["clients"] == 1}
     for r in rows:
         sb3 = r.get("sb3_env_steps_per_s")
         ours = r["env_steps_per_s"]
         ref = "- | -" if sb3 is None else f"{sb3:.0f} | {ours / sb3:.2f}"
         lines.append(f"| {r['size']} ({r['batch']}) | {r['clients']} | {r['seconds_per_local_step']:.3f} | "
-                     f"{r['seconds_per_local_step'] / base[r['size']]:.2f} | {ours:.0f} | {ref} |")
+                     f"{r['seconds_per_local_step'] / base[r['size']]:.2f} | "
+                     f"{r['seconds_per_local_step'] / (r['clients'] * base[r['size']]):.2f} | {ours:.0f} | {ref} |")
     return lines
 
 

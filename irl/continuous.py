@@ -273,6 +273,15 @@ def random_policy_return(env_id: str, episodes: int, seed: int) -> float:
 # of N (`fml simulate`): tests/irl/test_batched.py.
 
 
+LOCKSTEP_MAX_WIDTH = 128
+"""Widest hidden layer at which `fml simulate` batches its clients' SAC updates. Measured on the
+2-core VM (one torch thread, Hopper-v5 dims, docs/throughput.md): one update of 5 clients at
+once against 5 alone, 64x64 batch 100: 2.46 against 3.42 ms; 128x128: 6.28 against 6.84 ms;
+256x256: 20.9 against 17.4 ms (batch 100) and 41 against 33 ms (batch 256), where the N
+clients' activations no longer fit the caches and every elementwise pass goes to memory. Wider
+nets run their clients one after another through the same code (the same bits either way)."""
+
+
 def _policy_rewards(learners: Sequence[ContinuousLearner], obs: Tensor, act: Tensor) -> Tensor:
     """Each learner's relabelling reward (n, B) of its batch (row i of obs, act (n, B, .)).
     The ML-IRL reward nets run as batched matmuls (the same bits for any n, so also for one

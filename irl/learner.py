@@ -164,14 +164,17 @@ def run_local_steps(learner: Learner, steps: int,
 def run_clients_local_steps(learners: Sequence[Learner], steps: int) -> list[dict[str, float]]:
     """`run_local_steps` of every learner of a simulation: continuous learners with the same
     `lockstep_key` run together as one batch (:func:`fmlirl.irl.continuous.lockstep_local_steps`,
-    the same bits per learner as alone), the others one after another."""
-    from fmlirl.irl.continuous import ContinuousLearner, lockstep_local_steps
+    the same bits per learner as alone) where their nets are at most `LOCKSTEP_MAX_WIDTH` wide,
+    the others one after another."""
+    from fmlirl.irl.continuous import LOCKSTEP_MAX_WIDTH, ContinuousLearner, lockstep_local_steps
 
     groups: dict[tuple[str, ...], list[ContinuousLearner]] = {}
     out: dict[int, dict[str, float]] = {}
     for i, learner in enumerate(learners):
         if isinstance(learner, ContinuousLearner):
-            groups.setdefault(learner.lockstep_key(), []).append(learner)
+            wide = max(learner.config.sac.hidden) > LOCKSTEP_MAX_WIDTH  # faster one by one
+            key = (*learner.lockstep_key(), str(i)) if wide else learner.lockstep_key()
+            groups.setdefault(key, []).append(learner)
         else:
             out[i] = run_local_steps(learner, steps)
     index = {id(lr): i for i, lr in enumerate(learners)}
