@@ -122,7 +122,8 @@ def table(rows: Sequence[dict[str, Any]], env_steps: int, steps: int, threads: i
         ref = "- | -" if sb3 is None else f"{sb3:.0f} | {ours / sb3:.2f}"
         lines.append(f"| {r['size']} ({r['batch']}) | {r['clients']} | {r['seconds_per_local_step']:.3f} | "
                      f"{r['seconds_per_local_step'] / base[r['size']]:.2f} | "
-                     f"{r['seconds_per_local_step'] / (r['clients'] * base[r['size']]):.2f} | {ours:.0f} | {ref} |")
+                     f"{r['seconds_per_local_step'] / (r['clients'] * base[r['size']]):.2f} | "
+                     f"{ours:.0f} | {ref} |")
     return lines
 
 
