@@ -10,7 +10,9 @@ GAIL, the reward SAC learns from (``policy_reward``). Settings follow the refere
 
 - GAIL: a state-only discriminator D(s) (2 x ``disc_hidden`` tanh MLP on observations
   normalised by the expert's mean and std) trained by binary cross-entropy plus a gradient
-  penalty; SAC's reward is ``gail_reward_scale * log D(s)``. GAIL learns no reward net in the
+  penalty; SAC's reward is ``gail_reward_scale`` times ``-log(1 - D(s))`` by default
+  (``irl.gail_reward``; the reference's ``log D(s)`` is never positive, so on a task that ends
+  early it pays the agent to end; ``logit`` is AIRL's signed form). GAIL learns no reward net in the
   IRL sense: its ``reward`` group is the discriminator (with the normalisation statistics as
   buffers), the only thing a reward transfer can reuse. Unlike the reference, which interleaves
   100 discriminator and 100 SAC updates every 1000 env steps, the ``disc_steps`` updates run in
@@ -161,7 +163,8 @@ def _expert_states(learner: ContinuousLearner) -> Tensor:
 
 
 class GAILLearner(ContinuousLearner):
-    """GAIL with SAC as the generator; SAC's reward is ``gail_reward_scale * log D(s)``.
+    """GAIL with SAC as the generator; SAC's reward is ``gail_reward_scale`` times a form of D(s)
+    (``irl.gail_reward``: -log(1 - D) by default).
 
     Groups: ``reward`` = the discriminator's state dict (weights and the expert normalisation
     buffers), ``critic``, ``actor``. The ML-IRL reward net that the base class builds is unused.
@@ -185,7 +188,17 @@ class GAILLearner(ContinuousLearner):
         self.disc_batch = cfg.disc_batch or 256
 
     def policy_reward(self, obs: Tensor, act: Tensor) -> Tensor:
-        return self.config.irl.gail_reward_scale * F.logsigmoid(self.discriminator(obs))
+        """``gail_reward_scale`` times -log(1 - D(s)), log D(s) or the logit of D(s)
+        (``irl.gail_reward``), with D = sigmoid(logit)."""
+        cfg = self.config.irl
+        logit = self.discriminator(obs)
+        if cfg.gail_reward == "-log(1-D)":
+            r = -F.logsigmoid(-logit)
+        elif cfg.gail_reward == "log D":
+            r = F.logsigmoid(logit)
+        else:
+            r = logit
+        return cfg.gail_reward_scale * r
 
     def reward_step(self, a_obs: Tensor, a_act: Tensor, a_mask: Tensor) -> dict[str, float]:
         """``disc_steps`` discriminator updates: expert states against agent states from the
@@ -227,7 +240,8 @@ class GAILLearner(ContinuousLearner):
             super().set_groups(rest)
 
     def reward_state(self) -> dict[str, Tensor]:
-        """The discriminator: SAC's reward is gail_reward_scale * log sigmoid(D'(s))."""
+        """The discriminator: SAC's reward is gail_reward_scale times irl.gail_reward's form of
+        D(s) = sigmoid(logit(s))."""
         return self.get_groups(["reward"])["reward"]
 
 

@@ -94,7 +94,12 @@ class ContinuousConfig(_Frozen):
         4.0, ge=0, description="weight of the gradient penalty E(||grad D(x)|| - 1)^2 on "
         "expert-agent interpolates")
     gail_reward_scale: float = Field(
-        0.2, gt=0, description="GAIL's SAC reward: this times log D(s)")
+        0.2, gt=0, description="GAIL's SAC reward: this times gail_reward's form of D(s)")
+    gail_reward: Literal["-log(1-D)", "log D", "logit"] = Field(
+        "-log(1-D)", description="GAIL's SAC reward as a function of D(s): -log(1 - D) (never "
+        "negative: on a task that ends early it does not pay the agent to end; imitation's GAIL), "
+        "log D (the f-IRL reference's, never positive: it pays to end early), or logit = log D - "
+        "log(1 - D) (AIRL's form, signed)")
     gail_agent_states: Literal["buffer", "trajectories"] = Field(
         "buffer", description="agent states the GAIL discriminator sees: the replay buffer (the "
         "reference, off-policy) or the local step's fresh agent trajectories")

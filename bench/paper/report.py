@@ -335,7 +335,7 @@ def write_reports(tier: Tier, exps: Sequence[str], cells_dir: Path, out: Path,
         elif exp == "transfer":
             lines = [*_header(tier, "Reward transfer", recs),
                      "A fresh SAC (new seed) trained only on the learned reward (client 0's copy; "
-                     "for GAIL its discriminator's 0.2 log D(s)), evaluated on the true reward; "
+                     f"for GAIL its discriminator's {_gail_reward(tier)}), evaluated on the true reward; "
                      "the last row trains on the true reward with the same budget.", "",
                      *transfer_rows(tier, recs), ""]
             path = out / "transfer.md"
@@ -422,9 +422,30 @@ def budget_rows(tier: Tier) -> list[str]:
                      f"{t.short}, {t.long} | {seeds} | {t.transfer_steps:,d} |")
     lines += ["", f"Table I: N in {list(tier.clients)}, methods {', '.join(tier.methods)}. Figure 2: "
               f"{tier.fig2_task}, N in {list(tier.fig2_clients)}. Figure 3: {tier.fig3_length_task}, "
-              f"L in {list(tier.fig3_lengths)}; {tier.fig3_t_task}, T in {list(tier.fig3_ts)} with M T "
-              f"fixed. Figure 4: {', '.join(tier.fig4_tasks)}. Transfer: {', '.join(tier.transfer_tasks)}."]
+              f"L in {list(tier.fig3_lengths)}; {tier.fig3_t_task}, T in {list(tier.fig3_ts)} with "
+              f"{_fig3_budget(tier)}. Figure 4: {', '.join(tier.fig4_tasks)}. Transfer: "
+              f"{', '.join(tier.transfer_tasks)}."]
     return lines
+
+
+def _fig3_budget(tier: Tier) -> str:
+    """What Figure 3's T sweep holds fixed, and where it cannot."""
+    t = tier.task(tier.fig3_t_task)
+    total = t.rounds * t.local_steps
+    uneven = [f"T = {k}: M = {tier.fig3_rounds(k)}, M T = {tier.fig3_rounds(k) * k}"
+              for k in tier.fig3_uneven()]
+    if not uneven:
+        return f"M T = {total} fixed"
+    return (f"M T = {total} fixed except where T does not divide it ({'; '.join(uneven)}): those "
+            "points had fewer local steps")
+
+
+def _gail_reward(tier: Tier) -> str:
+    irl = tier.task(tier.transfer_tasks[0]).learner.irl if tier.transfer_tasks else None
+    if irl is None:
+        return "reward"
+    form = {"-log(1-D)": "(-log(1 - D(s)))", "log D": "log D(s)", "logit": "logit D(s)"}[irl.gail_reward]
+    return f"{irl.gail_reward_scale:g} {form}"
 
 
 def write_readme(results: Path) -> Path:

@@ -87,6 +87,16 @@ class Tier:
     transfer_sources: tuple[str, ...] = ("fmlirl", "centralized", "mlirl_alone", "gail", "true_reward")
     note: str = ""
 
+    def fig3_rounds(self, local_steps: int) -> int:
+        """Figure 3's M at T = ``local_steps``: the T task's M T over T, rounded down (at least 1)."""
+        t = self.task(self.fig3_t_task)
+        return max(1, t.rounds * t.local_steps // local_steps)
+
+    def fig3_uneven(self) -> list[int]:
+        """Figure 3's T at which M T is not the T task's (M T not a multiple of T)."""
+        t = self.task(self.fig3_t_task)
+        return [k for k in self.fig3_ts if self.fig3_rounds(k) * k != t.rounds * t.local_steps]
+
     def task(self, env_id: str) -> TaskBudget:
         for t in self.tasks:
             if t.env_id == env_id:
@@ -99,12 +109,18 @@ def _learner(irl: dict[str, Any], sac: dict[str, Any]) -> LearnerConfig:
     return LearnerConfig.model_validate({"irl": irl, "sac": sac})
 
 
-def from_preset(preset: str, env_id: str, **budget: Any) -> TaskBudget:
+def from_preset(preset: str, env_id: str, irl: dict[str, Any] | None = None, **budget: Any) -> TaskBudget:
     """The task's budget in a preset of :mod:`fmlirl.irl.presets` (what ``fml simulate
-    --preset P`` runs), with the tier's trajectory lengths, transfer and seeds."""
+    --preset P`` runs), with the tier's trajectory lengths, transfer and seeds; ``irl`` overrides
+    settings of the preset's upper level."""
     v = preset_values(preset, env_id)
-    return TaskBudget(env_id, v["rounds"], v["local_steps"], _learner(v["irl"], v["sac"]),
+    return TaskBudget(env_id, v["rounds"], v["local_steps"], _learner({**v["irl"], **(irl or {})}, v["sac"]),
                       eval_every=v["eval_every"], **budget)
+
+
+_LOG_D = {"gail_reward": "log D"}
+"""GAIL's reward of the quick and cpu tiers: the reference's 0.2 log D(s), what their committed cells
+ran (irl.gail_reward's default is now -log(1 - D), which does not pay an agent to end an episode)."""
 
 
 _FINITE = LearnerConfig()  # exact gradient (10), the finite learner's defaults
@@ -124,7 +140,7 @@ TIERS: dict[str, Tier] = {
             TaskBudget("Pendulum-v1", 2, 1, _learner(
                 {"env_steps": 150, "agent_trajectories": 2, "reward_lr": 1e-3, "eval_episodes": 1,
                  "disc_steps": 5, "disc_batch": 64, "bc_steps": 20,
-                 "firl_expert_resample": FIRL_EXPERT_RESAMPLE},
+                 "firl_expert_resample": FIRL_EXPERT_RESAMPLE, **_LOG_D},
                 {"hidden": (32, 32), "batch_size": 64, "start_steps": 100}),
                 short=50, long=200, transfer_steps=300),
         ),
@@ -142,9 +158,9 @@ TIERS: dict[str, Tier] = {
     "cpu": Tier(
         name="cpu", data_root="data/paper",
         tasks=(
-            from_preset("cpu", "Pendulum-v1", short=50, long=200, transfer_steps=40_000),
-            from_preset("cpu", "Reacher-v5", short=20, long=50, transfer_steps=16_000),
-            from_preset("cpu", "HalfCheetah-v5", short=200, long=1000, transfer_steps=40_000,
+            from_preset("cpu", "Pendulum-v1", _LOG_D, short=50, long=200, transfer_steps=40_000),
+            from_preset("cpu", "Reacher-v5", _LOG_D, short=20, long=50, transfer_steps=16_000),
+            from_preset("cpu", "HalfCheetah-v5", _LOG_D, short=200, long=1000, transfer_steps=40_000,
                         seeds=(0, 1)),
         ),
         seeds=(0, 1, 2), clients=(3, 5), methods=BASELINES,
@@ -156,7 +172,8 @@ TIERS: dict[str, Tier] = {
         note="64x64 SAC, Adam reward steps at a constant lr 1e-3 (no σ), 30-50 discriminator "
              "steps per local step; "
              "Pendulum-v1 at the budget of docs/pendulum-results.md (40k SAC steps per client), "
-             "Reacher-v5 at 16k, HalfCheetah-v5 at 40k (the paper: 5M); " + _FIRL_NOTE + "."),
+             "Reacher-v5 at 16k, HalfCheetah-v5 at 40k (the paper: 5M); " + _FIRL_NOTE + "; GAIL's "
+             "SAC reward 0.2 log D(s), the reference's (none of these tasks ends early)."),
     # The paper's numbers (Section V and its Table I of hyper-parameters), the paper preset; not
     # expected to finish on this machine (see --dry-run).
     "paper": Tier(
@@ -172,7 +189,8 @@ TIERS: dict[str, Tier] = {
         note="M = 200, T = 5, 5,000 env steps per local step, 10 agent trajectories, 256x256 "
              "SAC (batch 100), 64x64 reward (Adam at the reference's constant lr 1e-4, no σ), "
              "one trajectory of 200 or 1000 steps per client; "
-             + _FIRL_NOTE + "."),
+             + _FIRL_NOTE + "; GAIL's SAC reward 0.2 (-log(1 - D(s))), which does not pay an agent "
+             "to end an episode early (the reference's 0.2 log D(s) does)."),
 }
 
 
@@ -251,8 +269,8 @@ def exp_cells(tier: Tier, exp: str, tasks: Sequence[str] | None = None,
                       for length in tier.fig3_lengths for s in seeds_for(t.env_id)]
         if wanted(tier.fig3_t_task):
             t = tier.task(tier.fig3_t_task)
-            total = t.rounds * t.local_steps  # M * T local steps held fixed across T
-            cells += [Cell(t.env_id, n, t.long, "fmlirl", s, max(1, total // k), k)
+            # M * T local steps held fixed across T where T divides it (Tier.fig3_uneven: not)
+            cells += [Cell(t.env_id, n, t.long, "fmlirl", s, tier.fig3_rounds(k), k)
                       for k in tier.fig3_ts for s in seeds_for(t.env_id)]
     elif exp == "fig4":
         for env_id in tier.fig4_tasks:

@@ -212,8 +212,16 @@ def test_gail_reward_is_its_discriminator(expert: Shard) -> None:
     s = a.expert_states[:7]
     with torch.no_grad():
         r = a.policy_reward(s, torch.zeros(7, 1))
-        assert torch.allclose(r, 0.2 * F.logsigmoid(a.discriminator(s)))
-        assert (r <= 0).all()
+        logit = a.discriminator(s)
+        # the default: -log(1 - D) >= 0, so surviving longer never lowers the return
+        assert torch.allclose(r, -0.2 * torch.log1p(-torch.sigmoid(logit)), atol=1e-6)
+        assert (r >= 0).all()
+        for form, expected in (("log D", 0.2 * F.logsigmoid(logit)), ("logit", 0.2 * logit)):
+            other = make_learner(ENV, [expert], tiny("gail", disc_steps=5, disc_batch=64,
+                                                     gail_reward=form), seed=0)
+            assert isinstance(other, GAILLearner)
+            other.set_groups(groups)
+            torch.testing.assert_close(other.policy_reward(s, torch.zeros(7, 1)), expected)
         b.set_groups(groups)
         torch.testing.assert_close(b.policy_reward(s, torch.zeros(7, 1)), r, rtol=0, atol=0)
     torch.testing.assert_close(b.reward_state()["last.bias"], groups["reward"]["last.bias"])
