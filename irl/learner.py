@@ -15,7 +15,8 @@ What a synchronisation does (``set_groups``), in one place:
   client and are never touched by a sync.
 - Baselines (:mod:`fmlirl.irl.baselines`, run with ``aggregate=none`` as in the paper): GAIL's
   ``reward`` group is its discriminator (SAC's reward is 0.2 (-log(1 - D(s))) by default);
-  f-IRL's discriminator is local and not a group; BC has only the ``actor`` group and an empty ``reward_state``.
+  f-IRL's discriminator is local and not a group; BC has only the ``actor`` group and an empty
+  ``reward_state``.
 """
 
 from __future__ import annotations
