@@ -1,0 +1,38 @@
+"""Continuous F-ML-IRL learns: 3 Pendulum clients at a CI budget end far above a random policy
+and above behaviour cloning on the same shards (not only plumbing and golden numbers).
+
+Measured (commit of this test, `fml simulate --env Pendulum-v1 --preset cpu --rounds 8
+--eval-every 1 --seed S`, bundled shards of experts at -143 / -397 / -664): the mean true return
+over the 3 clients at rounds 7 and 8 is -193 / -411 (seed 0), -845 / -190 (seed 1), -193 / -190
+(seed 2); rounds 1-6 stay between -1,750 and -810 while the learned reward takes shape. A random
+policy scores -1,207, and BC on the same shards at the same budget (`--aggregate none
+--irl.method bc`) -984. The thresholds leave room for that spread: the run is deterministic on
+one machine, but any change of float rounding moves it like a new seed. About 75 s.
+"""
+
+from __future__ import annotations
+
+from fmlirl.common.shards import bundled_shards, load_shard
+from fmlirl.irl.config import RunSettings
+from fmlirl.irl.federation import simulate
+from fmlirl.irl.learner import space_spec
+
+ENV = "Pendulum-v1"
+
+
+def test_three_pendulum_clients_learn_above_random_and_bc() -> None:
+    spec = space_spec(ENV)
+    shards = [load_shard(p, spec) for p in bundled_shards(ENV)]
+    assert len(shards) == 3
+    dual = RunSettings.model_validate({"env": ENV, "preset": "cpu", "rounds": 8, "eval_every": 8,
+                                       "aggregate": "dual", "seed": 0})
+    summary, history = simulate(dual, shards, progress=False)
+    bc = RunSettings.model_validate({"env": ENV, "preset": "cpu", "rounds": 8, "eval_every": 8,
+                                     "aggregate": "none", "seed": 0, "irl": {"method": "bc"}})
+    bc_summary, _ = simulate(bc, shards, progress=False)
+    random_return = summary["random_return"]
+    final = history[-1]["true_return_mean"]
+    assert random_return < -1000  # the scale the thresholds are read on
+    assert final > random_return + 500, (final, random_return)  # -410 here; an expert is -143
+    assert final > bc_summary["true_return_mean"] + 300, (final, bc_summary["true_return_mean"])
+    assert summary["env_steps"] >= 3 * 8 * 5 * 500  # every client spent its SAC steps
