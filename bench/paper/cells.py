@@ -123,7 +123,7 @@ def run_cell(tier: Tier, cell: Cell, cells_dir: Path, command: str,
     t0 = time.perf_counter()
     budget = tier.task(cell.task)
     shards = client_shards(tier, cell.task, cell.clients, cell.length)
-    learner = method_config(budget, cell.method)
+    learner = method_config(budget, cell.method, cell.clients)
     aggregate = METHODS[cell.method][1]
     work = cells_dir / cell.task.replace("/", "_") / "work" / cell.name
     settings = RunSettings.of(learner, env=cell.task, rounds=cell.rounds,
@@ -198,7 +198,7 @@ def run_transfer(tier: Tier, cell: Cell, cells_dir: Path, command: str,
         if not reward:
             raise ConfigError(f"{cell.method} learns no reward to transfer")
         shards = client_shards(tier, cell.task, cell.clients, cell.length)[:1]
-        learner = make_learner(cell.task, shards, method_config(budget, cell.method), seed)
+        learner = make_learner(cell.task, shards, method_config(budget, cell.method, cell.clients), seed)
         if not isinstance(learner, ContinuousLearner):
             raise ConfigError(f"{cell.method}: no SAC on a learned reward to transfer")
         learner.set_groups({"reward": {k: v.to(torch.float32) for k, v in reward.items()}})

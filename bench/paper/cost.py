@@ -8,7 +8,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from fmlirl.bench.paper.cells import data_status, read_cell
-from fmlirl.bench.paper.tiers import METHODS, Cell, Tier, exp_cells, is_finite
+from fmlirl.bench.paper.tiers import METHODS, Cell, Tier, exp_cells, is_finite, method_config
+from fmlirl.irl.continuous import LOCKSTEP_MAX_WIDTH
 
 # Per-operation costs in ms, measured 2026-12-13 on this machine at 1 torch thread while another
 # job used the second core (a throwaway probe timing SAC.update at batch 100, one env step
@@ -35,6 +36,16 @@ RANDOM_EPISODES = 30  # simulate scores a random policy once per cell (not count
 OVERHEAD = 1.0
 
 
+LOCKSTEP_GAIN = {1: 1.0, 3: 0.67, 5: 0.64, 10: 0.62}
+"""What a SAC step of N clients in lockstep costs against N alone (docs/throughput.md, 64x64,
+commit 6ddfa9f); fml simulate batches nets up to LOCKSTEP_MAX_WIDTH wide."""
+
+
+def lockstep_gain(learners: int) -> float:
+    """LOCKSTEP_GAIN at the nearest measured client count at or below ``learners``."""
+    return LOCKSTEP_GAIN[max(k for k in LOCKSTEP_GAIN if k <= max(1, learners))]
+
+
 @functools.cache
 def episode_length(env_id: str) -> int:
     """The task's time limit (its registered max_episode_steps), 1000 if none."""
@@ -50,7 +61,8 @@ def estimate(tier: Tier, cell: Cell) -> tuple[int, float]:
     if is_finite(cell.task):
         n = 1 if cell.method == "centralized" else cell.clients
         return 0, n * cell.rounds * cell.local_steps * FINITE_STEP_MS.get(cell.task, 10.0) / 1e3
-    irl, sac = b.learner.irl, b.learner.sac
+    learner = b.learner if cell.kind == "transfer" else method_config(b, cell.method, cell.clients)
+    irl, sac = learner.irl, learner.sac
     update = UPDATE_MS.get(max(sac.hidden), 3.0 * max(sac.hidden) / 256)
     step = STEP_MS.get(cell.task, 0.3)
     ep = episode_length(cell.task)
@@ -65,7 +77,8 @@ def estimate(tier: Tier, cell: Cell) -> tuple[int, float]:
         per_local = irl.bc_steps * 1.0
         env_steps = 0
     else:
-        sac_ms = irl.env_steps * (step + update * sac.updates_per_step) * OVERHEAD
+        batch = lockstep_gain(learners) if max(sac.hidden) <= LOCKSTEP_MAX_WIDTH else 1.0
+        sac_ms = irl.env_steps * (step + update * sac.updates_per_step) * OVERHEAD * batch
         agent = irl.agent_trajectories * cell.length
         disc = 0.0
         if irl_method == "gail":

@@ -63,6 +63,10 @@ class TaskBudget:
     eval_every: int = 1
     transfer_steps: int = 0
     seeds: tuple[int, ...] | None = None  # default: the tier's
+    centralized_total: bool = False
+    """Centralized ML-IRL spends the federation's total budget: N times the env steps and the
+    agent trajectories per local step (the same M T reward steps), so that it and F-ML-IRL
+    compare like with like (the cpu tier's centralized cells spent one client's budget)."""
 
 
 @dataclass(frozen=True)
@@ -86,6 +90,7 @@ class Tier:
     transfer_tasks: tuple[str, ...]
     transfer_sources: tuple[str, ...] = ("fmlirl", "centralized", "mlirl_alone", "gail", "true_reward")
     note: str = ""
+    fig2_methods: tuple[str, ...] = ("fmlirl", "mlirl_alone")
 
     def fig3_rounds(self, local_steps: int) -> int:
         """Figure 3's M at T = ``local_steps``: the T task's M T over T, rounded down (at least 1)."""
@@ -191,6 +196,31 @@ TIERS: dict[str, Tier] = {
              "one trajectory of 200 or 1000 steps per client; "
              + _FIRL_NOTE + "; GAIL's SAC reward 0.2 (-log(1 - D(s))), which does not pay an agent "
              "to end an episode early (the reference's 0.2 log D(s) does)."),
+    # About 23 hours of one core (`--dry-run`): Table I and Figure 2 on Hopper-v5 and Walker2d-v5
+    # with the experts `fml experts --levels 5` made here (data/paper/<env>/); run one process
+    # per core on disjoint cells (--tasks, --seeds, --methods), resumable from the committed cells.
+    "mujoco": Tier(
+        name="mujoco", data_root="data/paper",
+        tasks=tuple(TaskBudget(env, 8, 5, _learner(
+            {"env_steps": 5000, "agent_trajectories": 5, "reward_lr": 1e-3, "eval_episodes": 5,
+             "firl_expert_resample": FIRL_EXPERT_RESAMPLE},
+            {"hidden": (64, 64), "batch_size": 100, "start_steps": 5000}),
+            short=200, long=1000, eval_every=2, transfer_steps=200_000, centralized_total=True)
+            for env in ("Hopper-v5", "Walker2d-v5")),
+        seeds=(0, 1, 2), clients=(3,), methods=BASELINES,
+        fig2_task="Hopper-v5", fig2_clients=(3, 5, 10), fig2_methods=("fmlirl", "centralized", "mlirl_alone"),
+        fig3_length_task="Hopper-v5", fig3_lengths=(200, 1000),
+        fig3_t_task="Hopper-v5", fig3_ts=(5,),
+        fig4_tasks=("Hopper-v5",), transfer_tasks=("Hopper-v5",),
+        note="M = 8, T = 5, 5,000 env steps per local step (200k per client, the paper's 5M / 25), "
+             "5 agent trajectories (the paper: 10), 64x64 SAC, batch 100, 5,000 random start steps "
+             "(the paper: 256x256, 10,000), 64x64 reward at Adam's constant lr 1e-3 (σ = 0: no "
+             "decaying step; the paper's reference lr 1e-4 is sized for 1,000 reward steps, this "
+             "tier has 40); the references' discriminator steps (f-IRL 1,200 per local step, "
+             "GAIL env steps / 10 = 500); centralized ML-IRL spends the federation's total budget "
+             "(N x env steps and agent trajectories per local step); " + _FIRL_NOTE + "; GAIL's SAC "
+             "reward 0.2 (-log(1 - D(s))). Its experiments are table1 and fig2 (--exp table1 fig2); "
+             "fig3, fig4 and transfer are single points here."),
 }
 
 
@@ -259,7 +289,7 @@ def exp_cells(tier: Tier, exp: str, tasks: Sequence[str] | None = None,
     elif exp == "fig2" and wanted(tier.fig2_task):
         t = tier.task(tier.fig2_task)
         cells = [Cell(t.env_id, n, t.long, m, s, t.rounds, t.local_steps)
-                 for n in tier.fig2_clients for m in ("fmlirl", "mlirl_alone")
+                 for n in tier.fig2_clients for m in tier.fig2_methods
                  for s in seeds_for(t.env_id)]
     elif exp == "fig3":
         n = tier.clients[0]
@@ -294,11 +324,17 @@ def exp_cells(tier: Tier, exp: str, tasks: Sequence[str] | None = None,
     return [c for c in cells if not methods or c.method in methods]
 
 
-def method_config(budget: TaskBudget, method: str) -> LearnerConfig:
+def method_config(budget: TaskBudget, method: str, clients: int = 1) -> LearnerConfig:
     """The task's learner with ``irl.method`` of ``method`` (validated afresh, so f-IRL gets its
-    state-only reward unless the tier sets reward_input)."""
+    state-only reward unless the tier sets reward_input); centralized ML-IRL of a task with
+    ``centralized_total`` gets ``clients`` times the env steps and agent trajectories."""
     data = budget.learner.model_dump(mode="json", exclude_unset=True)
-    data.setdefault("irl", {})["method"] = METHODS[method][0]
+    irl = data.setdefault("irl", {})
+    irl["method"] = METHODS[method][0]
+    if method == "centralized" and budget.centralized_total and not is_finite(budget.env_id):
+        full = budget.learner.irl
+        irl["env_steps"] = full.env_steps * clients
+        irl["agent_trajectories"] = full.agent_trajectories * clients
     return LearnerConfig.model_validate(data)
 
 
