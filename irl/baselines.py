@@ -303,6 +303,7 @@ class FIRLLearner(ContinuousLearner):
         loss.backward()
         grad_norm = torch.sqrt(sum((p.grad.square().sum() for p in self.reward_net.parameters()
                                     if p.grad is not None), torch.zeros(())))
+        self.set_reward_lr()
         self.reward_opt.step()
         with torch.no_grad():
             r_agent = (r[: a_obs.shape[0]] * self.step_weights(a_mask)).sum(1).mean()

@@ -76,6 +76,10 @@ class ContinuousConfig(_Frozen):
     reward_input: Literal["s", "sa"] = Field("sa", description="reward r(s) or r(s, a)")
     reward_hidden: tuple[int, ...] = Field((64, 64), description="reward MLP hidden sizes")
     reward_lr: float = Field(1e-4, gt=0, description="reward Adam learning rate")
+    reward_lr_decay: float = Field(
+        0.0, ge=0, lt=1, description="sigma of eq. (12)'s decaying reward step: the k-th reward "
+        "step of a learner's life (k = mT + t + 1) has learning rate reward_lr / k^sigma; 0 = "
+        "constant (Theorem 1 assumes sigma in (0, 1))")
     reward_weight_decay: float = Field(1e-3, ge=0, description="reward Adam weight decay (L2)")
     reward_clamp: float = Field(10.0, gt=0, description="reward output clamped to [-c, c]")
     discount_reward: bool = Field(

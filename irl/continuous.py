@@ -196,9 +196,20 @@ class ContinuousLearner:
             metrics = {"irl/reward_loss": loss.item(), "irl/reward_gap": -loss.item()}
         grad_norm = torch.sqrt(sum((p.grad.square().sum() for p in self.reward_net.parameters()
                                     if p.grad is not None), torch.zeros(())))
+        self.set_reward_lr()
         self.reward_opt.step()
         return {**metrics, "irl/grad_norm": float(grad_norm),
                 "irl/agent_length": float(a_mask.sum(1).mean())}
+
+    def set_reward_lr(self) -> float:
+        """The learning rate of the coming reward step, reward_lr / k^sigma for the k-th step of
+        this learner's life (k = steps + 1; eq. (12) with ``irl.reward_lr_decay`` = sigma), set
+        on the reward optimiser; returns it."""
+        cfg = self.config.irl
+        lr = cfg.reward_lr / (self.steps + 1) ** cfg.reward_lr_decay
+        for group in self.reward_opt.param_groups:
+            group["lr"] = lr
+        return lr
 
     def get_groups(self, names: Sequence[str] | None = None) -> Groups:
         out: Groups = {}

@@ -349,3 +349,33 @@ def test_extra_methods_run_as_a_variant_with_their_own_table_column(tmp_path: Pa
     assert rec is not None and rec["method"] == {"irl_method": "rkl", "aggregate": "none"}
     table = (out / "table1.md").read_text()
     assert "f-IRL (RKL)" in table and "Table I adds firl_rkl" in table
+
+
+def test_mujoco_tier_centralized_spends_the_federations_budget() -> None:
+    """Table II compares like with like: with ``centralized_total`` the centralized learner runs
+    N x the env steps and agent trajectories per local step (the same M T reward steps); the
+    cpu tier's centralized cells spent one client's budget and still do."""
+    mujoco, cpu = TIERS["mujoco"], TIERS["cpu"]
+    hopper = mujoco.task("Hopper-v5")
+    one = hopper.learner.irl
+    for n in (3, 10):
+        c = method_config(hopper, "centralized", n).irl
+        assert (c.env_steps, c.agent_trajectories) == (n * one.env_steps, n * one.agent_trajectories)
+        assert method_config(hopper, "fmlirl", n).irl.env_steps == one.env_steps
+    reacher = cpu.task("Reacher-v5")
+    assert method_config(reacher, "centralized", 3).irl.env_steps == reacher.learner.irl.env_steps
+    fig2 = exp_cells(mujoco, "fig2")
+    assert {c.method for c in fig2} == {"fmlirl", "centralized", "mlirl_alone"}
+    assert {c.clients for c in fig2} == {3, 5, 10}
+    assert {(c.task, c.length) for c in exp_cells(mujoco, "table1")} == {
+        ("Hopper-v5", 200), ("Hopper-v5", 1000), ("Walker2d-v5", 200), ("Walker2d-v5", 1000)}
+    assert method_config(hopper, "gail").irl.gail_reward == "-log(1-D)"
+    assert method_config(reacher, "gail").irl.gail_reward == "log D"  # what its cells ran
+
+
+def test_fig3_says_where_m_t_is_not_held() -> None:
+    cpu = TIERS["cpu"]
+    assert cpu.fig3_uneven() == [25]  # M T = 40: T = 25 runs M = 1
+    assert all(TIERS[t].fig3_uneven() == [] for t in ("quick", "paper", "mujoco"))
+    rows = {c.local_steps: c.rounds for c in exp_cells(cpu, "fig3") if c.local_steps != 5 or c.length == 50}
+    assert rows[25] == 1 and rows[10] == 4 and rows[1] == 40

@@ -115,3 +115,21 @@ def test_a_mujoco_task_runs_a_local_step() -> None:
     m = lr.local_step()
     assert np.isfinite(m["irl/reward_gap"]) and 1 <= m["irl/agent_length"] <= 30
     assert set(lr.get_groups()) == {"reward", "critic", "actor"}
+
+
+def test_decaying_reward_step_follows_eq_12() -> None:
+    """irl.reward_lr_decay = sigma: the k-th reward step of a learner's life runs at
+    reward_lr / k^sigma (eq. 12, Theorem 1's sigma in (0, 1)); sigma = 0 is the constant step."""
+    decaying = TINY.model_copy(update={"irl": TINY.irl.model_copy(update={"reward_lr_decay": 0.5})})
+    lr = ContinuousLearner("Pendulum-v1", [fake_shard(0)], decaying, seed=1)
+    const = ContinuousLearner("Pendulum-v1", [fake_shard(0)], TINY, seed=1)
+    base = TINY.irl.reward_lr
+    for k in range(1, 4):
+        before = [p.detach().clone() for p in lr.reward_net.parameters()]
+        lr.local_step()
+        const.local_step()
+        assert lr.reward_opt.param_groups[0]["lr"] == pytest.approx(base / k ** 0.5)
+        assert const.reward_opt.param_groups[0]["lr"] == base
+        moved = max(float((p.detach() - q).abs().max()) for p, q in zip(lr.reward_net.parameters(), before,
+                                                               strict=True))
+        assert 0 < moved <= 1.01 * base / k ** 0.5  # Adam moves each weight by at most ~lr
