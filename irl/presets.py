@@ -34,9 +34,12 @@ def _continuous(rounds: int, local_steps: int, eval_every: int, irl: Mapping[str
 
 
 _SMALL_SAC = {"hidden": (64, 64), "batch_size": 100}
+_LOG_D = "log D"
+"""GAIL's SAC reward in the cpu preset: the reference's 0.2 log D(s), what the committed cpu-tier
+cells ran (none of its tasks ends early); irl.gail_reward's own default is -log(1 - D)."""
 _HALF_CHEETAH = _continuous(8, 5, 4, {
     "env_steps": 1000, "agent_trajectories": 3, "reward_lr": 1e-3, "eval_episodes": 3,
-    "disc_steps": 50, "firl_expert_resample": FIRL_EXPERT_RESAMPLE},
+    "disc_steps": 50, "firl_expert_resample": FIRL_EXPERT_RESAMPLE, "gail_reward": _LOG_D},
     {**_SMALL_SAC, "start_steps": 2000})
 
 CPU: dict[str, PresetValues] = {
@@ -47,11 +50,11 @@ CPU: dict[str, PresetValues] = {
     # reward steps; this run has 80).
     "Pendulum-v1": _continuous(16, 5, 2, {
         "env_steps": 500, "agent_trajectories": 5, "reward_lr": 1e-3, "eval_episodes": 5,
-        "disc_steps": 30, "firl_expert_resample": FIRL_EXPERT_RESAMPLE},
+        "disc_steps": 30, "firl_expert_resample": FIRL_EXPERT_RESAMPLE, "gail_reward": _LOG_D},
         {**_SMALL_SAC, "start_steps": 1000}),
     "Reacher-v5": _continuous(8, 5, 2, {
         "env_steps": 400, "agent_trajectories": 10, "reward_lr": 1e-3, "eval_episodes": 10,
-        "disc_steps": 30, "firl_expert_resample": FIRL_EXPERT_RESAMPLE},
+        "disc_steps": 30, "firl_expert_resample": FIRL_EXPERT_RESAMPLE, "gail_reward": _LOG_D},
         {**_SMALL_SAC, "start_steps": 1000}),
     "HalfCheetah-v5": _HALF_CHEETAH,
 }

@@ -124,8 +124,9 @@ def from_preset(preset: str, env_id: str, irl: dict[str, Any] | None = None, **b
 
 
 _LOG_D = {"gail_reward": "log D"}
-"""GAIL's reward of the quick and cpu tiers: the reference's 0.2 log D(s), what their committed cells
-ran (irl.gail_reward's default is now -log(1 - D), which does not pay an agent to end an episode)."""
+"""GAIL's reward of the quick tier: the reference's 0.2 log D(s), as the cpu preset's (what the
+committed cells ran; irl.gail_reward's default is -log(1 - D), which does not pay an agent to end
+an episode)."""
 
 
 _FINITE = LearnerConfig()  # exact gradient (10), the finite learner's defaults
@@ -163,9 +164,9 @@ TIERS: dict[str, Tier] = {
     "cpu": Tier(
         name="cpu", data_root="data/paper",
         tasks=(
-            from_preset("cpu", "Pendulum-v1", _LOG_D, short=50, long=200, transfer_steps=40_000),
-            from_preset("cpu", "Reacher-v5", _LOG_D, short=20, long=50, transfer_steps=16_000),
-            from_preset("cpu", "HalfCheetah-v5", _LOG_D, short=200, long=1000, transfer_steps=40_000,
+            from_preset("cpu", "Pendulum-v1", short=50, long=200, transfer_steps=40_000),
+            from_preset("cpu", "Reacher-v5", short=20, long=50, transfer_steps=16_000),
+            from_preset("cpu", "HalfCheetah-v5", short=200, long=1000, transfer_steps=40_000,
                         seeds=(0, 1)),
         ),
         seeds=(0, 1, 2), clients=(3, 5), methods=BASELINES,

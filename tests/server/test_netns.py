@@ -309,14 +309,18 @@ def test_client_cut_while_waiting_is_back_soon_after_restore(net: Net, wait_for:
     c1 = net.client(1)  # round 1 opens: the server's answer to client 0's long poll is lost
     wait_for(lambda: net.opened(), 60, "round 1 open")
     wait_for(lambda: not tcp_conns(net, 0, net.host_ip(1)), 30, "the server to drop client 0's connection")
-    assert tcp_conns(net, 1, net.server_ip), "the client's end is still open (half-open connection)"
+    # Usually the client's end is still open here (half-open: the case this test is about). Its
+    # own keepalive (a ping every 10 s, 5 s to answer) may have closed it first when its last ping
+    # went out just after the cut (seen in fresh-clone CI runs); either way it must be back soon.
+    half_open = bool(tcp_conns(net, 1, net.server_ip))
     net.lab.restore(1)
     t_restore = time.time()
     bound = 8.0  # a few backoff steps; the test gives up waiting soon after (the bug: ~18 s)
     end = time.monotonic() + bound + 2
     while not (hb := net.heartbeats("client0")) and time.monotonic() < end:
         time.sleep(0.05)
-    print(f"\n(half-open) cut {t_restore - t_cut:.2f} s; client 0 "
+    print(f"\n({'half-open' if half_open else 'closed by the client first'}) cut "
+          f"{t_restore - t_cut:.2f} s; client 0 "
           + (f"back {ts(hb[0]) - t_restore:.2f} s after the restore" if hb else
              f"not back {bound + 2:.0f} s after the restore"))
     assert hb and ts(hb[0]) - t_restore <= bound, "client 0 is not back soon after the restore"
