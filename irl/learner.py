@@ -169,16 +169,15 @@ def run_clients_local_steps(learners: Sequence[Learner], steps: int) -> list[dic
     the others one after another."""
     from fmlirl.irl.continuous import LOCKSTEP_MAX_WIDTH, ContinuousLearner, lockstep_local_steps
 
-    groups: dict[tuple[str, ...], list[ContinuousLearner]] = {}
+    groups: dict[tuple[str, ...], dict[int, ContinuousLearner]] = {}
     out: dict[int, dict[str, float]] = {}
     for i, learner in enumerate(learners):
         if isinstance(learner, ContinuousLearner):
             wide = max(learner.config.sac.hidden) > LOCKSTEP_MAX_WIDTH  # faster one by one
             key = (*learner.lockstep_key(), str(i)) if wide else learner.lockstep_key()
-            groups.setdefault(key, []).append(learner)
+            groups.setdefault(key, {})[i] = learner
         else:
             out[i] = run_local_steps(learner, steps)
-    index = {id(lr): i for i, lr in enumerate(learners)}
     for batch in groups.values():
-        out.update(zip((index[id(lr)] for lr in batch), lockstep_local_steps(batch, steps), strict=True))
+        out.update(zip(batch, lockstep_local_steps(list(batch.values()), steps), strict=True))
     return [out[i] for i in range(len(learners))]

@@ -29,7 +29,7 @@ from torch import Tensor
 
 from fmlirl.irl.flat import FlatParameters, adam_steps
 from fmlirl.irl.sac import SAC
-from fmlirl.irl.sac_fast import relu_backward_
+from fmlirl.irl.sac_fast import CriticActs, relu_backward_, twin_q_into
 from fmlirl.irl.sac_nets import LOG_STD_MAX, LOG_STD_MIN, LOGP_CONST, Batch, UpdateResult
 
 
@@ -88,28 +88,6 @@ class _Critic:
         self.w_act_t = ws[0][:, obs_dim:].transpose(1, 2)  # first layer's action rows, (nE, h, act)
 
 
-class _Acts:
-    """Activations of one forward pass of n twin critics: (nE, B, h_k) and Q (nE, B)."""
-
-    def __init__(self, rows: int, batch: int, hidden: tuple[int, ...]) -> None:
-        self.h = [torch.empty(rows, batch, w) for w in hidden]
-        self.h_member = [[h[m] for h in self.h] for m in range(rows)]
-        self.h_t = [h.transpose(1, 2) for h in self.h]
-        self.last_t_member = [self.h[-1][m].t() for m in range(rows)]
-        self.q = torch.empty(rows, batch)
-        self.q_member = [self.q[m] for m in range(rows)]
-
-
-def _twin_q_into(x: Tensor, net: _Critic, acts: _Acts) -> Tensor:
-    """Q (nE, B) of the stacked critics on x (nE, B, in); the activations go into ``acts``."""
-    h = x
-    for (w, b), out in zip(net.hidden, acts.h, strict=True):
-        h = torch.baddbmm(b, h, w, out=out).relu_()
-    for h_m, w_m, q_m in zip(acts.h_member, net.w_out, acts.q_member, strict=True):
-        torch.mv(h_m[-1], w_m, out=q_m)
-    return acts.q.add_(net.b_out)
-
-
 class _Buffers:
     """Everything an update of n agents at batch size B writes, allocated once."""
 
@@ -145,8 +123,8 @@ class _Buffers:
         self.x_q, self.x_next, self.x_pi = (torch.empty(n, batch, o + a) for _ in range(3))
         self.x_members = torch.empty(rows, batch, o + a)
         self.x_q_members = torch.empty(rows, batch, o + a)  # kept for the critic's backward
-        self.q_acts = _Acts(rows, batch, hidden)
-        self.s_acts = _Acts(rows, batch, hidden)
+        self.q_acts = CriticActs(rows, batch, hidden)
+        self.s_acts = CriticActs(rows, batch, hidden)
         self.dq = torch.empty(rows, batch)
         self.c_g = [torch.empty(rows, batch, w) for w in hidden]
         # Gradients in (nE, ...) / (n, ...) layouts, then each network's (n, P) matrix.
@@ -305,13 +283,13 @@ class BatchedSAC:
         _actor_forward(buf, actor, obs, next_obs, noise.view(n, 2 * B, -1).transpose(1, 2))
 
         torch.cat([next_obs, buf.pi_next.transpose(1, 2)], 2, out=buf.x_next)
-        q_next = _twin_q_into(_members(buf, buf.x_next, buf.x_members), target, buf.s_acts)
+        q_next = twin_q_into(_members(buf, buf.x_next, buf.x_members), target, buf.s_acts)
         q_next = q_next.view(n, buf.members, B).amin(1)
         soft_v = torch.sub(q_next, buf.logp_next, alpha=cfg.alpha)
         tgt = torch.addcmul(reward, terminal.mul(-cfg.gamma).add_(cfg.gamma), soft_v)
 
         torch.cat([obs, act], 2, out=buf.x_q)
-        q = _twin_q_into(_members(buf, buf.x_q, buf.x_q_members), critic, buf.q_acts)
+        q = twin_q_into(_members(buf, buf.x_q, buf.x_q_members), critic, buf.q_acts)
         diff = q.view(n, buf.members, B) - tgt.unsqueeze(1)
         _critic_backward(buf, critic, torch.mul(diff.view(-1, B), 2.0 / B, out=buf.dq))
         for view, g in zip(buf.c_grad_views, (*buf.c_gw, *buf.c_gb), strict=True):
@@ -320,7 +298,7 @@ class BatchedSAC:
 
         buf.critic.refresh(agents)  # the updated critic (critic's views see it)
         torch.cat([obs, buf.pi_obs.transpose(1, 2)], 2, out=buf.x_pi)
-        q_pi = _twin_q_into(_members(buf, buf.x_pi, buf.x_members), critic, buf.s_acts)
+        q_pi = twin_q_into(_members(buf, buf.x_pi, buf.x_members), critic, buf.s_acts)
         q_pi_min = _min_q_act_grad(buf, critic, q_pi)
         _actor_backward(buf, actor, cfg.alpha)
         actor_grads = [g for pair in zip(buf.a_gw, buf.a_gb, strict=True) for g in pair]

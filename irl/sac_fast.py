@@ -7,6 +7,8 @@ computed differs. docs/sac-speed.md has the measurements against stable-baseline
 
 from __future__ import annotations
 
+from typing import Protocol
+
 import torch
 from torch import Tensor
 
@@ -55,9 +57,18 @@ class _CriticViews:
         self.w_act_t = [ws[0][e, obs_dim:].t() for e in members]  # first layer, action rows only
 
 
-class _CriticActs:
+class CriticLayers(Protocol):
+    """What `twin_q_into` reads of a critic ensemble: hidden layers (E, in, out) and (E, 1, out),
+    each member's output weights (h,), the output biases (E, 1)."""
+
+    hidden: list[tuple[Tensor, Tensor]]
+    w_out: list[Tensor]
+    b_out: Tensor
+
+
+class CriticActs:
     """Activations of one twin-critic forward pass: hidden layers (E, B, h_k) and Q (E, B), with
-    per-member and transposed views."""
+    per-member and transposed views (E = 2 N members for a batch of N clients)."""
 
     def __init__(self, members: int, batch: int, hidden: tuple[int, ...]) -> None:
         self.h = [torch.empty(members, batch, w) for w in hidden]
@@ -68,9 +79,9 @@ class _CriticActs:
         self.q_member = [self.q[e] for e in range(members)]
 
 
-def _twin_q_into(x: Tensor, net: _CriticViews, acts: _CriticActs) -> Tensor:
-    """Q (E, B) of the ensemble `net` on x, an input (B, in) expanded to (E, B, in); it writes
-    the activations into `acts`."""
+def twin_q_into(x: Tensor, net: CriticLayers, acts: CriticActs) -> Tensor:
+    """Q (E, B) of the ensemble `net` on x (E, B, in) (an input (B, in) expanded, or one per
+    member); it writes the activations into `acts`."""
     h = x
     for (w, b), out in zip(net.hidden, acts.h, strict=True):
         h = torch.baddbmm(b, h, w, out=out).relu_()
@@ -124,8 +135,8 @@ class _UpdateBuffers:
         self.x_pi_members = self.x_pi.expand(members, -1, -1)
         self.critic = _CriticViews(sac.critic, o)
         self.target = _CriticViews(sac.critic_target, o)
-        self.q_acts = _CriticActs(members, batch, hidden)  # the loss' pass, kept for its backward
-        self.s_acts = _CriticActs(members, batch, hidden)  # the target's, then the actor loss' pass
+        self.q_acts = CriticActs(members, batch, hidden)  # the loss' pass, kept for its backward
+        self.s_acts = CriticActs(members, batch, hidden)  # the target's, then the actor loss' pass
         # Critic gradients: per hidden layer (E, B, h_k); the parameters' gradients in their order.
         self.dq = torch.empty(members, batch)
         self.dq_col = self.dq.unsqueeze(-1)
@@ -159,7 +170,7 @@ def _critic_backward(buf: _UpdateBuffers, dq: Tensor) -> None:
     dq = d loss / d Q (E, B) and the activations of the loss' forward pass (buf.q_acts)."""
     acts, net = buf.q_acts, buf.critic
     for h_t, d, g_w in zip(acts.last_t_member, buf.dq_member, buf.c_gw_out_member, strict=True):
-        torch.mv(h_t, d, out=g_w)  # output layer, member by member (see _twin_q_into)
+        torch.mv(h_t, d, out=g_w)  # output layer, member by member (see twin_q_into)
     torch.sum(dq, 1, keepdim=True, out=buf.c_gb_out)
     layer_in_t = [buf.x_q_members_t, *acts.h_t]
     g = torch.mul(buf.dq_col, net.w_out_row, out=buf.c_g[-1])  # d loss / d last hidden layer
@@ -244,18 +255,18 @@ class FastUpdate:
         _actor_forward(buf, obs, next_obs, noise.view(2 * B, -1).t())
 
         torch.cat([next_obs, buf.pi_next_t], 1, out=buf.x_next)
-        q_next = _twin_q_into(buf.x_next_members, buf.target, buf.s_acts).amin(0)
+        q_next = twin_q_into(buf.x_next_members, buf.target, buf.s_acts).amin(0)
         soft_v = torch.sub(q_next, buf.logp_next, alpha=cfg.alpha)
         target = torch.addcmul(reward, terminal.mul(-cfg.gamma).add_(cfg.gamma), soft_v)
 
         torch.cat([obs, act], 1, out=buf.x_q)
-        q = _twin_q_into(buf.x_q_members, buf.critic, buf.q_acts)
+        q = twin_q_into(buf.x_q_members, buf.critic, buf.q_acts)
         diff = q - target
         _critic_backward(buf, torch.mul(diff, 2.0 / B, out=buf.dq))  # d/dQ of the summed MSEs
         sac.critic_opt.step()
 
         torch.cat([obs, buf.pi_obs_t], 1, out=buf.x_pi)
-        q_pi = _twin_q_into(buf.x_pi_members, buf.critic, buf.s_acts)  # the updated critic
+        q_pi = twin_q_into(buf.x_pi_members, buf.critic, buf.s_acts)  # the updated critic
         q_pi_min = _min_q_act_grad(buf, q_pi)
         _actor_backward(buf, cfg.alpha)
         sac.actor_opt.step()
