@@ -32,9 +32,10 @@ def _curve(recs: dict[Cell, dict[str, Any]], **match: Any) -> tuple[list[int], n
 
 
 def _band(ax: Any, xs: Sequence[float], ys: np.ndarray, label: str, **kw: Any) -> None:
-    ax.plot(xs, ys.mean(0), label=f"{label} ({ys.shape[0]} seeds)", **kw)
+    (line,) = ax.plot(xs, ys.mean(0), label=f"{label} ({ys.shape[0]} seeds)", **kw)
     if ys.shape[0] > 1:
-        ax.fill_between(xs, ys.mean(0) - ys.std(0), ys.mean(0) + ys.std(0), alpha=0.2)
+        ax.fill_between(xs, ys.mean(0) - ys.std(0), ys.mean(0) + ys.std(0), alpha=0.2,
+                        facecolor=line.get_color())
 
 
 def fig2(tier: Tier, recs: dict[Cell, dict[str, Any]], path: Path) -> bool:
@@ -105,6 +106,54 @@ def fig3(tier: Tier, recs: dict[Cell, dict[str, Any]], path: Path) -> bool:
         ax.set_title(task)
         ax.legend(fontsize=7)
     axes[0].set_ylabel("final true return (mean over clients)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def table1_curves(tier: Tier, recs: dict[Cell, dict[str, Any]], path: Path) -> bool:
+    """Table I's learning curves: one panel per (task, N, L) with cells, every method's mean over
+    clients against rounds (mean +/- std over seeds), with the best level's expert return and
+    the random policy's as lines. BC has no rounds of learning and is drawn as its final return."""
+    panels = []
+    for t in tier.tasks:
+        for n in tier.clients:
+            for length in (t.short, t.long):
+                match = {"task": t.env_id, "clients": n, "length": length, "rounds": t.rounds,
+                         "local_steps": t.local_steps}
+                if any(_curve(recs, method=m, **match) for m in tier.methods):
+                    panels.append((f"{t.env_id} ({n}, {length})", match))
+    if not panels:
+        return False
+    plt = _plt()
+    cols = min(len(panels), 4)
+    rows = -(-len(panels) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.4 * cols, 3.6 * rows), squeeze=False)
+    for ax, (title, match) in zip(axes.flat, panels, strict=False):
+        ref = None
+        for i, m in enumerate(tier.methods):  # one colour per method in every panel
+            cv = _curve(recs, method=m, **match)
+            if cv is None:
+                continue
+            if len(cv[0]) > 1:
+                _band(ax, cv[0], cv[1], LABELS[m], color=f"C{i}")
+            else:
+                ax.axhline(float(cv[1].mean()), ls="-.", lw=1, color=f"C{i}",
+                           label=f"{LABELS[m]} ({cv[1].shape[0]} seeds)")
+            ref = ref or next(r["result"] for c, r in recs.items()
+                              if c.method == m and all(getattr(c, k) == v for k, v in match.items()))
+        if ref is not None:
+            ax.axhline(ref["expert_best_return"], color="tab:green", ls="--", lw=0.8,
+                       label="best level's expert")
+            ax.axhline(ref["random_return"], color="tab:red", ls=":", lw=0.8, label="random")
+        ax.set_title(title)
+        ax.set_xlabel("round m")
+        ax.legend(fontsize=6)
+    for ax in list(axes.flat)[len(panels):]:
+        ax.set_visible(False)
+    for r in range(rows):
+        axes[r][0].set_ylabel("true return (mean over clients)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -13,7 +13,7 @@ import numpy as np
 
 from fmlirl.bench.paper.cells import read_cell
 from fmlirl.bench.paper.cost import estimate, hms
-from fmlirl.bench.paper.figures import fig2, fig3, fig3_data, fig4
+from fmlirl.bench.paper.figures import fig2, fig3, fig3_data, fig4, table1_curves
 from fmlirl.bench.paper.tiers import EXPERIMENTS, LABELS, TIERS, Cell, Tier, exp_cells, is_finite
 from fmlirl.common.files import write_atomic
 
@@ -330,6 +330,12 @@ def write_reports(tier: Tier, exps: Sequence[str], cells_dir: Path, out: Path,
                           "evaluation, per-episode sums, mean over clients and seeds; they add up "
                           "to the return. A state-only reward (f-IRL's r(s), GAIL's D(s)) cannot "
                           "see a control cost.", "", *comp]
+            curves = out / "table1.png"
+            if table1_curves(tier, recs, curves):
+                lines += ["## Learning curves", "",
+                          "True return (mean over clients) at every evaluation round, mean ± std "
+                          "over seeds, one panel per setting.", "", "![table1](table1.png)", ""]
+                written.append(curves)
             path = out / "table1.md"
             write_atomic(path, "\n".join(lines))
         elif exp == "transfer":

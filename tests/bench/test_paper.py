@@ -86,7 +86,8 @@ def test_ray_executor_writes_the_local_executors_cells(quick_run: tuple[Path, Pa
 
 def test_quick_tier_writes_every_report(quick_run: tuple[Path, Path]) -> None:
     cells, out = quick_run
-    for name in ("table1.md", "fig2.png", "fig3.png", "fig4.png", "transfer.md", "claims.json"):
+    for name in ("table1.md", "table1.png", "fig2.png", "fig3.png", "fig4.png", "transfer.md",
+                 "claims.json"):
         assert (out / name).stat().st_size > 0, name
     assert (out.parent / "README.md").read_text().count("| **") >= 7  # one verdict per claim
     table = (out / "table1.md").read_text()
