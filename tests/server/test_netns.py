@@ -51,7 +51,8 @@ from typing import TYPE_CHECKING, Any
 
 import pytest
 
-from fmlirl.common.grpc_options import KEEPALIVE_TIMEOUT_MS
+from fmlirl.client.session import Backoff
+from fmlirl.common.grpc_options import KEEPALIVE_TIMEOUT_MS, RECONNECT_BACKOFF_MS
 
 if TYPE_CHECKING:
     from tests.server.conftest import Net
@@ -315,7 +316,10 @@ def test_client_cut_while_waiting_is_back_soon_after_restore(net: Net, wait_for:
     half_open = bool(tcp_conns(net, 1, net.server_ip))
     net.lab.restore(1)
     t_restore = time.time()
-    bound = 8.0  # a few backoff steps; the test gives up waiting soon after (the bug: ~18 s)
+    # At worst one of the client's retry delays (full jitter, capped) and then one of its
+    # channel's reconnect delays (capped, +-20% jitter) after the restore; the bug was ~18 s.
+    # (8 s, the bound before, was missed by 0.03 s in a fresh-clone CI run: closed-first case.)
+    bound = Backoff().cap_s + RECONNECT_BACKOFF_MS[1] / 1000 * 1.2
     end = time.monotonic() + bound + 2
     while not (hb := net.heartbeats("client0")) and time.monotonic() < end:
         time.sleep(0.05)
