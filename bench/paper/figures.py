@@ -115,7 +115,8 @@ def fig3(tier: Tier, recs: dict[Cell, dict[str, Any]], path: Path) -> bool:
 def table1_curves(tier: Tier, recs: dict[Cell, dict[str, Any]], path: Path) -> bool:
     """Table I's learning curves: one panel per (task, N, L) with cells, every method's mean over
     clients against rounds (mean +/- std over seeds), with the best level's expert return and
-    the random policy's as lines. BC has no rounds of learning and is drawn as its final return."""
+    the random policy's as lines (from any of the task's cells: they are the task's). A method
+    with a single evaluation is drawn as a horizontal line at it."""
     panels = []
     for t in tier.tasks:
         for n in tier.clients:
@@ -131,7 +132,6 @@ def table1_curves(tier: Tier, recs: dict[Cell, dict[str, Any]], path: Path) -> b
     rows = -(-len(panels) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4.4 * cols, 3.6 * rows), squeeze=False)
     for ax, (title, match) in zip(axes.flat, panels, strict=False):
-        ref = None
         for i, m in enumerate(tier.methods):  # one colour per method in every panel
             cv = _curve(recs, method=m, **match)
             if cv is None:
@@ -141,12 +141,10 @@ def table1_curves(tier: Tier, recs: dict[Cell, dict[str, Any]], path: Path) -> b
             else:
                 ax.axhline(float(cv[1].mean()), ls="-.", lw=1, color=f"C{i}",
                            label=f"{LABELS[m]} ({cv[1].shape[0]} seeds)")
-            ref = ref or next(r["result"] for c, r in recs.items()
-                              if c.method == m and all(getattr(c, k) == v for k, v in match.items()))
-        if ref is not None:
-            ax.axhline(ref["expert_best_return"], color="tab:green", ls="--", lw=0.8,
-                       label="best level's expert")
-            ax.axhline(ref["random_return"], color="tab:red", ls=":", lw=0.8, label="random")
+        ref = next(r["result"] for c, r in recs.items() if c.task == match["task"])
+        ax.axhline(ref["expert_best_return"], color="tab:green", ls="--", lw=0.8,
+                   label="best level's expert")
+        ax.axhline(ref["random_return"], color="tab:red", ls=":", lw=0.8, label="random")
         ax.set_title(title)
         ax.set_xlabel("round m")
         ax.legend(fontsize=6)

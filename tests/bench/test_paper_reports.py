@@ -12,8 +12,8 @@ import pytest
 from fmlirl.bench.paper.report import write_readme, write_reports
 from fmlirl.bench.paper.tiers import EXPERIMENTS, TIERS
 
-REPORTS = ("table1.md", "table1.png", "transfer.md", "fig2.md", "fig2.png", "fig3.md", "fig3.png", "fig4.md",
-           "fig4.png", "claims.json")
+REPORTS = ("table1.md", "table1.png", "transfer.md", "fig2.md", "fig2.png", "fig3.md", "fig3.png",
+           "fig4.md", "fig4.png", "claims.json")
 
 
 @pytest.fixture(scope="module")
