@@ -40,7 +40,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--methods", nargs="+", help="only the cells of these methods (a transfer "
                    "cell counts as its source's method)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="a learner setting for every task of the tier, e.g. irl.reward_lr=1e-4 "
+                   help="a learner setting for every task of the tier, e.g. irl.reward_lr=1e-4, "
+                   "or a task budget: task.rounds, task.local_steps, task.eval_every "
                    "(repeatable; needs --variant)")
     p.add_argument("--extra-methods", nargs="+", default=[], choices=sorted(METHODS),
                    metavar="METHOD", help="Table I methods the tier does not list, e.g. firl_rkl "

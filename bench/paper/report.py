@@ -399,8 +399,9 @@ reports under `docs/results/cpu/`). It is resumable: a finished cell is kept and
 cut short is redone. Cells are separate files, so processes on disjoint `--tasks` or `--methods`
 may run side by side, one per core. A variant (`--set irl.reward_weight_decay=0 --variant wd0`,
 with `--tasks`, `--methods` and `--seeds` to pick cells) reruns cells with a changed learner
-under `docs/results/<tier>/variants/<name>/`, apart from the tier's cells; `--extra-methods
-firl_rkl firl_js --variant NAME` adds Table I methods the tier does not list.
+or budget (`--set task.rounds=16`: M, T and `eval_every` are task fields) under
+`docs/results/<tier>/variants/<name>/`, apart from the tier's cells; `--extra-methods firl_rkl
+firl_js --variant NAME` adds Table I methods the tier does not list.
 The cpu and paper tiers read `data/paper/<env>/level{k}_*.npz` (`fml experts` makes them); the
 true returns of each level (the table of the paper's Data 1-7 that it never published) are in
 `data/paper/<env>/experts.md`: [Pendulum-v1](../../data/paper/Pendulum-v1/experts.md),

@@ -339,12 +339,20 @@ def method_config(budget: TaskBudget, method: str, clients: int = 1) -> LearnerC
     return LearnerConfig.model_validate(data)
 
 
+TASK_FIELDS = ("rounds", "local_steps", "eval_every")
+"""The task budget fields a variant may set (``--set task.rounds=16``): M, T and how often to
+evaluate; every other ``SECTION.FIELD`` is a LearnerConfig setting."""
+
+
 def with_overrides(tier: Tier, overrides: Sequence[str]) -> Tier:
-    """``tier`` with each ``KEY=VALUE`` (a dotted LearnerConfig field, the value JSON or a bare
-    string) applied to every task's learner, validated, and named in the tier's note."""
+    """``tier`` with each ``KEY=VALUE`` applied to every task, validated, and named in the tier's
+    note: ``task.rounds`` / ``task.local_steps`` / ``task.eval_every`` (a positive integer) set
+    the task's budget, any other dotted LearnerConfig field (the value JSON or a bare string) its
+    learner. A cell's name carries M and T, so cells of another budget never mix with the tier's."""
     tasks = []
     for t in tier.tasks:
         data = t.learner.model_dump(mode="json", exclude_unset=True)
+        budget: dict[str, int] = {}
         for item in overrides:
             key, sep, raw = item.partition("=")
             parts = key.strip().split(".")
@@ -354,16 +362,23 @@ def with_overrides(tier: Tier, overrides: Sequence[str]) -> Tier:
                 value = json.loads(raw)
             except json.JSONDecodeError:
                 value = raw
+            if parts[0] == "task":
+                if parts[1] not in TASK_FIELDS:
+                    raise ConfigError(f"--set {item!r}: a task's budget fields are {', '.join(TASK_FIELDS)}")
+                if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                    raise ConfigError(f"--set {item!r}: {key.strip()} takes a positive integer")
+                budget[parts[1]] = value
+                continue
             data.setdefault(parts[0], {})[parts[1]] = value
         try:
             learner = LearnerConfig.model_validate(data)
         except ValidationError as e:
             raise ConfigError(f"--set {' '.join(overrides)} for {t.env_id}: {e}") from None
-        tasks.append(replace(t, learner=learner))
+        tasks.append(replace(t, learner=learner, rounds=budget.get("rounds", t.rounds),
+                             local_steps=budget.get("local_steps", t.local_steps),
+                             eval_every=budget.get("eval_every", t.eval_every)))
     return replace(tier, tasks=tuple(tasks),
                    note=f"{tier.note} Variant: {', '.join(overrides)} on every task.")
-
-
 
 
 def resolve_tier(name: str, overrides: Sequence[str] = (), extra_methods: Sequence[str] = ()) -> Tier:

@@ -297,7 +297,15 @@ def test_a_variant_overrides_every_tasks_learner_and_keeps_its_cells_apart(
         assert t.learner.irl.reward_weight_decay == 0 and t.learner.sac.alpha == 0.1
         assert t.learner.irl.env_steps == base.learner.irl.env_steps  # the rest unchanged
     assert "Variant: irl.reward_weight_decay=0, sac.alpha=0.1" in tier.note
-    for bad in ["irl.bogus=1", "reward_lr=1", "irl.reward_lr"]:
+    budget = with_overrides(TIERS["mujoco"], ["task.rounds=16", "irl.reward_lr=3e-4"])
+    for t, base in zip(budget.tasks, TIERS["mujoco"].tasks, strict=True):
+        assert (t.rounds, t.local_steps, t.eval_every) == (16, base.local_steps, base.eval_every)
+        assert t.learner.irl.reward_lr == 3e-4
+    # M is in a cell's name: the variant's cells are its own, even in the tier's directory.
+    names = {c.name for c in exp_cells(budget, "table1", ["Hopper-v5"], [0], ["fmlirl"])}
+    assert names == {"n3_L200_M16_T5_fmlirl_s0", "n3_L1000_M16_T5_fmlirl_s0"}
+    for bad in ["irl.bogus=1", "reward_lr=1", "irl.reward_lr", "task.seeds=[1]", "task.rounds=0",
+                "task.rounds=2.5", "task.local_steps=true", "task.eval_every=x"]:
         with pytest.raises(ConfigError, match="--set"):
             with_overrides(TIERS["cpu"], [bad])
     with pytest.raises(ConfigError, match="go together"):
