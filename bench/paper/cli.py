@@ -39,6 +39,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="run nothing: write the reports from the cells already on disk")
     p.add_argument("--methods", nargs="+", help="only the cells of these methods (a transfer "
                    "cell counts as its source's method)")
+    p.add_argument("--clients", type=int, nargs="+", help="only the cells of these client counts N")
+    p.add_argument("--lengths", type=int, nargs="+", help="only the cells of these trajectory "
+                   "lengths L (e.g. Table I's long setting alone)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="a learner setting for every task of the tier, e.g. irl.reward_lr=1e-4, "
                    "or a task budget: task.rounds, task.local_steps, task.eval_every "
@@ -73,16 +76,17 @@ def main(argv: list[str] | None = None) -> int:
     for t in args.tasks or []:
         tier.task(t)
     if args.dry_run:
-        print("\n".join(dry_run(tier, exps, args.tasks, args.seeds, cells_dir, args.methods)))
+        print("\n".join(dry_run(tier, exps, args.tasks, args.seeds, cells_dir, args.methods,
+                                  args.clients, args.lengths)))
         return 0
     import torch
 
     def chosen(exp: str) -> list[Cell]:
-        return exp_cells(tier, exp, args.tasks, args.seeds, args.methods)
+        return exp_cells(tier, exp, args.tasks, args.seeds, args.methods, args.clients, args.lengths)
 
     every = [c for exp in exps for c in chosen(exp)]
     if not every:
-        raise ConfigError("no cells match --exp/--tasks/--methods")
+        raise ConfigError("no cells match --exp/--tasks/--methods/--clients/--lengths")
     missing = [f"{env_id}: {status}" for env_id in dict.fromkeys(c.task for c in every)
                if (status := data_status(tier, env_id, max(c.clients for c in every if c.task == env_id),
                                          max(c.length for c in every if c.task == env_id))

@@ -100,11 +100,12 @@ def hms(seconds: float) -> str:
 
 def dry_run(tier: Tier, exps: Sequence[str], tasks: Sequence[str] | None,
             seeds: Sequence[int] | None, cells_dir: Path,
-            methods: Sequence[str] | None = None) -> list[str]:
+            methods: Sequence[str] | None = None, clients: Sequence[int] | None = None,
+            lengths: Sequence[int] | None = None) -> list[str]:
     """Every cell (of ``methods``, default all) with its env-step budget and estimated time,
     totals per experiment, and whether each task's data is there."""
     def chosen(exp: str) -> list[Cell]:
-        return exp_cells(tier, exp, tasks, seeds, methods)
+        return exp_cells(tier, exp, tasks, seeds, methods, clients, lengths)
 
     lines = [f"tier {tier.name}: {tier.note}", f"cells dir {cells_dir}", ""]
     every = [c for exp in exps for c in chosen(exp)]

@@ -263,9 +263,11 @@ def _methods_for(tier: Tier, env_id: str, methods: Sequence[str]) -> list[str]:
 
 def exp_cells(tier: Tier, exp: str, tasks: Sequence[str] | None = None,
               seeds: Sequence[int] | None = None,
-              methods: Sequence[str] | None = None) -> list[Cell]:
+              methods: Sequence[str] | None = None, clients: Sequence[int] | None = None,
+              lengths: Sequence[int] | None = None) -> list[Cell]:
     """The cells ``exp`` reads, in run order (a transfer after its source run); with
-    ``methods``, only theirs (a transfer cell counts as its source's method)."""
+    ``methods``, only theirs (a transfer cell counts as its source's method); with ``clients``
+    or ``lengths``, only the cells of those N or L."""
     def wanted(env_id: str) -> bool:
         return not tasks or env_id in tasks
 
@@ -322,7 +324,8 @@ def exp_cells(tier: Tier, exp: str, tasks: Sequence[str] | None = None,
                     cells.append(replace(run, kind="transfer"))
     elif exp not in EXPERIMENTS:
         raise ConfigError(f"unknown experiment {exp!r}; choose from {EXPERIMENTS} or all")
-    return [c for c in cells if not methods or c.method in methods]
+    return [c for c in cells if (not methods or c.method in methods)
+            and (not clients or c.clients in clients) and (not lengths or c.length in lengths)]
 
 
 def method_config(budget: TaskBudget, method: str, clients: int = 1) -> LearnerConfig:

@@ -304,6 +304,10 @@ def test_a_variant_overrides_every_tasks_learner_and_keeps_its_cells_apart(
     # M is in a cell's name: the variant's cells are its own, even in the tier's directory.
     names = {c.name for c in exp_cells(budget, "table1", ["Hopper-v5"], [0], ["fmlirl"])}
     assert names == {"n3_L200_M16_T5_fmlirl_s0", "n3_L1000_M16_T5_fmlirl_s0"}
+    long = exp_cells(budget, "table1", ["Hopper-v5"], [0], ["fmlirl"], lengths=[1000])
+    assert [c.name for c in long] == ["n3_L1000_M16_T5_fmlirl_s0"]
+    fig2 = exp_cells(budget, "fig2", None, [1], ["mlirl_alone"], clients=[3, 10])
+    assert [(c.clients, c.length) for c in fig2] == [(3, 1000), (10, 1000)]
     for bad in ["irl.bogus=1", "reward_lr=1", "irl.reward_lr", "task.seeds=[1]", "task.rounds=0",
                 "task.rounds=2.5", "task.local_steps=true", "task.eval_every=x"]:
         with pytest.raises(ConfigError, match="--set"):
