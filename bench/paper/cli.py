@@ -2,7 +2,8 @@
 transfer, as resumable cells.
 
     fml bench paper --tier quick|cpu|paper --exp table1|fig2|fig3|fig4|transfer|all
-                    [--tasks ...] [--seeds ...] [--cells-dir DIR] [--out DIR] [--dry-run]
+                    [--tasks ...] [--seeds ...] [--methods ...] [--clients ...] [--lengths ...]
+                    [--set KEY=VALUE --variant NAME] [--cells-dir DIR] [--out DIR] [--dry-run]
 
 Tiers and their cells: :mod:`.tiers`; running and storing cells: :mod:`.cells`; the dry run's
 cost model: :mod:`.cost`; the reports, computed from the cell files alone: :mod:`.report`.
