@@ -1,13 +1,16 @@
-"""SAC on a task's TRUE reward with the cpu tier's SAC settings, evaluated along the way.
+"""SAC on a task's TRUE reward with a tier's SAC settings, evaluated along the way.
 
-A diagnostic for docs/results/cpu/findings.md: do the transient collapses of the ML-IRL runs on
-Pendulum-v1 (a swing-up lost for one evaluation, then found again) come from SAC at these
-settings, or from the learned reward moving under it? Same SAC config, budget per client and
-evaluation spacing (every 2 rounds x 5 local steps x 500 env steps = 5,000 env steps, 5
-deterministic episodes) as the tier's Pendulum cells.
+A diagnostic for the tiers' findings: how far does the lower level alone get at a tier's budget,
+and do the transient collapses of the ML-IRL runs on Pendulum-v1 (a swing-up lost for one
+evaluation, then found again) come from SAC at these settings, or from the learned reward moving
+under it? Same SAC config, budget per client (M x T x env steps) and evaluation spacing
+(eval_every rounds x T x env steps; the cpu tier's Pendulum: 5,000 env steps, 5 deterministic
+episodes) as the tier's cells of that task.
 
     .venv/bin/python -m fmlirl.bench.paper.true_reward_curve --task Pendulum-v1 --seeds 0 1 2 \
         --out docs/results/cpu/diagnostics/sac-true-reward-Pendulum-v1.json
+    .venv/bin/python -m fmlirl.bench.paper.true_reward_curve --tier mujoco --task Walker2d-v5 \
+        --seeds 0 --out docs/results/mujoco/diagnostics/sac-true-reward-Walker2d-v5.json
 """
 
 from __future__ import annotations
@@ -26,12 +29,13 @@ from fmlirl.irl.sac import train_sac
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--tier", default="cpu", choices=sorted(TIERS))
     p.add_argument("--task", default="Pendulum-v1")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args()
     torch.set_num_threads(1)
-    budget = TIERS["cpu"].task(args.task)
+    budget = TIERS[args.tier].task(args.task)
     steps = budget.rounds * budget.local_steps * budget.learner.irl.env_steps
     every = budget.eval_every * budget.local_steps * budget.learner.irl.env_steps
     curves = {}
@@ -43,7 +47,8 @@ def main() -> None:
         print(seed, [round(r) for _, r in history], flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({
-        "task": args.task, "sac": budget.learner.sac.model_dump(mode="json"), "env_steps": steps,
+        "tier": args.tier, "task": args.task, "sac": budget.learner.sac.model_dump(mode="json"),
+        "env_steps": steps,
         "eval_every": every, "eval_episodes": budget.learner.irl.eval_episodes,
         "commit": git_state(), "wall_seconds": time.perf_counter() - t0, "curves": curves}, indent=1) + "\n")
 
