@@ -11,6 +11,8 @@ episodes) as the tier's cells of that task.
         --out docs/results/cpu/diagnostics/sac-true-reward-Pendulum-v1.json
     .venv/bin/python -m fmlirl.bench.paper.true_reward_curve --tier mujoco --task Walker2d-v5 \
         --seeds 0 --out docs/results/mujoco/diagnostics/sac-true-reward-Walker2d-v5.json
+    .venv/bin/python -m fmlirl.bench.paper.true_reward_curve --tier mujoco --task Walker2d-v5 \
+        --seeds 0 --set 'sac.hidden=[128,128]' --out docs/results/mujoco/diagnostics/...
 """
 
 from __future__ import annotations
@@ -22,8 +24,9 @@ from pathlib import Path
 
 import torch
 
-from fmlirl.bench.paper.tiers import TIERS
+from fmlirl.bench.paper.tiers import TIERS, resolve_tier
 from fmlirl.bench.provenance import git_state
+from fmlirl.common.config import ConfigError
 from fmlirl.irl.sac import train_sac
 
 
@@ -32,10 +35,15 @@ def main() -> None:
     p.add_argument("--tier", default="cpu", choices=sorted(TIERS))
     p.add_argument("--task", default="Pendulum-v1")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="as fml bench paper's --set: task.rounds=16, sac.hidden=[128,128], ...")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args()
     torch.set_num_threads(1)
-    budget = TIERS[args.tier].task(args.task)
+    try:
+        budget = resolve_tier(args.tier, args.overrides).task(args.task)
+    except ConfigError as e:
+        p.error(str(e))
     steps = budget.rounds * budget.local_steps * budget.learner.irl.env_steps
     every = budget.eval_every * budget.local_steps * budget.learner.irl.env_steps
     curves = {}
@@ -47,8 +55,8 @@ def main() -> None:
         print(seed, [round(r) for _, r in history], flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({
-        "tier": args.tier, "task": args.task, "sac": budget.learner.sac.model_dump(mode="json"),
-        "env_steps": steps,
+        "tier": args.tier, "overrides": args.overrides, "task": args.task,
+        "sac": budget.learner.sac.model_dump(mode="json"), "env_steps": steps,
         "eval_every": every, "eval_episodes": budget.learner.irl.eval_episodes,
         "commit": git_state(), "wall_seconds": time.perf_counter() - t0, "curves": curves}, indent=1) + "\n")
 
