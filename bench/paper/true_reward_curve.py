@@ -12,7 +12,8 @@ episodes) as the tier's cells of that task.
     .venv/bin/python -m fmlirl.bench.paper.true_reward_curve --tier mujoco --task Walker2d-v5 \
         --seeds 0 --out docs/results/mujoco/diagnostics/sac-true-reward-Walker2d-v5.json
     .venv/bin/python -m fmlirl.bench.paper.true_reward_curve --tier mujoco --task Walker2d-v5 \
-        --seeds 0 --set 'sac.hidden=[128,128]' --out docs/results/mujoco/diagnostics/...
+        --seeds 0 --set 'sac.hidden=[128,128]' \
+        --out docs/results/mujoco/diagnostics/sac-true-reward-Walker2d-v5-128x128.json
 """
 
 from __future__ import annotations

@@ -52,5 +52,5 @@ def test_a_bad_task_or_override_stops_it_with_a_message_before_any_training(
         true_reward_curve.main()
     assert e.value.code == 2
     err = capsys.readouterr().err
-    assert argv[1].split("=")[0] in err or "NoSuchTask" in err
+    assert argv[1].split("=")[0] in err  # the task or the override's field, named
     assert not (tmp_path / "d.json").exists()
