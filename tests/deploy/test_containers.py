@@ -265,11 +265,12 @@ def test_container_faults_end_to_end(stack_of: Callable[..., Stack]) -> None:
     Docker restarts it, it resumes from its checkpoint on the volume, and the run ends with
     every round counted once."""
     # Rounds of ~4-5 s (1,500 exact local steps on each of 3 clients, 2 cores), so that a fault
-    # seen at the start of client 2's round lands before its update; the deadline is well above
-    # a healthy round.
-    rounds = 12
+    # seen at the start of client 2's round lands before its update. The deadline must cover a
+    # crashed client's restart, imports, rejoin and its whole round: ~9 s here, but a CI machine
+    # once took over 15 s (the round closed without it), so it is 40 s, which only fault (2) waits.
+    rounds, deadline_s = 12, 40
     s = stack_of({"FML_ROUNDS": str(rounds), "FML_LOCAL_STEPS": "1500"},
-                 {"FMLIRL_ROUND_DEADLINE_S": "15", "FMLIRL_FINAL_GRACE_S": "15"})
+                 {"FMLIRL_ROUND_DEADLINE_S": str(deadline_s), "FMLIRL_FINAL_GRACE_S": "15"})
     s.compose("up", "-d", "--no-build", timeout=600)
 
     def counted(index: int) -> set[int]:
@@ -289,13 +290,15 @@ def test_container_faults_end_to_end(stack_of: Callable[..., Stack]) -> None:
     # (1) a crash: restarted by the policy, back within the round.
     k1 = wait(client2_training(1), 120, "client 2 training a round", s)
     s.crash("client2")
+    t_crash = time.perf_counter()
     restarts = wait(lambda: int(s.inspect("client2", "{{.RestartCount}}")), 60, "client 2 restarted", s)
-    wait(lambda: k1 in counted(2) or state().round_done >= k1, 60, f"round {k1} closed", s)
+    wait(lambda: k1 in counted(2) or state().round_done >= k1, deadline_s + 60, f"round {k1} closed", s)
+    back_s = time.perf_counter() - t_crash
     # (2) docker kill: stays down; the round closes at its deadline without it.
     k2 = wait(client2_training(k1), 120, "client 2 training a later round", s)
     subprocess.run(["docker", "kill", s.container("client2")], check=True, capture_output=True,
                    timeout=60)
-    wait(lambda: state().round_done >= k2, 60, f"round {k2} closed at its deadline", s)
+    wait(lambda: state().round_done >= k2, deadline_s + 60, f"round {k2} closed at its deadline", s)
     assert s.inspect("client2", "{{.State.Status}}") == "exited", "docker kill: not restarted"
     subprocess.run(["docker", "start", s.container("client2")], check=True, capture_output=True,
                    timeout=60)
@@ -314,17 +317,19 @@ def test_container_faults_end_to_end(stack_of: Callable[..., Stack]) -> None:
     assert resumed[0] == 0 and killed_after <= resumed[-1] <= killed_after + 1, resumed
     rows = [json.loads(x) for x in s.read(f"{s.run_dir}/metrics.jsonl").splitlines()]
     assert [r["round"] for r in rows] == list(range(1, rounds + 1)), "every round once, in order"
-    assert rows[k1 - 1]["missing"] == [] and rows[k1 - 1]["updates"] == 3, rows[k1 - 1]
+    assert rows[k1 - 1]["missing"] == [] and rows[k1 - 1]["updates"] == 3, (
+        rows[k1 - 1], f"round {k1} closed {back_s:.1f} s after the crash", s.logs("client2")[-3000:])
     assert rows[k2 - 1]["missing"] == [2] and rows[k2 - 1]["updates"] == 2, rows[k2 - 1]
-    assert rows[k2 - 1]["round_seconds"] >= 15, "closed at its deadline"
+    assert rows[k2 - 1]["round_seconds"] >= deadline_s, "closed at its deadline"
     for r in rows:  # no update counted twice
         trained = [c["client"] for c in r["clients"] if "irl/reward_gap" in c]
         assert len(trained) == len(set(trained)) == r["updates"], r
     summary = json.loads(s.read(f"{s.run_dir}/summary.json"))
     assert summary["rounds_completed"] == rounds and None not in summary["true_return_per_client"]
     assert summary["missing_updates"] == sum(len(r["missing"]) for r in rows) >= 1
-    print(f"faults: client 2 crashed in round {k1} (restarted {restarts}x by the policy, the "
-          f"round counted {rows[k1 - 1]['updates']} updates); docker kill in round {k2} (closed "
+    print(f"faults: client 2 crashed in round {k1} (restarted {restarts}x by the policy, its update "
+          f"counted {back_s:.1f} s after the crash, the round counted {rows[k1 - 1]['updates']}); "
+          f"docker kill in round {k2} (closed "
           f"after {rows[k2 - 1]['round_seconds']:.1f} s with {rows[k2 - 1]['updates']}); server "
           f"crashed after round {killed_after}, resumed after {resumed[-1]}; {rounds} rounds, "
           f"missing updates {summary['missing_updates']}, run {summary['wall_seconds']:.0f} s")
