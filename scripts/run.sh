@@ -138,7 +138,8 @@ case "$cmd" in
         prepare_containers
         prepare_browser
         status=0
-        "$PY" -m pytest "$@" || status=$?
+        # The slowest tests are listed, so a CI run's log says where its minutes went.
+        "$PY" -m pytest --durations=20 "$@" || status=$?
         exit "$status"
         ;;
     fml)
