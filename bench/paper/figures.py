@@ -39,12 +39,13 @@ def _band(ax: Any, xs: Sequence[float], ys: np.ndarray, label: str, **kw: Any) -
 
 
 def fig2(tier: Tier, recs: dict[Cell, dict[str, Any]], path: Path) -> bool:
-    """Convergence against rounds, one panel per client count: F-ML-IRL vs each client alone."""
+    """Convergence against rounds, one panel per client count: the tier's Figure 2 methods
+    (F-ML-IRL against each client alone, and centralized where the tier runs it)."""
     ns = [n for n in tier.fig2_clients if _curve(recs, clients=n, method="fmlirl")]
     if not ns:
         return False
     panels = [(f"{tier.fig2_task}, N = {n}", {"clients": n}) for n in ns]
-    _curve_panels(recs, panels, [(m, LABELS[m]) for m in ("fmlirl", "mlirl_alone")], path)
+    _curve_panels(recs, panels, [(m, LABELS[m]) for m in tier.fig2_methods], path)
     return True
 
 

@@ -392,3 +392,19 @@ def test_fig3_says_where_m_t_is_not_held() -> None:
     assert all(TIERS[t].fig3_uneven() == [] for t in ("quick", "paper", "mujoco"))
     rows = {c.local_steps: c.rounds for c in exp_cells(cpu, "fig3") if c.local_steps != 5 or c.length == 50}
     assert rows[25] == 1 and rows[10] == 4 and rows[1] == 40
+
+
+def test_fig2_draws_every_method_the_tier_runs(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """Figure 2 plots the tier's fig2 methods, centralized included where the tier runs it (the
+    mujoco tier's figure once drew F-ML-IRL and alone only)."""
+    from fmlirl.bench.paper import figures
+
+    mujoco = TIERS["mujoco"]
+    curve = [{"round": 2, "true_return_mean": 1.0}, {"round": 4, "true_return_mean": 2.0}]
+    recs: dict[Cell, dict[str, Any]] = {c: {"result": {"curve": curve}}
+                                        for c in exp_cells(mujoco, "fig2", None, [0])}
+    drawn: list[tuple[str, ...]] = []
+    monkeypatch.setattr(figures, "_curve_panels",
+                        lambda recs, panels, series, path: drawn.append(tuple(m for m, _ in series)))
+    assert figures.fig2(mujoco, recs, tmp_path / "fig2.png")
+    assert drawn == [("fmlirl", "centralized", "mlirl_alone")]
