@@ -266,8 +266,9 @@ def test_container_faults_end_to_end(stack_of: Callable[..., Stack]) -> None:
     every round counted once."""
     # Rounds of ~4-5 s (1,500 exact local steps on each of 3 clients, 2 cores), so that a fault
     # seen at the start of client 2's round lands before its update. The deadline must cover a
-    # crashed client's restart, imports, rejoin and its whole round: ~9 s here, but a CI machine
-    # once took over 15 s (the round closed without it), so it is 40 s, which only fault (2) waits.
+    # crashed client's restart, imports, rejoin and its whole round: its update came 6.2 s after
+    # the crash here, but a CI machine once closed the round at 15 s without it, so it is 40 s,
+    # which only fault (2) waits out.
     rounds, deadline_s = 12, 40
     s = stack_of({"FML_ROUNDS": str(rounds), "FML_LOCAL_STEPS": "1500"},
                  {"FMLIRL_ROUND_DEADLINE_S": str(deadline_s), "FMLIRL_FINAL_GRACE_S": "15"})
