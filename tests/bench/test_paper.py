@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from fmlirl.bench.paper import cells as cells_mod
+from fmlirl.bench.paper import figures
 from fmlirl.bench.paper.cells import client_shards, level_paths, level_pools, read_cell, write_cell
 from fmlirl.bench.paper.cli import main
 from fmlirl.bench.paper.report import claims, components_rows, late_return, table1_rows
@@ -397,8 +398,6 @@ def test_fig3_says_where_m_t_is_not_held() -> None:
 def test_fig2_draws_every_method_the_tier_runs(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     """Figure 2 plots the tier's fig2 methods, centralized included where the tier runs it (the
     mujoco tier's figure once drew F-ML-IRL and alone only)."""
-    from fmlirl.bench.paper import figures
-
     mujoco = TIERS["mujoco"]
     curve = [{"round": 2, "true_return_mean": 1.0}, {"round": 4, "true_return_mean": 2.0}]
     recs: dict[Cell, dict[str, Any]] = {c: {"result": {"curve": curve}}
