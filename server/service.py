@@ -456,8 +456,11 @@ class FederationService:
                               secagg_context=v.secagg_context)
         if v.chunk is None:
             return reply.SerializeToString()
-        data = reply.SerializeToString() + self._chunk_field(v.chunk)
-        async with self.sends:  # a model chunk: at most payload_sends of them are in the sending
+        # A model chunk: at most payload_sends replies carrying one are built and in the sending
+        # at once. The reply is built inside the slot, not before it: a thousand long polls woken
+        # by a round's opening would otherwise each hold a copy of the chunk while they queue.
+        async with self.sends:
+            data = reply.SerializeToString() + self._chunk_field(v.chunk)
             await context.write(data)
         if not v.finished:
             self.c.sent(v.round, len(data) + GRPC_PREFIX)
