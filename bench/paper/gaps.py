@@ -3,9 +3,10 @@
 A diagnostic for the findings (docs/results/mujoco/findings.md, Figure 2): a client's reward
 step ascends its expert's reward minus its agent's (eq. 10-12), and ``irl/reward_gap`` in a
 cell's ``metrics.jsonl`` is that difference as the client's steps saw it (summed along each
-trajectory, averaged over trajectories and over the round's T local steps). A negative gap means the client's agent already scores above its
-expert under the reward, so its step pushes the reward down on what the agent does: a client
-whose expert is weaker than the federation's policy pulls the average reward against progress.
+trajectory, averaged over trajectories and over the round's T local steps). A negative gap
+means the client's agent already scores above its expert under the reward, so its step pushes
+the reward down on what the agent does: a client whose expert is weaker than the federation's
+policy pulls the average reward against progress.
 For every cell work directory matching ``--pattern``, one row per round: the evaluated return
 (every ``eval_every`` rounds), each client's gap, how many are negative, their mean (the
 direction of the averaged step, all clients weighing alike) and the agents' mean episode length.
