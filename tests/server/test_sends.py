@@ -53,8 +53,11 @@ def test_long_polls_woken_at_once_build_at_most_payload_sends_replies(
             for sid, ctx in zip(sids, contexts, strict=True)]
         await asyncio.sleep(0.05)  # every poll waits for the round
         c.open_round()  # wakes them all at once
-        for _ in range(50):
+        for _ in range(500):  # until the send slots are taken (at most 5 s)...
             await asyncio.sleep(0.01)
+            if len(writing) >= sends:
+                break
+        await asyncio.sleep(0.2)  # ...and a while more, for the other polls to go as far as they can
         held = (len(built), len(writing))
         release.set()
         await asyncio.gather(*polls)
