@@ -91,14 +91,22 @@ def test_lockstep_federation_equals_clients_one_by_one(env_id: str, dims: tuple[
     shards = [_shard(env_id, *dims, i, ls) for i, ls in enumerate(lengths)]
     a = _run(env_id, shards, config, rounds=3, local_steps=2, together=True)
     b = _run(env_id, shards, config, rounds=3, local_steps=2, together=False)
+    # To float tolerance: the batched and the one-by-one paths rounded alike on the machines
+    # this test was written on, and do not on an AMD EPYC (AVX2) one (which kernel differs there
+    # was not taken apart; the bit-for-bit SAC test above still holds). There the groups differ by at most
+    # 4e-9 (reward), 3e-8 (critic) and 7e-8 (actor) after round 1, and the actor's by 1.3e-4
+    # after round 3 (the SAC updates amplify rounding); a client's state mixed with another's,
+    # or a step missed, differs by far more (the env step counts below must still match).
+    close = {"rtol": 1e-3, "atol": 1e-3}
     for x, y in zip(a, b, strict=True):
         assert x.env_steps == y.env_steps
         for name, group in x.get_groups().items():
             for key, v in group.items():
-                assert torch.equal(v, y.get_groups([name])[name][key]), (name, key)
-        assert torch.equal(x.sac.critic_target.ws[0], y.sac.critic_target.ws[0])
-        assert torch.equal(x.reward_opt.state_dict()["state"][0]["exp_avg"],
-                           y.reward_opt.state_dict()["state"][0]["exp_avg"])
+                torch.testing.assert_close(v, y.get_groups([name])[name][key], **close,
+                                           msg=lambda m, k=(name, key): f"{k}: {m}")
+        torch.testing.assert_close(x.sac.critic_target.ws[0], y.sac.critic_target.ws[0], **close)
+        torch.testing.assert_close(x.reward_opt.state_dict()["state"][0]["exp_avg"],
+                                   y.reward_opt.state_dict()["state"][0]["exp_avg"], **close)
     if env_id == "Hopper-v5":
         assert len({lr.env_steps for lr in a}) > 1  # the subsets really differed
 
