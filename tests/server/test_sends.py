@@ -5,6 +5,7 @@ send slot before their reply is built (docs/load.md: 1,000 clients, 776 -> 661 M
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -45,7 +46,8 @@ def test_long_polls_woken_at_once_build_at_most_payload_sends_replies(
     monkeypatch.setattr(FederationService, "_chunk_field", counted)
 
     async def scenario() -> tuple[list[int], list[int], list[HeldContext]]:
-        service = FederationService(c, "{}", None, Limits(16, 32, 10.0, sends, 16))
+        limits = dataclasses.replace(Limits.of(c.settings), payload_sends=sends)
+        service = FederationService(c, "{}", None, limits)
         release, writing = asyncio.Event(), []
         contexts = [HeldContext(release, writing) for _ in sids]
         polls = [asyncio.ensure_future(service.wait_round(
