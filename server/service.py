@@ -75,7 +75,11 @@ JUNK_STRIKES = 10
 it in the penalty box ..."""
 JUNK_WINDOW_S = 10.0
 JUNK_BOX_S = 30.0
-"""... for this long: its calls are refused as they start, before their request is read."""
+"""... for this long: its calls are refused unread, each after being held for ..."""
+JUNK_HOLD_S = 10.0
+"""... this long (or the box time left, if less): a source that retries each refusal then costs
+the server a held call every JUNK_HOLD_S, not a call per attempt. At most max_calls_per_peer
+calls of a source are held; more are refused at once."""
 GRPC_PREFIX = 5
 """Bytes gRPC puts before every message (a compressed flag and the length), counted on the wire."""
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Federation"].full_name
@@ -304,6 +308,9 @@ class FederationService:
         self.refused = Tally()
         """Refused calls by (method, status code), for the operators' view."""
         self.box = PenaltyBox()
+        self.held = PeerCalls(limits.calls_per_peer)
+        """Calls of boxed sources being held, per source (an unauthenticated host may have many
+        connections)."""
         self._sweeper = self.loop.create_task(self._sweep_refusals())
         methods: dict[str, tuple[type[Message], Handler]] = {
             "Join": (pb.JoinRequest, self.join),
@@ -341,14 +348,22 @@ class FederationService:
                         identity = self.auth.identify(context)
                     except AuthError as e:
                         raise GateError(e.code, str(e)) from None
-                left = self.box.boxed(source_of(identity, peer))
-                if left:
-                    raise GateError(grpc.StatusCode.RESOURCE_EXHAUSTED, f"too many malformed "
-                                    f"requests: this client's calls are refused for {left:.0f} s")
                 # Without authentication the peer is the connection (address and port).
                 who = identity if identity is not None else peer
                 self.peers.enter(who)
                 key = who
+                source = source_of(identity, peer)
+                left = self.box.boxed(source)
+                if left:  # held (a tarpit), then refused unread
+                    held = min(left, JUNK_HOLD_S)
+                    self.held.enter(source)  # at most calls_per_peer held per source
+                    try:
+                        await asyncio.sleep(held)
+                    finally:
+                        self.held.leave(source)
+                    raise GateError(grpc.StatusCode.RESOURCE_EXHAUSTED, f"too many malformed "
+                                    f"requests: this client's calls are held {held:.0f} s and "
+                                    f"refused for {self.box.boxed(source):.0f} s more")
                 if method == "PushUpdate":
                     # An upload is read only once it has one of the upload slots, one per peer: at
                     # most upload_slots chunks are held and folded at once, each folded before

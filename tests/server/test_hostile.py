@@ -286,15 +286,18 @@ def test_a_client_that_keeps_sending_junk_is_refused_unread_for_a_while(
     srv, rec = live
     monkeypatch.setattr(service, "JUNK_STRIKES", 4)
     monkeypatch.setattr(service, "JUNK_BOX_S", 1.5)
+    monkeypatch.setattr(service, "JUNK_HOLD_S", 0.5)
     stub0, md0 = srv.stub("client0")
     stub1, md1 = srv.stub("client1")
     junk = srv.channel("client0").unary_unary(f"/{SERVICE_NAME}/Heartbeat")
     for _ in range(4):
         code, _ = code_of(lambda: junk(b"\x07", timeout=10, metadata=md0))
         assert code == grpc.StatusCode.INVALID_ARGUMENT
-    # Boxed: even a valid Join is refused as it starts, unread (the roster stays empty) ...
+    # Boxed: even a valid Join is held, then refused unread (the roster stays empty) ...
+    t0 = time.monotonic()
     code, details = code_of(lambda: stub0.Join(join_req("client0"), timeout=10, metadata=md0))
     assert code == grpc.StatusCode.RESOURCE_EXHAUSTED and "too many malformed" in details
+    assert time.monotonic() - t0 >= 0.45, details
     assert "client0" not in srv.c.state.roster
     assert [kw["source"] for ev, kw in rec.events if ev == "penalty box"] == ["client0"]
     # ... other clients are not ...
@@ -302,6 +305,43 @@ def test_a_client_that_keeps_sending_junk_is_refused_unread_for_a_while(
     # ... and once the box time is over, the client is served again.
     time.sleep(1.6)
     assert stub0.Join(join_req("client0"), timeout=10, metadata=md0).accepted
+
+
+def test_a_boxed_client_is_held_and_cannot_hold_more_than_its_calls(
+        live: tuple[Live, Recorder], monkeypatch: pytest.MonkeyPatch) -> None:
+    """The tarpit: a boxed client's calls are held JUNK_HOLD_S before their refusal, so one that
+    retries at once costs a held call per JUNK_HOLD_S; at most max_calls_per_peer of them are held
+    (more are refused at once), and other clients are served meanwhile."""
+    srv, _ = live
+    monkeypatch.setattr(service, "JUNK_STRIKES", 3)
+    monkeypatch.setattr(service, "JUNK_BOX_S", 30.0)
+    monkeypatch.setattr(service, "JUNK_HOLD_S", 2.0)
+    md0 = srv.sec("client0").metadata()
+    junk = srv.channel("client0").unary_unary(f"/{SERVICE_NAME}/PushUpdate")
+    for _ in range(3):
+        code, _ = code_of(lambda: junk(b"\x07", timeout=10, metadata=md0))
+        assert code == Code.INVALID_ARGUMENT
+    limit = srv.settings.max_calls_per_peer
+    t0 = time.monotonic()
+    held = [junk.future(b"\x07", timeout=10, metadata=md0) for _ in range(limit)]
+    time.sleep(0.5)  # all of them are in the server, held
+    # One more is refused at once, naming the limit ...
+    code, details = code_of(lambda: junk(b"\x07", timeout=10, metadata=md0))
+    assert code == Code.RESOURCE_EXHAUSTED and f"limit {limit}" in details, details
+    assert time.monotonic() - t0 < 1.5
+    # ... other clients are answered meanwhile ...
+    stub1, md1 = srv.stub("client1")
+    t1 = time.monotonic()
+    assert stub1.Join(join_req("client1"), timeout=10, metadata=md1).accepted
+    assert time.monotonic() - t1 < 1.0
+    # ... and the held ones are refused after the hold, naming it and the box time left.
+    for f in held:
+        with pytest.raises(grpc.RpcError) as e:
+            f.result()
+        assert e.value.code() == Code.RESOURCE_EXHAUSTED  # type: ignore[attr-defined]
+        assert "held 2 s" in (e.value.details() or ""), e.value.details()  # type: ignore[attr-defined]
+    assert time.monotonic() - t0 >= 1.95
+    assert not srv.c.state.roster.get("client0")
 
 
 @given(st.binary(max_size=200))
