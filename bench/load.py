@@ -405,12 +405,18 @@ class Point:
     its listener)."""
 
 
+_STDERR: dict[int, Path] = {}
+"""Each worker's stderr file, by pid (quoted when it fails)."""
+
+
 def _spawn(role: str, spec: dict[str, Any], tmp: Path, name: str) -> subprocess.Popen[str]:
     path = tmp / f"{name}.json"
     path.write_text(json.dumps(spec))
-    return subprocess.Popen([sys.executable, "-m", "fmlirl.bench.load", "--worker", role,
+    proc = subprocess.Popen([sys.executable, "-m", "fmlirl.bench.load", "--worker", role,
                              "--spec", str(path)], stdout=subprocess.PIPE,
-                            stderr=open(tmp / f"{name}.err", "w"), text=True)
+                            stderr=open(tmp / f"{name}.err", "w"), text=True)  # noqa: SIM115
+    _STDERR[proc.pid] = tmp / f"{name}.err"
+    return proc
 
 
 def _result(proc: subprocess.Popen[str], timeout: float) -> dict[str, Any]:
@@ -418,7 +424,10 @@ def _result(proc: subprocess.Popen[str], timeout: float) -> dict[str, Any]:
     for line in out.splitlines():
         if line.startswith("RESULT "):
             return dict(json.loads(line[7:]))
-    raise RuntimeError(f"worker exited {proc.returncode} without a result: {out[-2000:]}")
+    err = _STDERR.get(proc.pid)
+    tail = err.read_text(errors="replace")[-2000:] if err is not None and err.exists() else ""
+    raise RuntimeError(f"worker {proc.args!r} exited {proc.returncode} without a result; "
+                       f"stdout: {out[-1000:]!r}; stderr ({err}): {tail}")
 
 
 def _peak_rss(pid: int, stop: threading.Event, peak: list[float], sockets: bool = False) -> None:

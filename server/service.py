@@ -395,8 +395,9 @@ class FederationService:
         return call
 
     async def _read(self, context: grpc.aio.ServicerContext, method: str) -> bytes:
-        try:
-            raw = await asyncio.wait_for(context.read(), self.limits.first_message_s)
+        try:  # a timeout scope, not wait_for: no task of its own for every call
+            async with asyncio.timeout(self.limits.first_message_s):
+                raw = await context.read()
         except TimeoutError:
             raise GateError(grpc.StatusCode.DEADLINE_EXCEEDED, f"no {method} request within "
                             f"{self.limits.first_message_s:g} s") from None
