@@ -75,6 +75,10 @@ __all__ = ["NOT_OPEN", "Code", "Coordinator", "JoinResult", "RefusedError", "exp
 log = get_logger("fmlirl.server")
 NOT_OPEN = "round not open yet"
 """The reason of a WaitRound answer that is only early (the caller polls again)."""
+SCAN_GAP_S = 0.05
+"""Least time between two of the run thread's checks that scan every session (enough active
+clients to open a round; every final evaluation in). Each join and heartbeat wakes that thread,
+so a scan per wake-up would cost O(N^2) with N clients joining or reporting at once."""
 
 
 def expected_groups(env_id: str, config: LearnerConfig) -> GroupsSpec:
@@ -513,11 +517,11 @@ class Coordinator:
                 if self.training_done:
                     end = self.clock() + self.settings.final_grace_s
                     while not self.final_evals_in() and self.clock() < end:
-                        self.cond.wait(poll_s)
+                        self._wait_between_scans(poll_s)
                     return self.finish()
                 if self.round is None:
                     if len({s.index for s in self._active()}) < self.settings.min_clients:
-                        self.cond.wait(poll_s)
+                        self._wait_between_scans(poll_s)
                         continue
                     self.open_round()
                 while not self.round_complete():
@@ -526,6 +530,14 @@ class Coordinator:
                         return None
                 self.close_round()
         return None
+
+    def _wait_between_scans(self, poll_s: float) -> None:
+        """Under the lock: wait for a change (at most ``poll_s``), and at least
+        :data:`SCAN_GAP_S` in all, before the run thread scans every session again."""
+        until = time.monotonic() + SCAN_GAP_S
+        self.cond.wait(poll_s)
+        while (left := until - time.monotonic()) > 0:
+            self.cond.wait(left)  # woken by another join or heartbeat: no scan yet
 
     # -- serving the global state ---------------------------------------------------------
     def round_view(self, session_id: str, round_: int, chunk_index: int) -> RoundView:
