@@ -48,7 +48,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -405,18 +405,13 @@ class Point:
     its listener)."""
 
 
-_STDERR: dict[int, Path] = {}
-"""Each worker's stderr file, by pid (quoted when it fails)."""
-
-
 def _spawn(role: str, spec: dict[str, Any], tmp: Path, name: str) -> subprocess.Popen[str]:
+    """A worker process; its spec is ``tmp/<name>.json``, its stderr ``tmp/<name>.err``."""
     path = tmp / f"{name}.json"
     path.write_text(json.dumps(spec))
-    proc = subprocess.Popen([sys.executable, "-m", "fmlirl.bench.load", "--worker", role,
+    return subprocess.Popen([sys.executable, "-m", "fmlirl.bench.load", "--worker", role,
                              "--spec", str(path)], stdout=subprocess.PIPE,
-                            stderr=open(tmp / f"{name}.err", "w"), text=True)  # noqa: SIM115
-    _STDERR[proc.pid] = tmp / f"{name}.err"
-    return proc
+                            stderr=open(path.with_suffix(".err"), "w"), text=True)
 
 
 def _result(proc: subprocess.Popen[str], timeout: float) -> dict[str, Any]:
@@ -424,8 +419,8 @@ def _result(proc: subprocess.Popen[str], timeout: float) -> dict[str, Any]:
     for line in out.splitlines():
         if line.startswith("RESULT "):
             return dict(json.loads(line[7:]))
-    err = _STDERR.get(proc.pid)
-    tail = err.read_text(errors="replace")[-2000:] if err is not None and err.exists() else ""
+    err = Path(cast(list[str], proc.args)[-1]).with_suffix(".err")  # beside the spec: _spawn
+    tail = err.read_text(errors="replace")[-2000:] if err.exists() else ""
     raise RuntimeError(f"worker {proc.args!r} exited {proc.returncode} without a result; "
                        f"stdout: {out[-1000:]!r}; stderr ({err}): {tail}")
 
