@@ -202,9 +202,16 @@ def test_short_faults_retried_nothing_missing_nothing_counted_twice(net: Net, wa
     wait_for(lambda: time.time() >= t_cut + cut_s, cut_s + 1, "the end of the cut")
     net.lab.restore(2)
     t_restore = time.time()
-    # 3. Kernel reset (RST) of client 0's connections while it trains round 3.
+    # 3. Kernel reset (RST) of client 0's connections from round 3 on. A reset between two calls
+    #    is invisible to the client (gRPC reconnects on the next call), so it is repeated until
+    #    one meets a call in flight (a heartbeat, the push, the long poll) and the client logs it.
     wait_for(lambda: any(e["round"] == 3 for e in net.heartbeats("client0")), 30, "client 0 in round 3")
-    reset_out = net.lab.reset(1)
+    reset_outs: list[str] = []
+    reset_end = time.monotonic() + 30
+    while ('"code": "UNAVAILABLE"' not in net.log("client0", tail=None)
+           and clients[0].poll() is None and time.monotonic() < reset_end):
+        reset_outs.append(net.lab.reset(1))
+        time.sleep(0.3)
     codes = net.wait_all([*clients, server], 60)
     assert codes == [0, 0, 0, 0], net.dump()
 
@@ -225,7 +232,7 @@ def test_short_faults_retried_nothing_missing_nothing_counted_twice(net: Net, wa
     stall = after[0] - t_restore
     assert stall < deadline - cut_s
     # The reset: client 0 saw UNAVAILABLE, retried, and carried on.
-    assert "10.77.1.2" in reset_out
+    assert any("10.77.1.2" in out for out in reset_outs), reset_outs
     assert '"code": "UNAVAILABLE"' in net.log("client0", tail=None)
     # The lost answer: client 2 sent the same nonce again on a new connection; counted once.
     assert len(relay.sprung) == 1
@@ -237,7 +244,8 @@ def test_short_faults_retried_nothing_missing_nothing_counted_twice(net: Net, wa
     assert '"code": "UNAVAILABLE"' in net.log("client2", tail=None)
     print(f"\n(b) cut of client 1 for {t_restore - t_cut:.2f} s while "
           f"{'in WaitRound (round 2 open)' if done_at_cut < 2 else 'training round 3'}: next "
-          f"heartbeat {stall:.2f} s after the restore; reset of client 0 retried; client 2's lost "
+          f"heartbeat {stall:.2f} s after the restore; reset of client 0 retried ({len(reset_outs)} "
+          f"resets until one met a call); client 2's lost "
           f"round-{r_lost} push answer retried with the same nonce over {len(sent)} relay "
           f"connections, counted once; "
           f"round_seconds {[round(r['round_seconds'], 2) for r in rows]}")
