@@ -35,6 +35,7 @@ from fmlirl.common.shards import Shard, save_shard
 from fmlirl.irl.config import LearnerConfig
 
 QUICK = TIERS["quick"]
+FINITE = ["fmlirl/Gridworld-v0", "FrozenLake8x8-v1"]
 
 
 @pytest.fixture(scope="module")
@@ -53,21 +54,23 @@ TIMING = {"wall_seconds", "finished", "command"}
 
 def test_ray_executor_writes_the_local_executors_cells(quick_run: tuple[Path, Path],
                                                        tmp_path: Path) -> None:
-    """The quick tier, seed 0, as Ray tasks on a local Ray of 2 CPUs: the same cell files, each
-    record equal to the local executor's (bar its timing and command), the learned rewards equal
-    tensor for tensor, bit for bit; a rerun runs nothing."""
+    """The quick tier's finite tasks (every experiment, seed 0), as Ray tasks on a local Ray of
+    2 CPUs: the same cell files, each record equal to the local executor's (bar its timing and
+    command), the learned rewards equal tensor for tensor, bit for bit; a rerun runs nothing.
+    Pendulum's cells are left out: they would only repeat the check at 30 s more of CI."""
     from fmlirl.common.tensors import load_tensors
 
     local, _ = quick_run
     cells = tmp_path / "cells"
-    args = ["--tier", "quick", "--seeds", "0", "--cells-dir", str(cells), "--out",
-            str(tmp_path / "out"), "--no-progress", "--executor", "ray", "--ray-cpus", "2"]
+    args = ["--tier", "quick", "--seeds", "0", "--tasks", *FINITE, "--cells-dir", str(cells),
+            "--out", str(tmp_path / "out"), "--no-progress", "--executor", "ray", "--ray-cpus", "2"]
     assert main(args) == 0
     def records(root: Path) -> dict[str, Path]:
         return {str(p.relative_to(root)): p for p in root.rglob("*.json") if "work" not in p.parts}
 
-    ray_cells, local_cells = records(cells), records(local)
-    assert sorted(ray_cells) == sorted(local_cells) and len(ray_cells) > 50
+    ray_cells = records(cells)
+    local_cells = {n: p for n, p in records(local).items() if not n.startswith("Pendulum")}
+    assert sorted(ray_cells) == sorted(local_cells) and len(ray_cells) > 30
     rewards = 0
     for name, path in ray_cells.items():
         a, b = json.loads(path.read_text()), json.loads(local_cells[name].read_text())
@@ -79,7 +82,8 @@ def test_ray_executor_writes_the_local_executors_cells(quick_run: tuple[Path, Pa
             assert ra.keys() == rb.keys()
             assert all(torch.equal(ra[k], rb[k]) for k in ra), name
             rewards += bool(ra)
-    assert rewards > 20
+    print(f"\n{len(ray_cells)} cells, {rewards} learned rewards")
+    assert rewards > 30
     before = {n: p.stat().st_mtime_ns for n, p in ray_cells.items()}
     assert main(args) == 0  # resumable: every cell is on disk
     assert {n: p.stat().st_mtime_ns for n, p in records(cells).items()} == before
