@@ -11,7 +11,10 @@ one machine, but any change of float rounding moves it like a new seed. On an AM
 machine (2026-12-18) seed 0 evaluates at -193 at round 7 and -1,121 at round 8, one of the ML-IRL
 family's late collapses on Pendulum (docs/results/cpu/findings.md), so the test reads the better
 of the last two evaluations: a run that learned and then lost it in its last evaluation still
-learned, and a run that never learned fails (rounds 1-6 are at -1,750 to -810). About 80 s.
+learned, and a run that never learned fails (rounds 1-6 are at -1,750 to -810). It evaluates
+at rounds 7 and 8 only (``eval_every`` 7, the last round is always evaluated): evaluation draws
+on none of the training's random streams, so those two numbers are the same as with
+``eval_every`` 1 (checked: -192.98 and -1,121.39 both ways, seed 0). About 80 s.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ def test_three_pendulum_clients_learn_above_random_and_bc() -> None:
     spec = space_spec(ENV)
     shards = [load_shard(p, spec) for p in bundled_shards(ENV)]
     assert len(shards) == 3
-    dual = RunSettings.model_validate({"env": ENV, "preset": "cpu", "rounds": 8, "eval_every": 1,
+    dual = RunSettings.model_validate({"env": ENV, "preset": "cpu", "rounds": 8, "eval_every": 7,
                                        "aggregate": "dual", "seed": 0})
     summary, history = simulate(dual, shards, progress=False)
     bc = RunSettings.model_validate({"env": ENV, "preset": "cpu", "rounds": 8, "eval_every": 8,
