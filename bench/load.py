@@ -164,6 +164,7 @@ async def _honest(cid: str, index: int, creds_dir: Path, target: str, chunks: li
                                           metadata=md, timeout=60)
                 if rc.ready:
                     break
+            out["opened_at"] = time.time()
             nonce = f"{cid}-1"
             if chunks[0].total > 1 and len(chunks[0].data) > reply.chunk_size:
                 raise RuntimeError(f"the server takes chunks of {reply.chunk_size} bytes")
@@ -184,6 +185,7 @@ async def _honest(cid: str, index: int, creds_dir: Path, target: str, chunks: li
                         out["retries"] += 1
                         await asyncio.sleep(0.2 + random.random() * 0.3)
             pushed.set()
+            out["pushed_at"] = time.time()
             got = 0
             index = 0
             while True:  # the aggregate: the run's final state, chunk by chunk (counted, dropped)
@@ -231,7 +233,9 @@ async def _honest_proc(ids: list[str], indices: list[int], n: int, creds_dir: Pa
     return {"latency": lat, "retries": sum(o["retries"] for o in outs),
             "cancelled_at_once": sum(o["cancelled"] for o in outs),
             "aggregate_bytes": sorted({o["aggregate_bytes"] for o in outs}),
-            "seconds": time.perf_counter() - t0}
+            "seconds": time.perf_counter() - t0,
+            "window": [min(cast(float, o["opened_at"]) for o in outs),
+                       max(cast(float, o["pushed_at"]) for o in outs)]}
 
 
 async def _hostile_proc(stall_ids: list[str], junk_ids: list[str], n_stalled: int, n_garbage: int,
@@ -336,12 +340,13 @@ async def _raw_client(ids: list[str], creds_dir: Path, target: str, update_path:
             async with sending:
                 await take(update, timeout=120)
 
-    t0 = time.perf_counter()
+    t0, wall0 = time.perf_counter(), time.time()
     await asyncio.gather(*[one(t) for t in takes])
     seconds = time.perf_counter() - t0
+    window = [wall0, time.time()]
     for ch in channels:
         await ch.close()
-    return {"seconds": seconds, "bytes": len(update) * per_client * len(ids)}
+    return {"seconds": seconds, "bytes": len(update) * per_client * len(ids), "window": window}
 
 
 def _worker(argv: Sequence[str]) -> int:
@@ -403,6 +408,13 @@ class Point:
     server_sockets: int
     """The most sockets the server held open at once (clients' connections, the attackers',
     its listener)."""
+    window_s: float
+    """The round as its clients saw it: from the first seeing it open to the last push answered."""
+    cpu_s: dict[str, float]
+    """CPU seconds in that window of the server, the honest clients' processes and the attackers'."""
+    raw_cpu_s: dict[str, float]
+    """CPU seconds of the round-trip ceiling's server and clients while they sent (``window``:
+    its wall seconds)."""
 
 
 def _spawn(role: str, spec: dict[str, Any], tmp: Path, name: str) -> subprocess.Popen[str]:
@@ -447,6 +459,51 @@ def _peak_rss(pid: int, stop: threading.Event, peak: list[float], sockets: bool 
         stop.wait(0.05)
 
 
+class CpuTrace:
+    """User + system CPU seconds of named groups of processes, sampled every 50 ms with the
+    wall time, so that the CPU a group spent inside a window (read elsewhere, in wall time) can
+    be read off. A process that has exited keeps its last reading."""
+
+    def __init__(self) -> None:
+        self.pids: dict[str, list[int]] = {}
+        self.samples: list[tuple[float, dict[str, float]]] = []
+        self._last: dict[int, float] = {}
+        self._tick = os.sysconf("SC_CLK_TCK")
+        self._halt = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def add(self, role: str, pid: int) -> None:
+        self.pids.setdefault(role, []).append(pid)
+
+    def _cpu(self, pid: int) -> float:
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            self._last[pid] = (int(fields[11]) + int(fields[12])) / self._tick  # utime, stime
+        except (OSError, IndexError, ValueError):
+            pass
+        return self._last.get(pid, 0.0)
+
+    def _run(self) -> None:
+        while not self._halt.is_set():
+            now = time.time()
+            self.samples.append((now, {r: sum(self._cpu(p) for p in list(ps))
+                                       for r, ps in list(self.pids.items())}))
+            self._halt.wait(0.05)
+
+    def stop(self) -> None:
+        self._halt.set()
+        self._thread.join()
+
+    def between(self, role: str, t0: float, t1: float) -> float:
+        """CPU seconds of ``role`` from wall time ``t0`` to ``t1`` (linear between samples)."""
+        ts = np.array([t for t, _ in self.samples])
+        cpu = np.array([c.get(role, 0.0) for _, c in self.samples])
+        if ts.size < 2:
+            return float("nan")
+        return float(np.interp(t1, ts, cpu) - np.interp(t0, ts, cpu))
+
+
 def _update_bytes(env: str, tmp: Path) -> tuple[Path, list[Any], int]:
     """One real-sized update of the server's groups (random values), serialized."""
     import torch
@@ -486,6 +543,8 @@ def run_point(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: 
     peak = [0.0, 0.0]
     halt = threading.Event()
     threading.Thread(target=_peak_rss, args=(server.pid, halt, peak, True), daemon=True).start()
+    trace = CpuTrace()
+    trace.add("server", server.pid)
     try:
         port_file = run_dir / "port"
         deadline = time.monotonic() + 120
@@ -499,6 +558,7 @@ def run_point(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: 
         hostile = _spawn("hostile", {"ids": stall_ids, "junk": junk_ids(args), "stalled": args.stalled,
                                      "garbage": args.garbage, "creds": str(creds), "nice": args.nice,
                                      "target": target, "stop": str(stop)}, tmp, f"hostile-{n}")
+        trace.add("attackers", hostile.pid)
         assert hostile.stdout is not None
         line = hostile.stdout.readline()
         if "hostile ready" not in line:
@@ -517,6 +577,8 @@ def run_point(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: 
                                     "nice": 0 if measure else args.nice},
                          tmp, f"honest-{n}-{k}")
                   for k, (part, measure) in enumerate(parts)]
+        for proc in honest:
+            trace.add("clients", proc.pid)
         # A client process that fails ends the point at once (the others would wait for a round
         # that can no longer close).
         deadline = time.monotonic() + 1800
@@ -537,6 +599,7 @@ def run_point(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: 
             raise RuntimeError(f"fml-server exited {rc}")
     finally:
         halt.set()
+        trace.stop()
         stop.write_text("stop")
         if server.poll() is None:
             server.kill()
@@ -544,8 +607,11 @@ def run_point(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: 
     log_lines = len((tmp / f"server-{n}.log").read_text(errors="replace").splitlines())
     row = json.loads((run_dir / "metrics.jsonl").read_text().splitlines()[0])
     ingest = sum(row["bytes_in"].values())
-    raw, raw_rss = _raw_ceiling(n, args, creds, tmp, update, ingest, "Swap")
-    oneway, _ = _raw_ceiling(n, args, creds, tmp, update, ingest, "Take")
+    # The round as the clients saw it: from the first seeing it open to the last push answered.
+    w0, w1 = min(r["window"][0] for r in results), max(r["window"][1] for r in results)
+    cpu = {role: trace.between(role, w0, w1) for role in ("server", "clients", "attackers")}
+    raw, raw_rss, raw_cpu = _raw_ceiling(n, args, creds, tmp, update, ingest, "Swap")
+    oneway, _, _ = _raw_ceiling(n, args, creds, tmp, update, ingest, "Take")
     hb = np.array([x for r in results for x in r["latency"]["heartbeat"]])
     wr = np.array([x for r in results for x in r["latency"]["wait_round"]])
     return Point(n, peak[0], row["round_seconds"], row["updates"], ingest / 1e6,
@@ -556,21 +622,24 @@ def run_point(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: 
                  sum(r["retries"] for r in results),
                  sum(r["cancelled_at_once"] for r in results), hostile_res["stalled_ended"],
                  hostile_res["garbage_answers"], time.perf_counter() - t_start, oneway, raw_rss,
-                 log_lines, int(peak[1]))
+                 log_lines, int(peak[1]), w1 - w0, cpu, raw_cpu)
 
 
 def _raw_ceiling(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: Path,
-                 ingest: int, method: str) -> tuple[float, float]:
+                 ingest: int, method: str) -> tuple[float, float, dict[str, float]]:
     """MB/s of the same bytes, in messages of the same size, to a server that only receives them
     (``Take``, from 16 connections) or answers each with the model (``Swap``: the round's
     traffic, a model down for every update up, from as many connections as clients); the bytes
-    sent up are counted. Also the raw server's peak RSS (MB)."""
+    sent up are counted. Also the raw server's peak RSS (MB), and the CPU seconds of the raw
+    server and of its clients while they sent, with the window's wall seconds (``window``)."""
     port_file = tmp / f"raw-port-{n}-{method}"
     server = _spawn("raw-server", {"creds": str(creds), "port_file": str(port_file),
                                    "update": str(update)}, tmp, f"raw-server-{n}-{method}")
     peak = [0.0]
     halt = threading.Event()
     threading.Thread(target=_peak_rss, args=(server.pid, halt, peak), daemon=True).start()
+    trace = CpuTrace()
+    trace.add("server", server.pid)
     try:
         deadline = time.monotonic() + 60
         while not port_file.exists():
@@ -588,11 +657,18 @@ def _raw_ceiling(n: int, args: argparse.Namespace, creds: Path, tmp: Path, updat
                                          "update": str(update), "per_client": per,
                                          "method": method, "nice": args.nice}, tmp,
                           f"raw-client-{n}-{method}-{k}") for k in range(procs)]
+        for c in clients:
+            trace.add("clients", c.pid)
         res = [_result(c, timeout=600) for c in clients]
         halt.set()
-        return sum(r["bytes"] for r in res) / 1e6 / max(r["seconds"] for r in res), peak[0]
+        trace.stop()
+        w0, w1 = min(r["window"][0] for r in res), max(r["window"][1] for r in res)
+        cpu = {role: trace.between(role, w0, w1) for role in ("server", "clients")}
+        return (sum(r["bytes"] for r in res) / 1e6 / max(r["seconds"] for r in res), peak[0],
+                {**cpu, "window": w1 - w0})
     finally:
         halt.set()
+        trace.stop()
         server.kill()
         server.wait()
 
@@ -661,6 +737,27 @@ def _table(points: list[Point]) -> str:
                      f"{p.wait_p99:.4f} | {_counts(p.stalled_ended)} | {_counts(p.garbage_answers)} | "
                      f"{p.retries} | {p.cancelled_at_once} | {p.log_lines} |")
     return "\n".join(lines)
+
+
+def _cpu_table(points: list[Point]) -> str:
+    """Where the CPU went in the round, against the round-trip ceiling moving the same bytes: on
+    a machine whose cores the server shares with its load, wall-time ratios mix the server's
+    cost with the load generators'; CPU seconds per byte do not."""
+    lines = ["| clients | round as the clients saw it (s) | server CPU (s) | honest clients' CPU "
+             "(s) | attackers' CPU (s) | ceiling: wall (s) / server CPU (s) / clients' CPU (s) | "
+             "server CPU / ceiling server's | clients' CPU / ceiling clients' |",
+             "|---|---|---|---|---|---|---|---|"]
+    for p in points:
+        c, r = p.cpu_s, p.raw_cpu_s
+        lines.append(f"| {p.clients} | {p.window_s:.2f} | {c['server']:.2f} | {c['clients']:.2f} | "
+                     f"{c['attackers']:.2f} | {r['window']:.2f} / {r['server']:.2f} / "
+                     f"{r['clients']:.2f} | {_ratio(c['server'], r['server'])} | "
+                     f"{_ratio(c['clients'], r['clients'])} |")
+    return "\n".join(lines)
+
+
+def _ratio(a: float, b: float) -> str:
+    return f"{a / b:.2f}" if b > 0 else "-"
 
 
 def _counts(c: dict[str, int]) -> str:
@@ -735,7 +832,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             pt = run_point(n, args, tmp / "creds", tmp, update, space)
             points.append(pt)
             print(json.dumps(pt.__dict__), flush=True)
-        table = _table(points)
+        table = _table(points) + "\n\nCPU seconds in the round:\n\n" + _cpu_table(points)
     state = git_state()
     result = {"command": "fml bench load " + " ".join(argv), "commit": state, "env": args.env,
               "parameters": params, "points": [pt.__dict__ for pt in points],

@@ -4,12 +4,16 @@ over mutual TLS, stalled and garbage-sending peers; what it reports is what the 
 from __future__ import annotations
 
 import json
+import os
 import re
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
 
-from fmlirl.bench.load import main
+from fmlirl.bench.load import CpuTrace, main
 
 pytestmark = pytest.mark.multiprocess
 
@@ -37,7 +41,35 @@ def test_bench_load_small(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
         rows = [json.loads(line) for line in
                 (out / "work" / f"run-{n}" / "metrics.jsonl").read_text().splitlines()]
         assert len(rows) == 1 and rows[0]["updates"] == n and rows[0]["missing"] == []
-    assert "| clients |" in (tmp_path / "t.md").read_text()
+        # CPU in the round: no process group used more than the machine's cores in its window.
+        assert pt["window_s"] > 0 and set(pt["cpu_s"]) == {"server", "clients", "attackers"}
+        assert set(pt["raw_cpu_s"]) == {"server", "clients", "window"} and pt["raw_cpu_s"]["window"] > 0
+        cores = os.cpu_count() or 1
+        for cpu, window in ((pt["cpu_s"], pt["window_s"]), (pt["raw_cpu_s"], pt["raw_cpu_s"]["window"])):
+            assert all(0 <= v <= cores * window + 0.05 for k, v in cpu.items() if k != "window"), cpu
+    docs = (tmp_path / "t.md").read_text()
+    assert "| clients |" in docs and "CPU seconds in the round" in docs
+
+
+def test_cpu_trace_reads_the_cpu_spent_in_a_window() -> None:
+    """A process that spins for 1.5 s (timing its own CPU) and one that sleeps: over the
+    spinner's window the trace reads the spinner's own count (however many cores it got) and
+    about none for the sleeper."""
+    spin = ("import time\nc, t = time.process_time(), time.time()\n"
+            "while time.time() - t < 1.5: pass\nprint(t, time.time(), time.process_time() - c)")
+    trace = CpuTrace()
+    busy = subprocess.Popen([sys.executable, "-c", spin], stdout=subprocess.PIPE, text=True)
+    idle = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(3)"])
+    trace.add("busy", busy.pid)
+    trace.add("idle", idle.pid)
+    t0, t1, own = map(float, busy.communicate(timeout=30)[0].split())
+    time.sleep(0.2)
+    trace.stop()
+    idle.kill()
+    idle.wait()
+    assert own > 0.3  # it did spin
+    assert trace.between("busy", t0, t1) == pytest.approx(own, abs=0.15)
+    assert trace.between("idle", t0, t1) < 0.1
 
 
 def test_fold_cost(capsys: pytest.CaptureFixture[str]) -> None:
