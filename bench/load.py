@@ -325,7 +325,11 @@ async def _raw_server(creds_dir: Path, port_file: Path, update_path: Path) -> No
 
 
 async def _raw_client(ids: list[str], creds_dir: Path, target: str, update_path: Path,
-                      per_client: int, method: str) -> dict[str, Any]:
+                      per_client: int, method: str, go: Path) -> dict[str, Any]:
+    """Connects every channel, says so on stdout and sends once ``go`` exists: every sending
+    process then sends at once (a process still making its handshakes while another sends
+    would stagger them, and the sum of their rates over the longest would overstate the rate
+    they reach together)."""
     update = update_path.read_bytes()
 
     channels = [_dial(creds_dir, cid, target)[0] for cid in ids]
@@ -334,6 +338,9 @@ async def _raw_client(ids: list[str], creds_dir: Path, target: str, update_path:
         await asyncio.gather(*[take(b"", timeout=120, wait_for_ready=True)
                                for take in takes[k:k + 20]])
     sending = asyncio.Semaphore(SENDING)  # as many transfers in flight as an honest process
+    print("raw ready", flush=True)
+    while not go.exists():
+        await asyncio.sleep(0.002)
 
     async def one(take: Any) -> None:
         for _ in range(per_client):
@@ -370,7 +377,7 @@ def _worker(argv: Sequence[str]) -> int:
         return 0
     else:
         res = asyncio.run(_raw_client(spec["ids"], creds, spec["target"], Path(spec["update"]),
-                                      spec["per_client"], spec["method"]))
+                                      spec["per_client"], spec["method"], Path(spec["go"])))
     print("RESULT " + json.dumps(res), flush=True)
     return 0
 
@@ -630,8 +637,10 @@ def _raw_ceiling(n: int, args: argparse.Namespace, creds: Path, tmp: Path, updat
     """MB/s of the same bytes, in messages of the same size, to a server that only receives them
     (``Take``, from 16 connections) or answers each with the model (``Swap``: the round's
     traffic, a model down for every update up, from as many connections as clients); the bytes
-    sent up are counted. Also the raw server's peak RSS (MB), and the CPU seconds of the raw
-    server and of its clients while they sent, with the window's wall seconds (``window``)."""
+    sent up are counted, over the wall time from the first sent to the last answered, every
+    sending process connected before any sends. Also the raw server's peak RSS (MB), and the
+    CPU seconds of the raw server and of its clients while they sent, with the window's wall
+    seconds (``window``)."""
     port_file = tmp / f"raw-port-{n}-{method}"
     server = _spawn("raw-server", {"creds": str(creds), "port_file": str(port_file),
                                    "update": str(update)}, tmp, f"raw-server-{n}-{method}")
@@ -653,19 +662,25 @@ def _raw_ceiling(n: int, args: argparse.Namespace, creds: Path, tmp: Path, updat
         ids = [f"load{k:04d}" for k in range(senders)]
         per = max(1, messages // senders)
         procs = max(1, min(args.procs, senders))
+        go = tmp / f"raw-go-{n}-{method}"
         clients = [_spawn("raw-client", {"ids": ids[k::procs], "creds": str(creds), "target": target,
                                          "update": str(update), "per_client": per,
-                                         "method": method, "nice": args.nice}, tmp,
+                                         "method": method, "nice": args.nice, "go": str(go)}, tmp,
                           f"raw-client-{n}-{method}-{k}") for k in range(procs)]
-        for c in clients:
+        for k, c in enumerate(clients):
             trace.add("clients", c.pid)
+            assert c.stdout is not None
+            if "raw ready" not in c.stdout.readline():  # connected: then all send at once
+                err = (tmp / f"raw-client-{n}-{method}-{k}.err").read_text()[-1500:]
+                raise RuntimeError(f"raw client {k} did not connect: {err}")
+        go.write_text("go")
         res = [_result(c, timeout=600) for c in clients]
         halt.set()
         trace.stop()
+        # From the first byte sent to the last answered, over every process.
         w0, w1 = min(r["window"][0] for r in res), max(r["window"][1] for r in res)
         cpu = {role: trace.between(role, w0, w1) for role in ("server", "clients")}
-        return (sum(r["bytes"] for r in res) / 1e6 / max(r["seconds"] for r in res), peak[0],
-                {**cpu, "window": w1 - w0})
+        return sum(r["bytes"] for r in res) / 1e6 / (w1 - w0), peak[0], {**cpu, "window": w1 - w0}
     finally:
         halt.set()
         trace.stop()
