@@ -491,11 +491,16 @@ class CpuTrace:
             pass
         return self._last.get(pid, 0.0)
 
+    def sample(self) -> None:
+        """Take a sample now. A process's CPU enters the trace at its first sample, as a step:
+        take one after adding processes and before the window to be measured opens."""
+        now = time.time()
+        self.samples.append((now, {r: sum(self._cpu(p) for p in list(ps))
+                                   for r, ps in list(self.pids.items())}))
+
     def _run(self) -> None:
         while not self._halt.is_set():
-            now = time.time()
-            self.samples.append((now, {r: sum(self._cpu(p) for p in list(ps))
-                                       for r, ps in list(self.pids.items())}))
+            self.sample()
             self._halt.wait(0.05)
 
     def stop(self) -> None:
@@ -667,12 +672,14 @@ def _raw_ceiling(n: int, args: argparse.Namespace, creds: Path, tmp: Path, updat
                                          "update": str(update), "per_client": per,
                                          "method": method, "nice": args.nice, "go": str(go)}, tmp,
                           f"raw-client-{n}-{method}-{k}") for k in range(procs)]
-        for k, c in enumerate(clients):
+        for c in clients:
             trace.add("clients", c.pid)
+        for k, c in enumerate(clients):
             assert c.stdout is not None
             if "raw ready" not in c.stdout.readline():  # connected: then all send at once
                 err = (tmp / f"raw-client-{n}-{method}-{k}.err").read_text()[-1500:]
                 raise RuntimeError(f"raw client {k} did not connect: {err}")
+        trace.sample()  # every sender's CPU so far is before the window
         go.write_text("go")
         res = [_result(c, timeout=600) for c in clients]
         halt.set()

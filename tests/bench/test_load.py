@@ -72,6 +72,28 @@ def test_cpu_trace_reads_the_cpu_spent_in_a_window() -> None:
     assert trace.between("idle", t0, t1) < 0.1
 
 
+def test_cpu_trace_puts_a_late_added_process_before_the_window() -> None:
+    """A process added to the trace after it has spun, then sampled at once (as the ceiling's
+    senders are before they send): none of its earlier CPU falls in the window after."""
+    script = ("import sys, time\nt = time.time()\nwhile time.time() - t < 0.5: pass\n"
+              "print('spun', flush=True)\nsys.stdin.readline()\nt = time.time()\n"
+              "time.sleep(0.5)\nprint(t, time.time(), flush=True)")
+    trace = CpuTrace()
+    late = subprocess.Popen([sys.executable, "-c", script], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True)
+    assert late.stdout is not None and late.stdin is not None
+    assert late.stdout.readline().strip() == "spun"
+    trace.add("late", late.pid)
+    trace.sample()
+    late.stdin.write("go\n")
+    late.stdin.flush()
+    t0, t1 = map(float, late.stdout.readline().split())
+    late.wait(timeout=30)
+    trace.stop()
+    assert trace.samples[-1][1]["late"] > 0.2  # its spin was counted, before the window
+    assert trace.between("late", t0, t1) < 0.1
+
+
 def test_fold_cost(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["--fold-cost"]) == 0
     line = capsys.readouterr().out.strip().splitlines()[-1]
