@@ -21,8 +21,11 @@ streams that never send a message (valid certificates and tokens, 16 per identit
   interval the server asks for (10 s), as fml-client does;
 * in the same run, the ceilings, over loopback gRPC with the same TLS to a server that does
   nothing else: the round's traffic (each update up, the model down in answer) from as many
-  connections as clients, and the same bytes up only from 16 connections; and that raw
-  server's peak RSS;
+  connections as clients, and the same bytes up only from 16 connections (every sending
+  process connected before any sends; the bytes over the wall time from the first sent to the
+  last answered); and that raw server's peak RSS;
+* the CPU seconds of the server, the honest client processes and the attackers in the round,
+  and of the ceiling's server and senders while they send (a second table);
 * the server's log lines.
 
 The load generators run at ``--nice`` (10): on one machine the server under test gets the CPU
