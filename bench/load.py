@@ -512,8 +512,10 @@ class CpuTrace:
 
     def between(self, role: str, t0: float, t1: float) -> float:
         """CPU seconds of ``role`` from wall time ``t0`` to ``t1`` (linear between samples)."""
-        ts = np.array([t for t, _ in self.samples])
-        cpu = np.array([c.get(role, 0.0) for _, c in self.samples])
+        # In time order: sample() may run in another thread while the sampler's is appended.
+        samples = sorted(self.samples, key=lambda s: s[0])
+        ts = np.array([t for t, _ in samples])
+        cpu = np.array([c.get(role, 0.0) for _, c in samples])
         if ts.size < 2:
             return float("nan")
         return float(np.interp(t1, ts, cpu) - np.interp(t0, ts, cpu))
