@@ -350,13 +350,12 @@ async def _raw_client(ids: list[str], creds_dir: Path, target: str, update_path:
             async with sending:
                 await take(update, timeout=120)
 
-    t0, wall0 = time.perf_counter(), time.time()
+    t0 = time.time()
     await asyncio.gather(*[one(t) for t in takes])
-    seconds = time.perf_counter() - t0
-    window = [wall0, time.time()]
+    window = [t0, time.time()]
     for ch in channels:
         await ch.close()
-    return {"seconds": seconds, "bytes": len(update) * per_client * len(ids), "window": window}
+    return {"bytes": len(update) * per_client * len(ids), "window": window}
 
 
 def _worker(argv: Sequence[str]) -> int:
@@ -625,7 +624,7 @@ def run_point(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: 
     row = json.loads((run_dir / "metrics.jsonl").read_text().splitlines()[0])
     ingest = sum(row["bytes_in"].values())
     # The round as the clients saw it: from the first seeing it open to the last push answered.
-    w0, w1 = min(r["window"][0] for r in results), max(r["window"][1] for r in results)
+    w0, w1 = _span(results)
     cpu = {role: trace.between(role, w0, w1) for role in ("server", "clients", "attackers")}
     raw, raw_rss, raw_cpu = _raw_ceiling(n, args, creds, tmp, update, ingest, "Swap")
     oneway, _, _ = _raw_ceiling(n, args, creds, tmp, update, ingest, "Take")
@@ -640,6 +639,11 @@ def run_point(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: 
                  sum(r["cancelled_at_once"] for r in results), hostile_res["stalled_ended"],
                  hostile_res["garbage_answers"], time.perf_counter() - t_start, oneway, raw_rss,
                  log_lines, int(peak[1]), w1 - w0, cpu, raw_cpu)
+
+
+def _span(results: list[dict[str, Any]]) -> tuple[float, float]:
+    """From the earliest start to the latest end of the workers' ``window``s (wall time)."""
+    return min(r["window"][0] for r in results), max(r["window"][1] for r in results)
 
 
 def _raw_ceiling(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: Path,
@@ -690,7 +694,7 @@ def _raw_ceiling(n: int, args: argparse.Namespace, creds: Path, tmp: Path, updat
         halt.set()
         trace.stop()
         # From the first byte sent to the last answered, over every process.
-        w0, w1 = min(r["window"][0] for r in res), max(r["window"][1] for r in res)
+        w0, w1 = _span(res)
         cpu = {role: trace.between(role, w0, w1) for role in ("server", "clients")}
         return sum(r["bytes"] for r in res) / 1e6 / (w1 - w0), peak[0], {**cpu, "window": w1 - w0}
     finally:
