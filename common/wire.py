@@ -227,6 +227,63 @@ def group_spec(groups: Mapping[str, Mapping[str, torch.Tensor]]) -> dict[str, di
             for g, ts in groups.items()}
 
 
+_NUMPY_OF: dict[str, type[np.generic]] = {
+    "float32": np.float32, "float64": np.float64, "float16": np.float16, "int64": np.int64,
+    "int32": np.int32, "int16": np.int16, "int8": np.int8, "uint8": np.uint8, "bool": np.bool_}
+"""The wire dtypes numpy reads directly (not bfloat16)."""
+
+
+@dataclass(frozen=True)
+class _Planned:
+    """An expected tensor that passes ``limits``: what a message must carry to match it."""
+
+    dtype: str
+    shape: list[int]
+    shape_t: tuple[int, ...]
+    numel: int
+    nbytes: int
+    numpy: type[np.generic] | None
+    floating: bool
+
+
+_PLANS: dict[tuple[int, WireLimits], tuple[GroupsSpec, dict[str, dict[str, _Planned]]]] = {}
+
+
+def _plan(expected: GroupsSpec, limits: WireLimits) -> dict[str, dict[str, _Planned]]:
+    """For each expected tensor that the limits allow, what matches it (cached per spec).
+
+    A tensor message that matches its entry exactly passes every check of
+    :func:`_check_tensor_header` and of the spec, so :func:`decode_groups` decodes it without
+    them; anything else takes the checks, which name what is wrong."""
+    key = (id(expected), limits)
+    hit = _PLANS.get(key)
+    if hit is not None and hit[0] is expected:
+        return hit[1]
+    plan: dict[str, dict[str, _Planned]] = {}
+    for g, ts in expected.items():
+        entries: dict[str, _Planned] = {}
+        for n, (dt, shp) in ts.items():
+            name = dtype_name(dt)
+            shape = [int(d) for d in shp]
+            span = 1
+            for d in shape:
+                span *= max(d, 1)
+            if (not n or len(n) > limits.max_name_length or len(shape) > limits.max_ndim
+                    or any(d < 0 for d in shape) or span > limits.max_tensor_elements):
+                continue  # the checks refuse it, with their message
+            numel = 0 if 0 in shape else span
+            torch_dtype = DTYPES[name]
+            entries[n] = _Planned(name, shape, tuple(shape), numel,
+                                  numel * torch.empty((), dtype=torch_dtype).element_size(),
+                                  _NUMPY_OF.get(name) if sys.byteorder == "little" else None,
+                                  torch_dtype.is_floating_point)
+        plan[g] = entries
+    if len(_PLANS) >= 16:
+        _PLANS.clear()
+    _PLANS[key] = (expected, plan)
+    return plan
+
+
 def decode_groups(msgs: Iterable[pb.Group], limits: WireLimits, expected: GroupsSpec | None = None,
                   *, require_finite: bool = True) -> dict[str, dict[str, torch.Tensor]]:
     """``Group`` messages back to ``group -> name -> tensor``.
@@ -239,6 +296,7 @@ def decode_groups(msgs: Iterable[pb.Group], limits: WireLimits, expected: Groups
     out: dict[str, dict[str, torch.Tensor]] = {}
     n_tensors = 0
     n_elements = 0
+    plan = _plan(expected, limits) if expected is not None else None
     for gmsg in msgs:
         gname = gmsg.name
         _check_name(gname, "group", limits)
@@ -254,10 +312,28 @@ def decode_groups(msgs: Iterable[pb.Group], limits: WireLimits, expected: Groups
             want = expected[gname]
         decoded: dict[str, torch.Tensor] = {}
         out[gname] = decoded
+        planned = plan.get(gname, {}) if plan is not None else {}
         for tmsg in gmsg.tensors:
             n_tensors += 1
             if n_tensors > limits.max_tensors:
                 raise WireError(f"more than {limits.max_tensors} tensors")
+            # The common case, a tensor exactly as expected, with no per-field checks: one copy
+            # of its bytes, typed, and one finiteness pass (the server decodes every update).
+            tname = tmsg.name
+            p = planned.get(tname)
+            if (p is not None and p.numpy is not None and p.numel > 0 and tname not in decoded
+                    and tmsg.dtype == p.dtype and list(tmsg.shape) == p.shape):
+                data = tmsg.data
+                if len(data) == p.nbytes:
+                    n_elements += p.numel
+                    if n_elements > limits.max_total_elements:
+                        raise WireError(f"more than {limits.max_total_elements} elements in all "
+                                        "groups")
+                    arr = np.frombuffer(data, dtype=p.numpy).copy()
+                    if require_finite and p.floating and not np.isfinite(arr).all():
+                        _check_finite(torch.from_numpy(arr), f"{glabel}, tensor {show(tname)}")
+                    decoded[tname] = torch.from_numpy(arr).reshape(p.shape_t)
+                    continue
             _check_name(tmsg.name, f"{glabel}: tensor", limits)
             label = f"{glabel}, tensor {show(tmsg.name)}"
             if tmsg.name in decoded:
@@ -315,6 +391,49 @@ def deserialize_groups(payload: bytes, limits: WireLimits, expected: GroupsSpec 
 
 # ---------------------------------------------------------------------------------------------
 # Chunking.
+
+def _varint(buf: bytes, i: int) -> tuple[int, int]:
+    value = shift = 0
+    while True:
+        b = buf[i]
+        i += 1
+        value |= (b & 0x7F) << shift
+        if b < 0x80:
+            return value, i
+        shift += 7
+
+
+def field_sizes(message: bytes, number: int) -> list[int]:
+    """The encoded sizes of the length-delimited fields ``number`` at the top level of a
+    serialized message, in order: for a repeated sub-message, each element's ``ByteSize()``
+    as it arrived, without re-encoding the message (upb's ``ByteSize`` serializes it: for a
+    model-sized update a copy of the model each call). ``message`` must be one that parsed;
+    raises :class:`WireError` otherwise."""
+    sizes: list[int] = []
+    i, end = 0, len(message)
+    try:
+        while i < end:
+            tag, i = _varint(message, i)
+            wire = tag & 7
+            if wire == 0:
+                _, i = _varint(message, i)
+            elif wire == 1:
+                i += 8
+            elif wire == 5:
+                i += 4
+            elif wire == 2:
+                n, i = _varint(message, i)
+                if tag >> 3 == number:
+                    sizes.append(n)
+                i += n
+            else:
+                raise WireError(f"wire type {wire} at byte {i}")
+    except IndexError:
+        raise WireError("message ends inside a field") from None
+    if i != end:
+        raise WireError("message ends inside a field")
+    return sizes
+
 
 def chunk_payload(payload: bytes, chunk_size: int = DEFAULT_CHUNK_SIZE) -> list[pb.PayloadChunk]:
     """Cut ``payload`` into ``PayloadChunk``s of at most ``chunk_size`` bytes.

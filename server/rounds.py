@@ -27,6 +27,7 @@ from fmlirl.common.wire import (
     WireError,
     WireLimits,
     decode_groups,
+    field_sizes,
     show,
 )
 from fmlirl.proto.v1 import federation_pb2 as pb
@@ -162,8 +163,14 @@ class OpenRound:
                 groups = decode_groups(gset.groups, limits, expected)
         except (WireError, CodecError) as e:
             raise RefusedError(bad, str(e)) from None
+        try:  # each group's size as it arrived (what ByteSize gives, without re-encoding)
+            sizes = field_sizes(payload, pb.GroupSet.GROUPS_FIELD_NUMBER)
+        except WireError:
+            sizes = []
+        if len(sizes) != len(gset.groups):
+            sizes = [gm.ByteSize() for gm in gset.groups]
         return Update(groups, {k: float(v) for k, v in metrics.items()},
-                      {gm.name: gm.ByteSize() for gm in gset.groups},
+                      {gm.name: n for gm, n in zip(gset.groups, sizes, strict=True)},
                       {gm.name: [t.name for t in gm.tensors] for gm in gset.groups})
 
     def fold(self, index: int, update: Update) -> Groups:

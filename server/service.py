@@ -277,9 +277,9 @@ class Changes:
         self.event = asyncio.Event()
 
 
-Handler = Callable[[Any, grpc.aio.ServicerContext, str | None], Awaitable[bytes | None]]
-"""A method: the decoded request, the call, the caller's identity -> the reply's bytes (None when
-the method wrote its reply itself)."""
+Handler = Callable[[Any, grpc.aio.ServicerContext, str | None, int], Awaitable[bytes | None]]
+"""A method: the decoded request, the call, the caller's identity, the request's size in bytes
+-> the reply's bytes (None when the method wrote its reply itself)."""
 
 
 class FederationService:
@@ -413,8 +413,9 @@ class FederationService:
         except DecodeError as e:
             raise GateError(grpc.StatusCode.INVALID_ARGUMENT, f"{method}: {len(raw)} bytes that "
                             f"are not a {request_type.__name__}: {e}") from None
+        size = len(raw)
         del raw  # decoded: an update's bytes are not held twice while it waits to be folded
-        return await fn(request, context, identity)
+        return await fn(request, context, identity, size)
 
     def _owner_check(self, identity: str | None, session_id: str) -> None:
         if identity is None:
@@ -433,7 +434,7 @@ class FederationService:
 
     # -- the methods ------------------------------------------------------------------------
     async def join(self, r: pb.JoinRequest, context: grpc.aio.ServicerContext,
-                   identity: str | None) -> bytes:
+                   identity: str | None, size: int = 0) -> bytes:
         if identity is not None and r.client_id != identity:
             raise GateError(grpc.StatusCode.PERMISSION_DENIED, f"authenticated as {identity!r}, "
                           f"cannot join as {show(r.client_id)}")
@@ -455,7 +456,7 @@ class FederationService:
                             clip_norm=s.robust.clip_norm).SerializeToString()
 
     async def wait_round(self, r: pb.WaitRoundRequest, context: grpc.aio.ServicerContext,
-                         identity: str | None) -> bytes | None:
+                         identity: str | None, size: int = 0) -> bytes | None:
         self._owner_check(identity, r.session_id)
         end = self.loop.time() + max(0.0, min(r.wait_timeout_ms / 1000.0, MAX_WAIT_S))
         while True:
@@ -500,19 +501,19 @@ class FederationService:
         return data
 
     async def push_update(self, r: pb.UpdateChunk, context: grpc.aio.ServicerContext,
-                          identity: str | None) -> bytes:
+                          identity: str | None, size: int = 0) -> bytes:
         self._owner_check(identity, r.session_id)
         metrics = dict(r.metrics)
         # On the folding thread: the digest, decoding and checks of an update release the GIL
         # for most of their time (hashlib, numpy, torch), so the loop serves other calls meanwhile.
         res = await self.loop.run_in_executor(self.folder, lambda: self._run(
             lambda: self.c.push(r.session_id, r.round, r.nonce, r.chunk, metrics,
-                                r.num_local_steps, wire_bytes=r.ByteSize() + GRPC_PREFIX)))
+                                r.num_local_steps, wire_bytes=size + GRPC_PREFIX)))
         return pb.PushReply(accepted=True, next_chunk_index=res.next_chunk_index,
                             complete=res.complete, duplicate=res.duplicate).SerializeToString()
 
     async def secagg(self, r: pb.SecAggRequest, context: grpc.aio.ServicerContext,
-                     identity: str | None) -> bytes:
+                     identity: str | None, size: int = 0) -> bytes:
         """One secure-aggregation step: recorded at once (a repeat is a duplicate), then held
         like a long poll until what the next step needs is there."""
         self._owner_check(identity, r.session_id)
@@ -527,14 +528,14 @@ class FederationService:
                 await asyncio.wait_for(changed.wait(), left)
 
     async def heartbeat(self, r: pb.HeartbeatRequest, context: grpc.aio.ServicerContext,
-                        identity: str | None) -> bytes:
+                        identity: str | None, size: int = 0) -> bytes:
         self._owner_check(identity, r.session_id)
         current, finished = self._run(lambda: self.c.heartbeat(
             r.session_id, r.round, r.eval_round, dict(r.metrics), r.local_step, r.local_steps))
         return pb.HeartbeatReply(ok=True, current_round=current, finished=finished).SerializeToString()
 
     async def leave(self, r: pb.LeaveRequest, context: grpc.aio.ServicerContext,
-                    identity: str | None) -> bytes:
+                    identity: str | None, size: int = 0) -> bytes:
         self._owner_check(identity, r.session_id)
         self._run(lambda: self.c.leave(r.session_id))
         return pb.LeaveReply(ok=True).SerializeToString()

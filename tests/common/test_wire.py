@@ -38,6 +38,7 @@ from fmlirl.common.wire import (
     deserialize_groups,
     encode_groups,
     encode_tensor,
+    field_sizes,
     group_spec,
     serialize_groups,
 )
@@ -293,6 +294,66 @@ def test_duplicate_names_rejected() -> None:
     with pytest.raises(WireError, match="more than 1 tensors"):
         decode_groups([pb.Group(name="g", tensors=[t, encode_tensor("v", torch.zeros(1))])],
                       WireLimits(max_tensors=1))
+
+
+ALL_DTYPES = {
+    f"{name}_{k}": (torch.arange(12).reshape(3, 4) - 5).to(dtype) if k == 0
+    else torch.zeros(0, 3, dtype=dtype) if k == 1 else torch.tensor(7).to(dtype)
+    for name, dtype in DTYPES.items() for k in range(3)}
+
+
+def test_tensors_as_expected_decode_as_without_a_spec() -> None:
+    """A tensor exactly as the spec expects takes the short path of decode_groups (no checks
+    per field); what it decodes is bit for bit what the checked path decodes, for every dtype,
+    an empty and a 0-d shape, in the spec's order whatever order was sent."""
+    groups = {"a": dict(reversed(list(ALL_DTYPES.items()))), "b": {"w": torch.randn(5, 2)}}
+    spec = {"b": group_spec(groups)["b"], "a": dict(group_spec(groups)["a"].items())}
+    spec["a"] = dict(sorted(spec["a"].items()))
+    fast = decode_groups(encode_groups(groups), LIMITS, spec)
+    checked = decode_groups(encode_groups(groups), LIMITS)
+    assert list(fast) == ["a", "b"] and list(fast["a"]) == list(spec["a"])
+    for g, ts in checked.items():
+        for n, t in ts.items():
+            assert_bit_identical(fast[g][n], t)
+            assert_bit_identical(fast[g][n], groups[g][n])
+    msgs = encode_groups(groups)
+    back = decode_groups(msgs, LIMITS, spec)["b"]["w"]
+    back += 1  # its own writable memory, not the message's
+    assert_bit_identical(decode_groups(msgs, LIMITS, spec)["b"]["w"], groups["b"]["w"])
+
+
+def test_limits_hold_for_tensors_as_expected() -> None:
+    """The short path still counts tensors and elements, and a spec that the limits do not
+    allow is refused as without it."""
+    groups = {"g": {"x": torch.zeros(6), "y": torch.zeros(6)}}
+    spec = group_spec(groups)
+    with pytest.raises(WireError, match="more than 10 elements in all groups"):
+        decode_groups(encode_groups(groups), WireLimits(max_total_elements=10), spec)
+    with pytest.raises(WireError, match="more than 1 tensors"):
+        decode_groups(encode_groups(groups), WireLimits(max_tensors=1), spec)
+    with pytest.raises(WireError, match=r"shape \[6\] exceeds the limit of 5 elements"):
+        decode_groups(encode_groups(groups), WireLimits(max_tensor_elements=5), spec)
+    nan = {"g": {"x": torch.zeros(6), "y": torch.tensor([0.0] * 5 + [float("nan")])}}
+    with pytest.raises(WireError, match="group 'g', tensor 'y': 1 NaN and 0 Inf values"):
+        decode_groups(encode_groups(nan), LIMITS, spec)
+    assert decode_groups(encode_groups(nan), LIMITS, spec, require_finite=False)["g"]["y"].isnan().any()
+
+
+def test_field_sizes_are_the_groups_byte_sizes() -> None:
+    msg = pb.GroupSet(groups=encode_groups({**GOOD, "big": {"x": torch.zeros(40_000)}}))
+    payload = msg.SerializeToString()
+    assert field_sizes(payload, 1) == [g.ByteSize() for g in msg.groups]
+    assert field_sizes(payload, 2) == []
+    # Other wire types at the top level are stepped over.
+    other = pb.UpdateChunk(session_id="s", round=3, nonce="n", num_local_steps=7,
+                           chunk=pb.PayloadChunk(data=payload, total=1), metrics={"m": 1.5})
+    raw = other.SerializeToString()
+    assert field_sizes(raw, pb.UpdateChunk.CHUNK_FIELD_NUMBER) == [other.chunk.ByteSize()]
+    for cut in (1, 2, len(payload) // 2, len(payload) - 1):
+        with pytest.raises(WireError, match="ends inside a field"):
+            field_sizes(payload[:cut], 1)
+    with pytest.raises(WireError, match="wire type 3"):
+        field_sizes(b"\x0b", 1)
 
 
 def test_payload_that_is_not_a_group_set_rejected() -> None:
