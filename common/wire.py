@@ -244,6 +244,9 @@ class _Planned:
     nbytes: int
     numpy: type[np.generic] | None
     floating: bool
+    source: object
+    """The spec's own ``(dtype, shape)`` entry: a spec changed after its plan was made (an entry
+    replaced) no longer matches, and its tensors take the checks."""
 
 
 _PLANS: dict[tuple[int, WireLimits], tuple[GroupsSpec, dict[str, dict[str, _Planned]]]] = {}
@@ -276,7 +279,7 @@ def _plan(expected: GroupsSpec, limits: WireLimits) -> dict[str, dict[str, _Plan
             entries[n] = _Planned(name, shape, tuple(shape), numel,
                                   numel * torch.empty((), dtype=torch_dtype).element_size(),
                                   _NUMPY_OF.get(name) if sys.byteorder == "little" else None,
-                                  torch_dtype.is_floating_point)
+                                  torch_dtype.is_floating_point, ts[n])
         plan[g] = entries
     if len(_PLANS) >= 16:
         _PLANS.clear()
@@ -322,6 +325,7 @@ def decode_groups(msgs: Iterable[pb.Group], limits: WireLimits, expected: Groups
             tname = tmsg.name
             p = planned.get(tname)
             if (p is not None and p.numpy is not None and p.numel > 0 and tname not in decoded
+                    and want is not None and want.get(tname) is p.source
                     and tmsg.dtype == p.dtype and list(tmsg.shape) == p.shape):
                 data = tmsg.data
                 if len(data) == p.nbytes:

@@ -337,6 +337,11 @@ def test_limits_hold_for_tensors_as_expected() -> None:
     with pytest.raises(WireError, match="group 'g', tensor 'y': 1 NaN and 0 Inf values"):
         decode_groups(encode_groups(nan), LIMITS, spec)
     assert decode_groups(encode_groups(nan), LIMITS, spec, require_finite=False)["g"]["y"].isnan().any()
+    # A spec entry replaced after a decode (its plan cached) is what the next decode checks.
+    decode_groups(encode_groups(groups), LIMITS, spec)
+    spec["g"]["y"] = ("float32", (2, 3))
+    with pytest.raises(WireError, match=r"tensor 'y': shape \[6\], expected \[2, 3\]"):
+        decode_groups(encode_groups(groups), LIMITS, spec)
 
 
 def test_field_sizes_are_the_groups_byte_sizes() -> None:
