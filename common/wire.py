@@ -139,16 +139,10 @@ def encode_tensor(name: str, t: torch.Tensor) -> pb.Tensor:
     return pb.Tensor(name=name, dtype=wire_dtype, shape=list(dense.shape), data=raw.numpy().tobytes())
 
 
-def _check_tensor_header(msg: pb.Tensor, label: str,
-                         limits: WireLimits) -> tuple[torch.dtype, list[int], int, bytes]:
-    """Validate dtype, shape and byte count of ``msg`` without allocating; return them and the data."""
-    if msg.dtype not in DTYPES:
-        raise WireError(f"{label}: dtype {show(msg.dtype)} is not allowed "
-                        f"(allowed: {', '.join(DTYPES)})")
-    dtype = DTYPES[msg.dtype]
-    if len(msg.shape) > limits.max_ndim:
-        raise WireError(f"{label}: {len(msg.shape)} dimensions, limit {limits.max_ndim}")
-    shape = list(msg.shape)
+def _check_shape(shape: list[int], label: str, limits: WireLimits) -> int:
+    """Validate a tensor's dimensions against ``limits``; return its element count."""
+    if len(shape) > limits.max_ndim:
+        raise WireError(f"{label}: {len(shape)} dimensions, limit {limits.max_ndim}")
     for i, d in enumerate(shape):
         if d < 0:
             raise WireError(f"{label}: dimension {i} is negative ({d}) in shape {shape}")
@@ -158,8 +152,19 @@ def _check_tensor_header(msg: pb.Tensor, label: str,
         if span > limits.max_tensor_elements:
             raise WireError(f"{label}: shape {shape} exceeds the limit of "
                             f"{limits.max_tensor_elements} elements")
-    numel = 0 if 0 in shape else span
-    itemsize = torch.empty((), dtype=dtype).element_size()
+    return 0 if 0 in shape else span
+
+
+def _check_tensor_header(msg: pb.Tensor, label: str,
+                         limits: WireLimits) -> tuple[torch.dtype, list[int], int, bytes]:
+    """Validate dtype, shape and byte count of ``msg`` without allocating; return them and the data."""
+    if msg.dtype not in DTYPES:
+        raise WireError(f"{label}: dtype {show(msg.dtype)} is not allowed "
+                        f"(allowed: {', '.join(DTYPES)})")
+    dtype = DTYPES[msg.dtype]
+    shape = list(msg.shape)
+    numel = _check_shape(shape, label, limits)
+    itemsize = dtype.itemsize
     data = msg.data
     if len(data) != numel * itemsize:
         raise WireError(f"{label}: data has {len(data)} bytes but shape {shape} of {msg.dtype} "
@@ -238,8 +243,7 @@ class _Planned:
     """An expected tensor that passes ``limits``: what a message must carry to match it."""
 
     dtype: str
-    shape: list[int]
-    shape_t: tuple[int, ...]
+    shape: tuple[int, ...]
     numel: int
     nbytes: int
     numpy: type[np.generic] | None
@@ -268,16 +272,13 @@ def _plan(expected: GroupsSpec, limits: WireLimits) -> dict[str, dict[str, _Plan
         for n, (dt, shp) in ts.items():
             name = dtype_name(dt)
             shape = [int(d) for d in shp]
-            span = 1
-            for d in shape:
-                span *= max(d, 1)
-            if (not n or len(n) > limits.max_name_length or len(shape) > limits.max_ndim
-                    or any(d < 0 for d in shape) or span > limits.max_tensor_elements):
+            try:
+                _check_name(n, "tensor", limits)
+                numel = _check_shape(shape, "tensor", limits)
+            except WireError:
                 continue  # the checks refuse it, with their message
-            numel = 0 if 0 in shape else span
             torch_dtype = DTYPES[name]
-            entries[n] = _Planned(name, shape, tuple(shape), numel,
-                                  numel * torch.empty((), dtype=torch_dtype).element_size(),
+            entries[n] = _Planned(name, tuple(shape), numel, numel * torch_dtype.itemsize,
                                   _NUMPY_OF.get(name) if sys.byteorder == "little" else None,
                                   torch_dtype.is_floating_point, ts[n])
         plan[g] = entries
@@ -326,7 +327,7 @@ def decode_groups(msgs: Iterable[pb.Group], limits: WireLimits, expected: Groups
             p = planned.get(tname)
             if (p is not None and p.numpy is not None and p.numel > 0 and tname not in decoded
                     and want is not None and want.get(tname) is p.source
-                    and tmsg.dtype == p.dtype and list(tmsg.shape) == p.shape):
+                    and tmsg.dtype == p.dtype and tuple(tmsg.shape) == p.shape):
                 data = tmsg.data
                 if len(data) == p.nbytes:
                     n_elements += p.numel
@@ -336,7 +337,7 @@ def decode_groups(msgs: Iterable[pb.Group], limits: WireLimits, expected: Groups
                     arr = np.frombuffer(data, dtype=p.numpy).copy()
                     if require_finite and p.floating and not np.isfinite(arr).all():
                         _check_finite(torch.from_numpy(arr), f"{glabel}, tensor {show(tname)}")
-                    decoded[tname] = torch.from_numpy(arr).reshape(p.shape_t)
+                    decoded[tname] = torch.from_numpy(arr).reshape(p.shape)
                     continue
             _check_name(tmsg.name, f"{glabel}: tensor", limits)
             label = f"{glabel}, tensor {show(tmsg.name)}"

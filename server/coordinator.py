@@ -156,7 +156,9 @@ class Coordinator:
         # from the first update that arrives (which could otherwise impose its shapes on a run).
         self.spec = expected_groups(settings.env, settings.learner())
         self.names = groups_for_mode(settings.aggregate, tuple(self.spec))
-        self._expected_spec: GroupsSpec | None = None
+        self._expected_spec: GroupsSpec = {g: self.spec[g] for g in self.names}
+        """The aggregated groups' spec: one object for the run (the decoder caches its plan of
+        what matches by identity)."""
         self.template = {g: {n: (DTYPES[d] if isinstance(d, str) else d, tuple(sh))
                              for n, (d, sh) in self.spec[g].items()} for g in self.names}
         # Under secure aggregation an update is each group's masked vector (int64 words, one
@@ -754,8 +756,4 @@ class Coordinator:
                                "server's max_uploads_in_flight); retry shortly")
 
     def _expected(self) -> GroupsSpec:
-        """The aggregated groups' spec: one object for the run (the decoder caches its plan
-        of what matches by identity)."""
-        if self._expected_spec is None:
-            self._expected_spec = {g: self.spec[g] for g in self.names}
         return self._expected_spec

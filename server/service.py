@@ -501,7 +501,7 @@ class FederationService:
         return data
 
     async def push_update(self, r: pb.UpdateChunk, context: grpc.aio.ServicerContext,
-                          identity: str | None, size: int = 0) -> bytes:
+                          identity: str | None, size: int) -> bytes:
         self._owner_check(identity, r.session_id)
         metrics = dict(r.metrics)
         # On the folding thread: the digest, decoding and checks of an update release the GIL
