@@ -4,15 +4,30 @@ from __future__ import annotations
 
 import functools
 import subprocess
+from pathlib import Path
 from typing import Any
 
 
-def git_state() -> dict[str, Any]:
+def _checkout() -> Path | None:
+    """The git checkout this code was imported from (``src/fmlirl/*`` link to its top-level
+    packages), or None for an installed copy."""
+    root = Path(__file__).resolve().parents[1]
+    return root if (root / ".git").exists() else None
+
+
+def git_state(where: Path | None = None) -> dict[str, Any]:
     """The commit (git rev-parse HEAD) and whether tracked files had changes, apart from those
     under ``docs/results/`` (benchmark outputs: a concurrent run's report rewrite is no change to
-    the code that made a cell)."""
+    the code that made a cell).
+
+    Asked of ``where``, by default of the checkout the code was imported from, so a benchmark
+    started from another directory (or a worktree's code on ``PYTHONPATH``) names the code that
+    ran; an installed copy asks the current directory."""
+    cwd = where if where is not None else _checkout()
+
     def git(*args: str) -> str:
-        return subprocess.run(["git", *args], capture_output=True, text=True, check=True).stdout
+        return subprocess.run(["git", *args], capture_output=True, text=True, check=True,
+                              cwd=cwd).stdout
 
     try:
         return {"sha": git("rev-parse", "HEAD").strip(),

@@ -328,7 +328,7 @@ def test_a_variant_overrides_every_tasks_learner_and_keeps_its_cells_apart(
     assert "fig4: 3 cells" in out and "q_only" not in out
 
 
-def test_git_state_ignores_benchmark_outputs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_git_state_ignores_benchmark_outputs(tmp_path: Path) -> None:
     """A report rewritten under docs/results/ (by a concurrent run) does not mark a cell's commit
     dirty; a change to code does, seen from a subdirectory too."""
     import subprocess
@@ -344,12 +344,29 @@ def test_git_state_ignores_benchmark_outputs(tmp_path: Path, monkeypatch: pytest
     git("init", "-q")
     git("add", ".")
     git("commit", "-qm", "init")
-    monkeypatch.chdir(tmp_path / "irl")
-    assert git_state()["dirty"] is False
+    sub = tmp_path / "irl"
+    assert git_state(sub)["dirty"] is False
     (tmp_path / "docs" / "results" / "table1.md").write_text("b\n")
-    assert git_state()["dirty"] is False
+    assert git_state(sub)["dirty"] is False
     (tmp_path / "irl" / "x.py").write_text("a = 2\n")
-    assert git_state()["dirty"] is True
+    assert git_state(sub)["dirty"] is True
+
+
+def test_git_state_names_the_checkout_the_code_came_from(tmp_path: Path,
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    """Started from a directory outside any checkout, a benchmark still records the commit of
+    the code it imported (it recorded "unknown" before)."""
+    import subprocess
+
+    import fmlirl.bench.provenance as prov
+
+    root = Path(prov.__file__).resolve().parents[1]
+    if not (root / ".git").exists():
+        pytest.skip("an installed copy, not a checkout")
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
+                          check=True).stdout.strip()
+    monkeypatch.chdir(tmp_path)
+    assert git_state()["sha"] == head
 
 
 def test_extra_methods_run_as_a_variant_with_their_own_table_column(tmp_path: Path) -> None:
