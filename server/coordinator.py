@@ -168,7 +168,7 @@ class Coordinator:
                 **{n: v for n, v in self.spec[g].items() if not self.template[g][n][0].is_floating_point}}
             for g in self.names}
         wire_spec = (self.masked_spec if self.secure
-                     else groups_wire_spec(self._expected(), settings.compression))
+                     else groups_wire_spec(self._expected_spec, settings.compression))
         # An upload chunk is at most the chunk size announced at join, and a whole update at most
         # the run's groups serialized (plus room for names and headers): both checked before
         # anything is buffered.
@@ -684,7 +684,7 @@ class Coordinator:
             # rnd.model is the round's own (global_groups is replaced, never changed, at a close)
             # Under secure aggregation: each group's masked vector and its integer tensors.
             expected, codecs = ((self.masked_spec, None) if self.secure
-                                else (self._expected(), self.settings.compression))
+                                else (self._expected_spec, self.settings.compression))
             update = OpenRound.validate(asm.result(), metrics, num_local_steps, self.names,
                                         self.settings.local_steps, expected, self.limits,
                                         codecs, rnd.model)
@@ -754,6 +754,3 @@ class Coordinator:
         if len(rnd.uploads) >= limit:
             raise RefusedError(Code.RESOURCE_EXHAUSTED, f"{limit} uploads are in flight (the "
                                "server's max_uploads_in_flight); retry shortly")
-
-    def _expected(self) -> GroupsSpec:
-        return self._expected_spec

@@ -360,8 +360,8 @@ def test_git_state_names_the_checkout_the_code_came_from(tmp_path: Path,
 
     import fmlirl.bench.provenance as prov
 
-    root = Path(prov.__file__).resolve().parents[1]
-    if not (root / ".git").exists():
+    root = prov._checkout()
+    if root is None:
         pytest.skip("an installed copy, not a checkout")
     head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
                           check=True).stdout.strip()

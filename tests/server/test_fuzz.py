@@ -688,7 +688,7 @@ def test_coordinator_refuses_or_counts_and_global_model_changes_only_by_valid_up
             expected = [shifted(5.0)]
         else:
             assert sorted(c.round.arrived) == [0, 1]
-            valid = deserialize_groups(accepted, c.limits, c._expected())  # it was a valid update
+            valid = deserialize_groups(accepted, c.limits, c._expected_spec)  # it was a valid update
             expected = [shifted(5.0), valid]
         event("refused" if accepted is None else "counted")
         assert json.dumps(c.state.spec) == spec_before
