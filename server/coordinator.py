@@ -210,6 +210,12 @@ class Coordinator:
             self.state.spec = {g: [[n, str(d), list(sh)] for n, (d, sh) in self.spec[g].items()]
                                for g in self.names}
         self.training_done = self.state.round_done >= settings.rounds
+        # Indexes that make a join O(1) in the roster's size (with thousands of clients a scan
+        # per join is quadratic in all, under the lock every call takes): who holds each index,
+        # the lowest index that may be free, and each client's newest session.
+        self._index_owner = {e.index: e.client_id for e in self.state.roster.values()}
+        self._free_from = 0
+        self._latest: dict[str, Session] = {}
 
     # -- joins and liveness ---------------------------------------------------------------
     def join(self, client_id: str, protocol_version: int, shard_size: int, env_id: str,
@@ -236,14 +242,19 @@ class Coordinator:
         with self.cond:
             entry = self.state.roster.get(client_id)
             if entry is None:
-                taken = {e.index: e.client_id for e in self.state.roster.values()}
+                taken = self._index_owner
                 if requested_index is not None and requested_index in taken:
                     raise RefusedError(Code.FAILED_PRECONDITION, f"index {requested_index} belongs to "
                                   f"client {taken[requested_index]!r}")
-                index = requested_index if requested_index is not None else next(
-                    i for i in range(len(taken) + 1) if i not in taken)
+                if requested_index is not None:
+                    index = requested_index
+                else:  # the lowest free index: every index below _free_from is taken
+                    while self._free_from in taken:
+                        self._free_from += 1
+                    index = self._free_from
                 entry = ClientEntry(client_id, index, shard_size, expert_return)
                 self.state.roster[client_id] = entry
+                taken[index] = client_id
             elif requested_index is not None and requested_index != entry.index:
                 raise RefusedError(Code.FAILED_PRECONDITION, f"client {client_id!r} has index "
                               f"{entry.index} in this run, not {requested_index}")
@@ -252,12 +263,14 @@ class Coordinator:
             if entry.shard_size != shard_size:
                 raise RefusedError(Code.FAILED_PRECONDITION, f"client {client_id!r} joined with "
                               f"{entry.shard_size} demonstrations, now {shard_size}")
-            session = next((s for s in self.sessions.values()
-                            if s.client_id == client_id and not s.left), None)
-            if session is None:
+            session = self._latest.get(client_id)
+            if session is None or session.left:
+                if session is not None:  # a session left is refused as unknown: forget it
+                    del self.sessions[session.session_id]
                 session = Session(f"{self.epoch}-{uuid.uuid4().hex}", client_id, entry.index,
                                   self.clock())
                 self.sessions[session.session_id] = session
+                self._latest[client_id] = session
             session.last_seen = self.clock()
             log.info("join", client_id=client_id, index=entry.index, session=session.session_id)
             self._changed()

@@ -187,6 +187,45 @@ def test_joins_validated_and_centralized_refused(tmp_path: Path, grid: Grid) -> 
         Coordinator(grid.settings(tmp_path, aggregate="centralized"), grid.space)
 
 
+def test_join_takes_the_lowest_free_index_and_keeps_one_session_a_client(tmp_path: Path,
+                                                                          grid: Grid) -> None:
+    """Indexes and sessions are kept in maps, not found by scanning the roster per join: the
+    same answers as a scan (the lowest free index, around requested ones; a client's live
+    session again), also after a restart from the checkpoint, and a client that leaves and joins
+    again a thousand times holds one session, its old ones refused as unknown."""
+    c = Coordinator(grid.settings(tmp_path), grid.space)
+
+    def join(cid: str, c: Coordinator = c, **kw: Any) -> Any:
+        return c.join(cid, PROTOCOL_VERSION, 5, GRID, grid.sp, **kw)
+
+    assert join("x", requested_index=2).index == 2
+    assert [join(n).index for n in "abcd"] == [0, 1, 3, 4]  # around the requested 2
+    assert join("y", requested_index=9).index == 9
+    assert [join(n).index for n in "efgh"] == [5, 6, 7, 8]
+    assert join("i").index == 10
+    with pytest.raises(RefusedError, match="belongs to client 'y'"):
+        join("z", requested_index=9)
+    assert join("c").index == 3  # a known client keeps its index
+    sid = join("a").session_id
+    assert join("a").session_id == sid  # its live session
+    for _ in range(1000):
+        c.leave(sid)
+        with pytest.raises(RefusedError, match="unknown session") as e:
+            c.heartbeat(sid, 1, 0, {})
+        assert e.value.code is Code.NOT_FOUND and c.session_owner(sid) is None
+        again = join("a")
+        assert again.index == 0 and again.session_id != sid
+        sid = again.session_id
+    assert len(c.sessions) == len(c.state.roster) == 11
+    assert c.session_owner(sid) == "a"
+    c._checkpoint()  # what a round's close saves: the roster, read back by a restarted server
+    restarted = Coordinator(grid.settings(tmp_path), grid.space)
+    assert join("j", c=restarted).index == 11
+    assert join("e", c=restarted).index == 5
+    with pytest.raises(RefusedError, match="belongs to client 'x'"):
+        join("k", c=restarted, requested_index=2)
+
+
 # ---------------------------------------------------------------------------------------------
 # Over gRPC: refusals as statuses, and a >4 MB group through the chunked paths.
 
