@@ -331,6 +331,12 @@ class FederationService:
         self._sweeper.cancel()
         self.refusals.flush()
 
+    async def aclose(self) -> None:
+        """:meth:`close`, and wait for the sweeper to end (a task left pending when the loop
+        stops is reported as destroyed)."""
+        self.close()
+        await asyncio.gather(self._sweeper, return_exceptions=True)
+
     async def _sweep_refusals(self) -> None:
         while True:  # counts of refusals not logged are reported within a window of their end
             await asyncio.sleep(REFUSAL_WINDOW_S)
@@ -593,7 +599,7 @@ class ServerHandle:
             try:
                 await self.server.stop(grace)
             finally:
-                self.service.close()
+                await self.service.aclose()
                 self.loop.stop()
                 self._stopped.set()
 
