@@ -120,3 +120,38 @@ def test_bytes_on_the_wire_are_the_messages_that_carried_the_round(grid: Grid,
     for g in raw:
         assert row["wire_ratio_in"][g] == round(row["wire_bytes_in"][g] / (2 * raw[g]), 6) > 1
     assert row["wire_ratio_out"] == {}  # no fetch of round 1's model counted (fetches 0)
+
+
+class _Counting(threading.Condition):
+    """A condition that counts its wake-ups of the run thread."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.wakes = 0
+
+    def notify_all(self) -> None:
+        self.wakes += 1
+        super().notify_all()
+
+
+def test_the_run_thread_is_woken_by_a_round_complete_or_an_evaluation_not_by_liveness(
+        grid: Grid, tmp_path: Path) -> None:
+    """With N clients, a wake-up per heartbeat and per upload costs the server N of them each
+    round; the run thread needs one when the round has every update and one per evaluation
+    (it rescans on its own every poll_s, which is how a revived session is seen)."""
+    c, sids = _two_clients(grid, tmp_path)
+    c.cond = cond = _Counting()
+    for _ in range(50):
+        assert c.heartbeat(sids[0], 1, 0, {}, local_step=1, local_steps=1) == (1, False)
+    grid.push_all(c, sids[0], 1, "a1", grid.groups())
+    assert cond.wakes == 0 and not c.round_complete()
+    grid.push_all(c, sids[1], 1, "b1", grid.groups())
+    assert cond.wakes == 1 and c.round_complete()
+    c.close_round()
+    woken = cond.wakes
+    c.heartbeat(sids[0], 2, 1, {"eval/true_return": 1.0})  # an evaluation of round 1
+    assert cond.wakes == woken + 1
+    c.heartbeat(sids[1], 2, 0, {"final/random_return": 0.0})  # a final report
+    assert cond.wakes == woken + 2
+    c.heartbeat(sids[1], 2, 0, {})
+    assert cond.wakes == woken + 2
