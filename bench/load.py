@@ -3,6 +3,7 @@
     fml bench load [--clients 10 100 1000] [--stalled 640] [--garbage 640] [--procs 3]
                    [--nice 10] [--env Hopper-v5] [--out runs/load] [--docs docs/load.md]
     fml bench load --fold-cost
+    fml bench load --call-cost CLIENTS CALLS
 
 For each N: a real ``fml-server`` process (mutual TLS, a client registry, the ``paper`` preset's
 256x256 SAC on Hopper-v5, one round of one local step) and N lightweight clients in ``--procs``
@@ -48,7 +49,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, cast
@@ -299,7 +300,7 @@ async def _hostile_proc(stall_ids: list[str], junk_ids: list[str], n_stalled: in
 
 async def _raw_server(creds_dir: Path, port_file: Path, update_path: Path) -> None:
     """A gRPC server that only receives messages (Take) or answers each with the model (Swap):
-    the ceilings."""
+    the ceilings; and Echo, a stream-stream call with one message each way (``--call-cost``)."""
     import grpc
 
     from fmlirl.common.grpc_options import channel_options
@@ -316,10 +317,15 @@ async def _raw_server(creds_dir: Path, port_file: Path, update_path: Path) -> No
     async def swap(request: bytes, context: Any) -> bytes:
         return model if request else b""
 
+    async def echo(request_iterator: Any, context: Any) -> None:  # a call as fml-server's gate
+        await context.read()  # makes one: read one message, write one, then the status
+        await context.write(b"")
+
     server = grpc.aio.server(options=channel_options())
     server.add_generic_rpc_handlers([grpc.method_handlers_generic_handler(
         "raw.Sink", {"Take": grpc.unary_unary_rpc_method_handler(take),
-                     "Swap": grpc.unary_unary_rpc_method_handler(swap)})])
+                     "Swap": grpc.unary_unary_rpc_method_handler(swap),
+                     "Echo": grpc.stream_stream_rpc_method_handler(echo)})])
     creds = resolve_security(ServerSettings.model_validate({"credentials_dir": str(d)}))
     port = server.add_secure_port("127.0.0.1:0", creds.server_credentials())
     await server.start()
@@ -468,6 +474,12 @@ def _peak_rss(pid: int, stop: threading.Event, peak: list[float], sockets: bool 
         stop.wait(0.05)
 
 
+def proc_cpu_s(pid: int, tick: int | None = None) -> float:
+    """User + system CPU seconds process ``pid`` has spent (raises OSError once it is gone)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / (tick or os.sysconf("SC_CLK_TCK"))  # utime, stime
+
+
 class CpuTrace:
     """User + system CPU seconds of named groups of processes, sampled every 50 ms with the
     wall time, so that the CPU a group spent inside a window (read elsewhere, in wall time) can
@@ -486,11 +498,8 @@ class CpuTrace:
         self.pids.setdefault(role, []).append(pid)
 
     def _cpu(self, pid: int) -> float:
-        try:
-            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-            self._last[pid] = (int(fields[11]) + int(fields[12])) / self._tick  # utime, stime
-        except (OSError, IndexError, ValueError):
-            pass
+        with contextlib.suppress(OSError, IndexError, ValueError):
+            self._last[pid] = proc_cpu_s(pid, self._tick)
         return self._last.get(pid, 0.0)
 
     def sample(self) -> None:
@@ -746,6 +755,112 @@ def fold_cost(env: str, tmp: Path, repeat: int = 200) -> dict[str, float]:
     return out
 
 
+def call_cost(tmp: Path, clients: int = 20, calls: int = 500) -> dict[str, float]:
+    """Microseconds of server CPU per small call, ``clients`` connections making ``calls`` calls
+    each, one at a time, over the same mutual TLS: a bare gRPC server's unary call and its
+    stream-stream call (one message each way, as every fml-server method is served), then a real
+    fml-server's Heartbeat and WaitRound answered at once (no round opens). What fml-server adds
+    to gRPC per call, and what gRPC itself costs, apart from any model's bytes."""
+    from fmlirl.common.credentials import init_deployment
+    from fmlirl.common.wire import PROTOCOL_VERSION
+    from fmlirl.irl.learner import space_spec
+    from fmlirl.proto.v1 import federation_pb2 as pb
+    from fmlirl.proto.v1 import federation_pb2_grpc as pb_grpc
+
+    ids = [f"call{k:03d}" for k in range(clients)]
+    creds = tmp / "creds"
+    init_deployment(creds, ids, ["localhost", "127.0.0.1"])
+    env = "Hopper-v5"
+    sp = space_spec(env)
+
+    def started(proc: subprocess.Popen[Any], port_file: Path) -> str:
+        deadline = time.monotonic() + 120
+        while not (port_file.exists() and port_file.read_text().strip()):
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"{proc.args!r} did not start (exit {proc.poll()})")
+            time.sleep(0.1)
+        return f"127.0.0.1:{port_file.read_text().strip()}"
+
+    async def timed(pid: int, target: str, make: Callable[[Any, Any, int], Awaitable[Any]]) -> float:
+        chans = [_dial(creds, cid, target) for cid in ids]
+        fns = [await make(ch, md, k) for k, (ch, md) in enumerate(chans)]
+        await asyncio.gather(*[f() for f in fns])  # connected and warm before timing
+
+        async def loop(f: Callable[[], Awaitable[Any]]) -> None:
+            for _ in range(calls):
+                await f()
+
+        c0 = proc_cpu_s(pid)
+        await asyncio.gather(*[loop(f) for f in fns])
+        used = proc_cpu_s(pid) - c0
+        for ch, _ in chans:
+            await ch.close()
+        return used / (calls * clients) * 1e6
+
+    async def unary(ch: Any, md: Any, k: int) -> Any:
+        f = ch.unary_unary("/raw.Sink/Take")
+        return lambda: f(b"x", timeout=60)
+
+    async def stream(ch: Any, md: Any, k: int) -> Any:
+        f = ch.stream_stream("/raw.Sink/Echo")
+
+        async def call() -> None:
+            c = f(timeout=60)
+            await c.write(b"x")
+            await c.read()
+            await c.done_writing()
+            await c.code()
+        return call
+
+    async def session(ch: Any, md: Any, k: int) -> tuple[Any, str]:
+        stub = pb_grpc.FederationStub(ch)
+        r = await stub.Join(pb.JoinRequest(
+            client_id=ids[k], protocol_version=PROTOCOL_VERSION, shard_size=1, env_id=env,
+            space=pb.SpaceSpec(kind=sp.kind, obs_dim=sp.obs_dim, act_dim=sp.act_dim)),
+            metadata=md, timeout=60, wait_for_ready=True)
+        return stub, r.session_id
+
+    async def heartbeat(ch: Any, md: Any, k: int) -> Any:
+        stub, sid = await session(ch, md, k)
+        req = pb.HeartbeatRequest(session_id=sid, round=1)
+        return lambda: stub.Heartbeat(req, metadata=md, timeout=60)
+
+    async def poll(ch: Any, md: Any, k: int) -> Any:
+        stub, sid = await session(ch, md, k)
+        req = pb.WaitRoundRequest(session_id=sid, round=1, wait_timeout_ms=0)
+        return lambda: stub.WaitRound(req, metadata=md, timeout=60)
+
+    out: dict[str, float] = {}
+    tiny = tmp / "tiny.bin"
+    tiny.write_bytes(b"x")
+    raw = _spawn("raw-server", {"creds": str(creds), "port_file": str(tmp / "raw-port"),
+                                "update": str(tiny)}, tmp, "call-cost-raw")
+    try:
+        target = started(raw, tmp / "raw-port")
+        out["bare_unary_us"] = asyncio.run(timed(raw.pid, target, unary))
+        out["bare_stream_us"] = asyncio.run(timed(raw.pid, target, stream))
+    finally:
+        raw.kill()
+        raw.wait()
+    run_dir = tmp / "run"
+    log = open(tmp / "call-cost-server.log", "w")  # noqa: SIM115
+    server = subprocess.Popen(
+        [sys.executable, "-m", "fmlirl.server.main", "--credentials-dir", str(creds / "server"),
+         "--preset", "paper", "--env", env, "--rounds", "1", "--local-steps", "1",
+         "--min-clients", str(clients + 1), "--run-dir", str(run_dir), "--port", "0",
+         "--heartbeat-interval-s", "10", "--liveness-timeout-s", "900", "--log-level", "warning"],
+        stdout=log, stderr=subprocess.STDOUT)
+    try:
+        target = started(server, run_dir / "port")
+        out["heartbeat_us"] = asyncio.run(timed(server.pid, target, heartbeat))
+        out["wait_round_us"] = asyncio.run(timed(server.pid, target, poll))
+    finally:
+        server.kill()
+        server.wait()
+        log.close()
+    return out
+
+
 def junk_ids(args: argparse.Namespace) -> list[str]:
     """The garbage peers' identities: 8 peers each, below the per-peer limit."""
     return [f"junk{k:03d}" for k in range(max(1, -(-args.garbage // 8)))]
@@ -828,7 +943,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--keep", action="store_true", help="keep the logs and run dirs in OUT/work")
     p.add_argument("--fold-cost", action="store_true", help="only time the stages of taking one "
                    "update (digest, decoding and checks, running mean) on one thread and exit")
+    p.add_argument("--call-cost", nargs=2, type=int, metavar=("CLIENTS", "CALLS"),
+                   help="only measure the server's CPU per small call (a bare gRPC server's "
+                        "unary and stream-stream calls, fml-server's Heartbeat and WaitRound), "
+                        "CLIENTS connections making CALLS calls each, and exit")
     args = p.parse_args(argv)
+    if args.call_cost:
+        with tempfile.TemporaryDirectory(prefix="fml-calls-") as t:
+            cost = call_cost(Path(t), *args.call_cost)
+        print(" ".join(f"{k}={v:.0f}" for k, v in cost.items()))
+        return 0
     if args.fold_cost:
         import torch
 

@@ -101,3 +101,13 @@ def test_fold_cost(capsys: pytest.CaptureFixture[str]) -> None:
     assert list(got) == ["sha256_ms", "decode_and_check_ms", "running_mean_add_ms", "total_ms"]
     parts = [float(got[k]) for k in list(got)[:3]]
     assert all(v > 0 for v in parts) and float(got["total_ms"]) == pytest.approx(sum(parts), abs=2e-3)
+
+
+def test_call_cost(capsys: pytest.CaptureFixture[str]) -> None:
+    """Four connections, fifty calls each, against the bare gRPC server and a real fml-server:
+    each kind of call is made (a refused call would raise) and its server CPU read."""
+    assert main(["--call-cost", "4", "50"]) == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    got = {k: float(v) for k, v in (kv.split("=") for kv in line.split())}
+    assert list(got) == ["bare_unary_us", "bare_stream_us", "heartbeat_us", "wait_round_us"]
+    assert all(v > 0 for v in got.values()), got  # 200 calls: some ticks of CPU each
