@@ -82,7 +82,7 @@ def serve(settings: ServerSettings) -> int:
         if settings.metrics_port >= 0:
             from fmlirl.server.ops import OpsServer
 
-            ops = OpsServer(coordinator.ops_view, server.service.refused.snapshot,
+            ops = OpsServer(coordinator.ops_view, server.service.calls,
                             settings.metrics_host, settings.metrics_port)
             write_atomic(run_dir / "metrics_port", f"{ops.port}\n")
             log.info("operators' view", url=f"http://{settings.metrics_host}:{ops.port}/")

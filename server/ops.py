@@ -38,7 +38,8 @@ REFRESH_S = 5
 log = get_logger("fmlirl.server.ops")
 
 View = Callable[[], dict[str, Any]]
-Refusals = Callable[[], Mapping[tuple[str, str], int]]
+Calls = Callable[[], Mapping[tuple[str, str], int]]
+"""Calls by (method, status code), "OK" for those answered."""
 
 
 def _sum_groups(history: list[dict[str, Any]], key: str) -> dict[str, int]:
@@ -52,8 +53,8 @@ def _sum_groups(history: list[dict[str, Any]], key: str) -> dict[str, int]:
 class FederationCollector(Collector):
     """Prometheus metrics of one snapshot of the coordinator (a collector: computed at scrape)."""
 
-    def __init__(self, view: View, refusals: Refusals) -> None:
-        self.view, self.refusals = view, refusals
+    def __init__(self, view: View, calls: Calls) -> None:
+        self.view, self.calls = view, calls
 
     def collect(self) -> Iterator[Metric]:
         v = self.view()
@@ -78,10 +79,16 @@ class FederationCollector(Collector):
                                 value=len(rnd["arrived"]) if rnd else 0)
         yield CounterMetricFamily("fmlirl_updates_accepted", "updates counted (this process)",
                                   value=v["updates_accepted"])
+        calls = sorted(self.calls().items())
+        every = CounterMetricFamily("fmlirl_requests", "calls, by method and status code (OK: "
+                                    "answered; this process)", labels=["method", "code"])
         refused = CounterMetricFamily("fmlirl_requests_refused", "calls refused, by method and "
                                       "status code (this process)", labels=["method", "code"])
-        for (method, code), n in sorted(self.refusals().items()):
-            refused.add_metric([method, code], n)
+        for (method, code), n in calls:
+            every.add_metric([method, code], n)
+            if code != "OK":
+                refused.add_metric([method, code], n)
+        yield every
         yield refused
         history = v["history"]
         moved = CounterMetricFamily("fmlirl_bytes", "bytes of each group in completed rounds: "
@@ -212,9 +219,9 @@ T = {run['local_steps']}; {v['updates_accepted']} updates counted.</p>
 class OpsServer:
     """The HTTP server of the operators' view, on a thread of its own."""
 
-    def __init__(self, view: View, refusals: Refusals, host: str, port: int) -> None:
+    def __init__(self, view: View, calls: Calls, host: str, port: int) -> None:
         registry = CollectorRegistry(auto_describe=False)
-        registry.register(FederationCollector(view, refusals))
+        registry.register(FederationCollector(view, calls))
         self.registry = registry
 
         class Handler(BaseHTTPRequestHandler):

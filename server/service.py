@@ -307,6 +307,8 @@ class FederationService:
         self.refusals = RefusalLog()
         self.refused = Tally()
         """Refused calls by (method, status code), for the operators' view."""
+        self.answered = Tally()
+        """Calls answered, by (method, "OK")."""
         self.box = PenaltyBox()
         self.held = PeerCalls(limits.calls_per_peer)
         """Calls of boxed sources being held, per source (an unauthenticated host may have many
@@ -336,6 +338,10 @@ class FederationService:
         stops is reported as destroyed)."""
         self.close()
         await asyncio.gather(self._sweeper, return_exceptions=True)
+
+    def calls(self) -> dict[tuple[str, str], int]:
+        """Every call by (method, status code): "OK" for those answered, else the refusal's."""
+        return {**self.answered.snapshot(), **self.refused.snapshot()}
 
     async def _sweep_refusals(self) -> None:
         while True:  # counts of refusals not logged are reported within a window of their end
@@ -388,6 +394,7 @@ class FederationService:
                     reply = await self._dispatch(method, request_type, fn, context, identity)
                 if reply is not None:
                     await context.write(reply)
+                self.answered.add((method, "OK"))
             except GateError as e:
                 reason = bounded(e.reason)
                 self.refused.add((method, e.code.name))
