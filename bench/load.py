@@ -831,33 +831,31 @@ def call_cost(tmp: Path, clients: int = 20, calls: int = 500) -> dict[str, float
         return lambda: stub.WaitRound(req, metadata=md, timeout=60)
 
     out: dict[str, float] = {}
+
+    def measure(proc: subprocess.Popen[Any], port_file: Path,
+                kinds: dict[str, Callable[[Any, Any, int], Awaitable[Any]]]) -> None:
+        try:
+            target = started(proc, port_file)
+            for name, make in kinds.items():
+                out[name] = asyncio.run(timed(proc.pid, target, make))
+        finally:
+            proc.kill()
+            proc.wait()
+
     tiny = tmp / "tiny.bin"
     tiny.write_bytes(b"x")
     raw = _spawn("raw-server", {"creds": str(creds), "port_file": str(tmp / "raw-port"),
                                 "update": str(tiny)}, tmp, "call-cost-raw")
-    try:
-        target = started(raw, tmp / "raw-port")
-        out["bare_unary_us"] = asyncio.run(timed(raw.pid, target, unary))
-        out["bare_stream_us"] = asyncio.run(timed(raw.pid, target, stream))
-    finally:
-        raw.kill()
-        raw.wait()
+    measure(raw, tmp / "raw-port", {"bare_unary_us": unary, "bare_stream_us": stream})
     run_dir = tmp / "run"
-    log = open(tmp / "call-cost-server.log", "w")  # noqa: SIM115
-    server = subprocess.Popen(
-        [sys.executable, "-m", "fmlirl.server.main", "--credentials-dir", str(creds / "server"),
-         "--preset", "paper", "--env", env, "--rounds", "1", "--local-steps", "1",
-         "--min-clients", str(clients + 1), "--run-dir", str(run_dir), "--port", "0",
-         "--heartbeat-interval-s", "10", "--liveness-timeout-s", "900", "--log-level", "warning"],
-        stdout=log, stderr=subprocess.STDOUT)
-    try:
-        target = started(server, run_dir / "port")
-        out["heartbeat_us"] = asyncio.run(timed(server.pid, target, heartbeat))
-        out["wait_round_us"] = asyncio.run(timed(server.pid, target, poll))
-    finally:
-        server.kill()
-        server.wait()
-        log.close()
+    with open(tmp / "call-cost-server.log", "w") as log:
+        server = subprocess.Popen(
+            [sys.executable, "-m", "fmlirl.server.main", "--credentials-dir",
+             str(creds / "server"), "--preset", "paper", "--env", env, "--rounds", "1",
+             "--local-steps", "1", "--min-clients", str(clients + 1), "--run-dir", str(run_dir),
+             "--port", "0", "--heartbeat-interval-s", "10", "--liveness-timeout-s", "900",
+             "--log-level", "warning"], stdout=log, stderr=subprocess.STDOUT)
+        measure(server, run_dir / "port", {"heartbeat_us": heartbeat, "wait_round_us": poll})
     return out
 
 
