@@ -4,6 +4,7 @@
                    [--nice 10] [--env Hopper-v5] [--out runs/load] [--docs docs/load.md]
     fml bench load --fold-cost
     fml bench load --call-cost CLIENTS CALLS
+    fml bench load --join-cost N
 
 For each N: a real ``fml-server`` process (mutual TLS, a client registry, the ``paper`` preset's
 256x256 SAC on Hopper-v5, one round of one local step) and N lightweight clients in ``--procs``
@@ -859,6 +860,34 @@ def call_cost(tmp: Path, clients: int = 20, calls: int = 500) -> dict[str, float
     return out
 
 
+def join_cost(tmp: Path, n: int) -> dict[str, float]:
+    """Seconds for ``n`` clients to join one coordinator in process (no gRPC), then for each to
+    leave and join again, and the sessions it holds after: a join must not cost more with more
+    clients (it runs under the lock every call takes)."""
+    from fmlirl.common.wire import PROTOCOL_VERSION
+    from fmlirl.irl.learner import space_spec
+    from fmlirl.irl.mdp import GRIDWORLD_ID
+    from fmlirl.server.coordinator import Coordinator
+    from fmlirl.server.settings import ServerSettings
+
+    sp = space_spec(GRIDWORLD_ID)
+    space = (sp.kind, sp.obs_dim, sp.act_dim)
+    c = Coordinator(ServerSettings.model_validate({"run_dir": str(tmp / "run"), "rounds": 1,
+                                                   "local_steps": 1, "min_clients": n + 1}), sp)
+
+    def join(k: int) -> str:
+        return c.join(f"c{k}", PROTOCOL_VERSION, 1, GRIDWORLD_ID, space).session_id
+
+    t0 = time.perf_counter()
+    sids = [join(k) for k in range(n)]
+    t1 = time.perf_counter()
+    for k, sid in enumerate(sids):
+        c.leave(sid)
+        join(k)
+    t2 = time.perf_counter()
+    return {"joins_s": t1 - t0, "rejoins_s": t2 - t1, "sessions": float(len(c.sessions))}
+
+
 def junk_ids(args: argparse.Namespace) -> list[str]:
     """The garbage peers' identities: 8 peers each, below the per-peer limit."""
     return [f"junk{k:03d}" for k in range(max(1, -(-args.garbage // 8)))]
@@ -945,7 +974,18 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="only measure the server's CPU per small call (a bare gRPC server's "
                         "unary and stream-stream calls, fml-server's Heartbeat and WaitRound), "
                         "CLIENTS connections making CALLS calls each, and exit")
+    p.add_argument("--join-cost", type=int, metavar="N", help="only time N joins to one "
+                   "coordinator in process, then N leaves and joins again, and exit")
     args = p.parse_args(argv)
+    if args.join_cost:
+        from fmlirl.common.logs import configure_logging
+
+        configure_logging("warning")  # not a line per join
+        with tempfile.TemporaryDirectory(prefix="fml-joins-") as t:
+            got = join_cost(Path(t), args.join_cost)
+        print(f"joins_s={got['joins_s']:.3f} rejoins_s={got['rejoins_s']:.3f} "
+              f"sessions={got['sessions']:.0f}")
+        return 0
     if args.call_cost:
         with tempfile.TemporaryDirectory(prefix="fml-calls-") as t:
             cost = call_cost(Path(t), *args.call_cost)

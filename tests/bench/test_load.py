@@ -111,3 +111,11 @@ def test_call_cost(capsys: pytest.CaptureFixture[str]) -> None:
     got = {k: float(v) for k, v in (kv.split("=") for kv in line.split())}
     assert list(got) == ["bare_unary_us", "bare_stream_us", "heartbeat_us", "wait_round_us"]
     assert all(v > 0 for v in got.values()), got  # 200 calls: some ticks of CPU each
+
+
+def test_join_cost(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["--join-cost", "300"]) == 0
+    got = dict(kv.split("=") for kv in capsys.readouterr().out.strip().splitlines()[-1].split())
+    assert list(got) == ["joins_s", "rejoins_s", "sessions"]
+    assert float(got["joins_s"]) > 0 and float(got["rejoins_s"]) > 0
+    assert got["sessions"] == "300"  # one a client, however often it left and joined
