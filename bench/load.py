@@ -553,6 +553,29 @@ def _update_bytes(env: str, tmp: Path) -> tuple[Path, list[Any], int]:
     return path, [sp.env_id, sp.kind, sp.obs_dim, sp.act_dim], params
 
 
+def _server_argv(creds: Path, env: str, min_clients: int, run_dir: Path, log_level: str,
+                 *extra: str) -> list[str]:
+    """An ``fml-server`` for one round of one local step that opens once ``min_clients`` have
+    joined (the paper preset, mutual TLS, any free port)."""
+    return [sys.executable, "-m", "fmlirl.server.main", "--credentials-dir", str(creds / "server"),
+            "--preset", "paper", "--env", env, "--rounds", "1", "--local-steps", "1",
+            "--min-clients", str(min_clients), "--run-dir", str(run_dir), "--port", "0", *extra,
+            "--heartbeat-interval-s", "10", "--liveness-timeout-s", "900", "--log-level", log_level]
+
+
+def _started(proc: subprocess.Popen[Any], port_file: Path, what: str, timeout: float = 120,
+             log: Path | None = None) -> str:
+    """The target of a server once it has written its port to ``port_file``; raises, with the
+    tail of ``log``, if it exits or takes longer than ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while not (port_file.exists() and port_file.read_text().strip()):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            tail = log.read_text(errors="replace")[-2000:] if log is not None else ""
+            raise RuntimeError(f"{what} did not start (exit {proc.poll()}): {tail}")
+        time.sleep(0.05)
+    return f"127.0.0.1:{port_file.read_text().strip()}"
+
+
 def run_point(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: Path,
               space: list[Any]) -> Point:
     t_start = time.perf_counter()
@@ -560,11 +583,8 @@ def run_point(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: 
     stop = tmp / f"stop-{n}"
     server_log = open(tmp / f"server-{n}.log", "w")  # noqa: SIM115
     server = subprocess.Popen(
-        [sys.executable, "-m", "fmlirl.server.main", "--credentials-dir", str(creds / "server"),
-         "--preset", "paper", "--env", args.env, "--rounds", "1", "--local-steps", "1",
-         "--min-clients", str(n), "--run-dir", str(run_dir), "--port", "0",
-         "--round-deadline-s", "900", "--final-grace-s", "300", "--heartbeat-interval-s", "10",
-         "--liveness-timeout-s", "900", "--log-level", args.server_log_level],
+        _server_argv(creds, args.env, n, run_dir, args.server_log_level,
+                     "--round-deadline-s", "900", "--final-grace-s", "300"),
         stdout=server_log, stderr=subprocess.STDOUT)
     peak = [0.0, 0.0]
     halt = threading.Event()
@@ -572,14 +592,7 @@ def run_point(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: 
     trace = CpuTrace()
     trace.add("server", server.pid)
     try:
-        port_file = run_dir / "port"
-        deadline = time.monotonic() + 120
-        while not port_file.exists():
-            if server.poll() is not None or time.monotonic() > deadline:
-                tail = (tmp / f"server-{n}.log").read_text()[-2000:]
-                raise RuntimeError(f"fml-server did not start: {tail}")
-            time.sleep(0.1)
-        target = f"127.0.0.1:{port_file.read_text().strip()}"
+        target = _started(server, run_dir / "port", "fml-server", log=tmp / f"server-{n}.log")
         stall_ids = [f"stall{k:03d}" for k in range(args.stall_identities)]
         hostile = _spawn("hostile", {"ids": stall_ids, "junk": junk_ids(args), "stalled": args.stalled,
                                      "garbage": args.garbage, "creds": str(creds), "nice": args.nice,
@@ -674,12 +687,7 @@ def _raw_ceiling(n: int, args: argparse.Namespace, creds: Path, tmp: Path, updat
     trace = CpuTrace()
     trace.add("server", server.pid)
     try:
-        deadline = time.monotonic() + 60
-        while not port_file.exists():
-            if time.monotonic() > deadline:
-                raise RuntimeError("raw server did not start")
-            time.sleep(0.05)
-        target = f"127.0.0.1:{port_file.read_text().strip()}"
+        target = _started(server, port_file, "raw server", timeout=60)
         size = update.stat().st_size
         messages = max(1, round(ingest / size))
         senders = min(messages, n if method == "Swap" else 16)
@@ -774,14 +782,6 @@ def call_cost(tmp: Path, clients: int = 20, calls: int = 500) -> dict[str, float
     env = "Hopper-v5"
     sp = space_spec(env)
 
-    def started(proc: subprocess.Popen[Any], port_file: Path) -> str:
-        deadline = time.monotonic() + 120
-        while not (port_file.exists() and port_file.read_text().strip()):
-            if proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"{proc.args!r} did not start (exit {proc.poll()})")
-            time.sleep(0.1)
-        return f"127.0.0.1:{port_file.read_text().strip()}"
-
     async def timed(pid: int, target: str, make: Callable[[Any, Any, int], Awaitable[Any]]) -> float:
         chans = [_dial(creds, cid, target) for cid in ids]
         fns = [await make(ch, md, k) for k, (ch, md) in enumerate(chans)]
@@ -833,10 +833,11 @@ def call_cost(tmp: Path, clients: int = 20, calls: int = 500) -> dict[str, float
 
     out: dict[str, float] = {}
 
-    def measure(proc: subprocess.Popen[Any], port_file: Path,
-                kinds: dict[str, Callable[[Any, Any, int], Awaitable[Any]]]) -> None:
+    def measure(proc: subprocess.Popen[Any], port_file: Path, what: str,
+                kinds: dict[str, Callable[[Any, Any, int], Awaitable[Any]]],
+                log: Path | None = None) -> None:
         try:
-            target = started(proc, port_file)
+            target = _started(proc, port_file, what, log=log)
             for name, make in kinds.items():
                 out[name] = asyncio.run(timed(proc.pid, target, make))
         finally:
@@ -847,16 +848,15 @@ def call_cost(tmp: Path, clients: int = 20, calls: int = 500) -> dict[str, float
     tiny.write_bytes(b"x")
     raw = _spawn("raw-server", {"creds": str(creds), "port_file": str(tmp / "raw-port"),
                                 "update": str(tiny)}, tmp, "call-cost-raw")
-    measure(raw, tmp / "raw-port", {"bare_unary_us": unary, "bare_stream_us": stream})
+    measure(raw, tmp / "raw-port", "raw server",
+            {"bare_unary_us": unary, "bare_stream_us": stream})
     run_dir = tmp / "run"
-    with open(tmp / "call-cost-server.log", "w") as log:
-        server = subprocess.Popen(
-            [sys.executable, "-m", "fmlirl.server.main", "--credentials-dir",
-             str(creds / "server"), "--preset", "paper", "--env", env, "--rounds", "1",
-             "--local-steps", "1", "--min-clients", str(clients + 1), "--run-dir", str(run_dir),
-             "--port", "0", "--heartbeat-interval-s", "10", "--liveness-timeout-s", "900",
-             "--log-level", "warning"], stdout=log, stderr=subprocess.STDOUT)
-        measure(server, run_dir / "port", {"heartbeat_us": heartbeat, "wait_round_us": poll})
+    log = tmp / "call-cost-server.log"
+    with open(log, "w") as out_log:  # no round opens: one client short
+        server = subprocess.Popen(_server_argv(creds, env, clients + 1, run_dir, "warning"),
+                                  stdout=out_log, stderr=subprocess.STDOUT)
+        measure(server, run_dir / "port", "fml-server",
+                {"heartbeat_us": heartbeat, "wait_round_us": poll}, log)
     return out
 
 
