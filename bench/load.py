@@ -19,8 +19,9 @@ streams that never send a message (valid certificates and tokens, 16 per identit
   second and MB/s ingested (the round's ``bytes_in``);
 * the honest clients' p50/p99 latency of Heartbeat and of WaitRound probes (a poll that the
   server answers at once), timed by 10 clients (``--probe-clients``) in a process of their own
-  every 0.25 s (until they have pushed, for the probe); every client heartbeats at the
-  interval the server asks for (10 s), as fml-client does;
+  every 0.25 s (until they have pushed, for the probe); every other client heartbeats when no
+  call of its own has answered for the interval the server asks for (10 s), as fml-client does
+  (its long polls and pushes renew its session: in a round, it sends none);
 * in the same run, the ceilings, over loopback gRPC with the same TLS to a server that does
   nothing else: the round's traffic (each update up, the model down in answer) from as many
   connections as clients, and the same bytes up only from 16 connections (every sending
@@ -95,6 +96,8 @@ class AtOnceRetry:
 
     def __init__(self, stub: Any, out: dict[str, Any]) -> None:
         self._stub, self._out = stub, out
+        self.last_answer = time.monotonic()
+        """When a call last answered (a client heartbeats after an interval without one)."""
 
     def __getattr__(self, name: str) -> Any:
         import grpc
@@ -105,7 +108,9 @@ class AtOnceRetry:
             for _ in range(20):
                 t0 = time.perf_counter()
                 try:
-                    return await method(*args, **kwargs)
+                    result = await method(*args, **kwargs)
+                    self.last_answer = time.monotonic()
+                    return result
                 except grpc.RpcError as e:
                     if (e.code() != grpc.StatusCode.CANCELLED
                             or time.perf_counter() - t0 > CANCELLED_AT_ONCE_S):
@@ -119,8 +124,9 @@ class AtOnceRetry:
 async def _honest(cid: str, index: int, creds_dir: Path, target: str, chunks: list[Any],
                   measure: bool, lat: dict[str, list[float]], out: dict[str, Any]) -> None:
     """One client: join, wait for the round, push, fetch the aggregate, report, leave; it
-    heartbeats at the interval the server asks for (as fml-client does), and with ``measure``
-    times a heartbeat and a WaitRound probe every MEASURE_S instead."""
+    heartbeats when no call has answered for the interval the server asks for (as fml-client's
+    Pacemaker does), and with ``measure`` times a heartbeat and a WaitRound probe every
+    MEASURE_S instead."""
     import grpc
 
     from fmlirl.common.wire import PROTOCOL_VERSION
@@ -146,6 +152,10 @@ async def _honest(cid: str, index: int, creds_dir: Path, target: str, chunks: li
             rng = random.Random(index)
             first = True
             while not done.is_set():
+                silent = time.monotonic() - stub.last_answer
+                if not measure and silent < reply.heartbeat_interval_s:
+                    await asyncio.sleep(reply.heartbeat_interval_s - silent)
+                    continue
                 t0 = time.perf_counter()
                 await stub.Heartbeat(pb.HeartbeatRequest(session_id=sid, round=1), metadata=md,
                                      timeout=60)
@@ -157,9 +167,9 @@ async def _honest(cid: str, index: int, creds_dir: Path, target: str, chunks: li
                                                              wait_timeout_ms=0),
                                          metadata=md, timeout=60)
                     lat["wait_round"].append(time.perf_counter() - t0)
-                every = MEASURE_S if measure else reply.heartbeat_interval_s
-                await asyncio.sleep(rng.random() * every if first else every)
-                first = False
+                if measure:
+                    await asyncio.sleep(rng.random() * MEASURE_S if first else MEASURE_S)
+                    first = False
 
         task = asyncio.create_task(probes())
         try:

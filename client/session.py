@@ -2,7 +2,8 @@
 
 Per round: WaitRound (long poll, one chunk per call) -> ``set_groups`` (nothing in round 1: every
 client starts from its own initialisation) -> ``evaluate`` if the server asks, reported at once in
-a Heartbeat with ``eval_round`` -> T local steps with a progress Heartbeat after each -> the
+a Heartbeat with ``eval_round`` -> T local steps with a progress Heartbeat after each but the
+last (and one from the :class:`Pacemaker` after every ``heartbeat_interval_s`` without a call) -> the
 update's chunks with one nonce, retried with the same nonce. After the last round the server
 answers WaitRound with ``finished`` and the final state: the client loads it, evaluates, reports
 that (with ``final/*`` metrics) and leaves.
@@ -145,6 +146,9 @@ class Session:
         self.compression = CompressionConfig()
         self.privacy = PrivacyConfig()
         self.clip_norm = 0.0
+        self.last_answer = time.monotonic()
+        """When the server last answered a call of ours (any call renews the session's liveness:
+        the :class:`Pacemaker` beats only after ``heartbeat_interval_s`` of silence)."""
 
     def close(self) -> None:
         self.channel.close()
@@ -156,7 +160,9 @@ class Session:
         attempt = 0
         while True:
             try:
-                return fn()
+                result = fn()
+                self.last_answer = time.monotonic()
+                return result
             except grpc.RpcError as e:
                 code = e.code()
                 if code == grpc.StatusCode.NOT_FOUND:
@@ -285,10 +291,12 @@ class Session:
 
 
 class Pacemaker:
-    """Heartbeats on the server's interval (``JoinReply.heartbeat_interval_s``) from a background
-    thread while local steps run, so one step longer than the server's liveness timeout does not
-    make a healthy client look dead; the training loop still reports after every step. A failed
-    beat is only logged: the next one, or the push, finds out what is wrong."""
+    """Heartbeats from a background thread while local steps run, whenever the client has been
+    silent for the server's interval (``JoinReply.heartbeat_interval_s``), so one step longer
+    than the server's liveness timeout does not make a healthy client look dead. A beat carries
+    the latest ``progress``; any call the server answered (the training loop's progress
+    heartbeats included) counts as one, so no beat is sent on top of them. A failed beat is only
+    logged: the next one, or the push, finds out what is wrong."""
 
     def __init__(self, session: Session, round_: int, steps: int, interval_s: float) -> None:
         self.session, self.round, self.steps = session, round_, steps
@@ -298,7 +306,16 @@ class Pacemaker:
         self._thread = threading.Thread(target=self._run, name="fml-heartbeat", daemon=True)
 
     def _run(self) -> None:
-        while not self._stop.wait(self.interval_s):
+        tried = 0.0  # a failed beat is tried again an interval later, not at once
+        while True:
+            wait = max(self.session.last_answer, tried) + self.interval_s - time.monotonic()
+            if wait > 0:
+                if self._stop.wait(wait):
+                    return
+                continue
+            if self._stop.is_set():
+                return
+            tried = time.monotonic()
             k, env_steps = self.progress
             try:
                 self.session.heartbeat(self.round, k, self.steps, env_steps, give_up_s=0.0)
@@ -383,12 +400,14 @@ def _one_round(session: Session, learner: Learner, names: list[str],
 
 
 def _train(session: Session, learner: Learner, r: int, steps: int) -> dict[str, float]:
-    """The round's T local steps, with progress heartbeats; the steps' mean metrics."""
+    """The round's T local steps, with a progress heartbeat after each but the last (the push
+    follows it at once, and counts as one); the steps' mean metrics."""
     log.info("training", round=r, client_id=session.client_id, local_steps=steps)
     with Pacemaker(session, r, steps, session.join_reply.heartbeat_interval_s) as pace:
         def progress(k: int) -> None:
             pace.progress = (k, learner.env_steps)
-            session.heartbeat(r, k, steps, learner.env_steps)
+            if k < steps:
+                session.heartbeat(r, k, steps, learner.env_steps)
 
         return run_local_steps(learner, steps, after_step=progress)
 

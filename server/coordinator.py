@@ -130,7 +130,8 @@ class Session:
     last_seen: float
     left: bool = False
     round: int = 0
-    """The round of the last training heartbeat, with its local step k of local_steps."""
+    """The round it is training: set when it fetched that round's model (step 0), then by its
+    progress heartbeats, with their local step k of local_steps."""
     local_step: int = 0
     local_steps: int = 0
 
@@ -584,6 +585,8 @@ class Coordinator:
                 raise RefusedError(Code.INVALID_ARGUMENT, f"chunk {chunk_index} of {len(chunks)}")
             if chunk_index == len(chunks) - 1 and not finished and self.round is not None:
                 self.round.fetches += 1
+                if selected and s.round != r:  # it has the round's model: training, at step 0
+                    s.round, s.local_step, s.local_steps = r, 0, self.settings.local_steps
             context = (self.round.secure.context if not finished and self.round is not None
                        and self.round.secure is not None else b"")
             return RoundView(True, r, finished, selected, self._evaluate_flag(r), chunks[chunk_index],
@@ -606,7 +609,7 @@ class Coordinator:
             sites = []
             for entry in sorted(self.state.roster.values(), key=lambda e: e.index):
                 sess = by_index.get(entry.index)
-                # Its heartbeats report local steps of the open round.
+                # Its fetch of the open round and its heartbeats since report its local steps.
                 training = (sess is not None and rnd is not None and sess.round == rnd.number
                             and sess.local_steps > 0)
                 if sess is None:

@@ -30,6 +30,7 @@ def test_pacemaker_heartbeats_during_a_long_local_step() -> None:
     class FakeSession:
         def __init__(self) -> None:
             self.beats: list[tuple[int, int, int, int]] = []
+            self.last_answer = 0.0  # never answered: every beat fails or is not counted
 
         def heartbeat(self, round_: int, k: int, steps: int, env_steps: int,
                       give_up_s: float | None = None) -> None:
@@ -46,6 +47,51 @@ def test_pacemaker_heartbeats_during_a_long_local_step() -> None:
     assert fake.beats[-1][1:] == (1, 3, 500)
     time.sleep(0.2)
     assert len(fake.beats) == n  # stopped with the block
+
+
+class _AnsweredSession:
+    """Heartbeats answered at once; ``last_answer`` as a real Session keeps it."""
+
+    def __init__(self) -> None:
+        self.beats: list[tuple[int, int]] = []
+        self.last_answer = time.monotonic()
+
+    def heartbeat(self, round_: int, k: int, steps: int, env_steps: int,
+                  give_up_s: float | None = None) -> None:
+        self.beats.append((round_, k))
+        self.last_answer = time.monotonic()
+
+
+def test_pacemaker_beats_only_after_an_interval_without_an_answered_call() -> None:
+    fake = _AnsweredSession()
+    with Pacemaker(fake, 2, 5, 0.1) as pace:  # type: ignore[arg-type]
+        end = time.monotonic() + 0.5
+        while time.monotonic() < end:  # other calls (progress beats, pushes) keep answering
+            fake.last_answer = time.monotonic()
+            time.sleep(0.01)
+        assert fake.beats == []
+        pace.progress = (3, 900)
+        time.sleep(0.35)  # silent: about three beats, an interval apart, with the progress
+    assert 2 <= len(fake.beats) <= 4 and set(fake.beats) == {(2, 3)}
+
+
+def test_training_reports_progress_after_every_local_step_but_the_last() -> None:
+    from fmlirl.client.session import _train
+
+    class Learner:
+        env_steps = 0
+
+        def local_step(self) -> dict[str, float]:
+            self.env_steps += 10
+            return {"irl/reward_gap": 1.0}
+
+    class Fake(_AnsweredSession):
+        join_reply = pb.JoinReply(heartbeat_interval_s=60)
+        client_id = "c"
+
+    fake = Fake()
+    assert _train(fake, Learner(), 4, 3) == {"irl/reward_gap": 1.0}  # type: ignore[arg-type]
+    assert fake.beats == [(4, 1), (4, 2)]  # step 3's report is the push that follows
 
 
 class _FakeStub:

@@ -155,3 +155,27 @@ def test_the_run_thread_is_woken_by_a_round_complete_or_an_evaluation_not_by_liv
     assert cond.wakes == woken + 2
     c.heartbeat(sids[1], 2, 0, {})
     assert cond.wakes == woken + 2
+
+
+def test_a_site_is_training_once_it_has_the_round_s_model_without_a_heartbeat(
+        grid: Grid, tmp_path: Path) -> None:
+    """fml-client sends no progress heartbeat after its last local step (the push follows), so
+    with T = 1 it sends none: the status must show it training from its fetch of the model."""
+    c, sids = _two_clients(grid, tmp_path)
+
+    def states() -> list[tuple[str, int | None]]:
+        return [(s["state"], s["local_step"]) for s in c.ops_view()["sites"]]
+
+    assert states() == [("waiting", None), ("waiting", None)]
+    v = c.round_view(sids[0], 1, 0)
+    while v.chunk.index < v.chunk.total - 1:
+        v = c.round_view(sids[0], 1, v.chunk.index + 1)
+    assert states() == [("training", 0), ("waiting", None)]
+    c.heartbeat(sids[0], 1, 0, {}, local_step=2, local_steps=c.settings.local_steps)
+    c.round_view(sids[0], 1, 0)  # fetched again: the progress heartbeat's step stays
+    v = c.round_view(sids[0], 1, 0)
+    while v.chunk.index < v.chunk.total - 1:
+        v = c.round_view(sids[0], 1, v.chunk.index + 1)
+    assert states()[0] == ("training", min(2, c.settings.local_steps))
+    grid.push_all(c, sids[0], 1, "a1", grid.groups())
+    assert states()[0][0] == "pushed"
