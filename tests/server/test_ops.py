@@ -99,8 +99,10 @@ def test_live_server_metrics_status_page_and_tensorboard(
     assert ("fmlirl_true_return", ()) in m and m[("fmlirl_true_return_round", ())] % 5 == 0
     calls = {dict(k)["method"]: v for (name, k), v in m.items()
              if name == "fmlirl_requests_total" and dict(k)["code"] == "OK"}
-    assert calls["Join"] >= 3 and calls["PushUpdate"] >= 3 * done  # one chunk an update here
-    assert calls["WaitRound"] >= 3 * done and calls["Heartbeat"] > 0
+    # One chunk an update here. A call is counted as its answer leaves, after the fold that may
+    # close the round: the last round's uploads and fetches may not be counted yet.
+    assert calls["Join"] >= 3 and calls["PushUpdate"] >= 3 * (done - 1)
+    assert calls["WaitRound"] >= 3 * (done - 1) and calls["Heartbeat"] > 0
 
     status = json.loads(get(mport, "/status.json"))
     assert sorted(s["client_id"] for s in status["sites"]) == ["client0", "client1", "client2"]
