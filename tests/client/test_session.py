@@ -64,14 +64,14 @@ class _AnsweredSession:
 
 def test_pacemaker_beats_only_after_an_interval_without_an_answered_call() -> None:
     fake = _AnsweredSession()
-    with Pacemaker(fake, 2, 5, 0.1) as pace:  # type: ignore[arg-type]
-        end = time.monotonic() + 0.5
+    with Pacemaker(fake, 2, 5, 0.3) as pace:  # type: ignore[arg-type]
+        end = time.monotonic() + 0.6
         while time.monotonic() < end:  # other calls (progress beats, pushes) keep answering
             fake.last_answer = time.monotonic()
             time.sleep(0.01)
         assert fake.beats == []
         pace.progress = (3, 900)
-        time.sleep(0.35)  # silent: about three beats, an interval apart, with the progress
+        time.sleep(1.05)  # silent: about three beats, an interval apart, with the progress
     assert 2 <= len(fake.beats) <= 4 and set(fake.beats) == {(2, 3)}
 
 
