@@ -9,11 +9,10 @@
 For each N: a real ``fml-server`` process (mutual TLS, a client registry, the ``paper`` preset's
 256x256 SAC on Hopper-v5, one round of one local step) and N lightweight clients in ``--procs``
 processes (asyncio, one TLS connection each) that speak the real protocol: join, long-poll the
-round, push one real-sized update (reward, critic, actor) whose answer brings the aggregate's
-first chunk (``wait_next_ms``, as fml-client asks), report a final evaluation and leave.
-Beside them, for the whole run, one more process holds ``--stalled`` streams that never send a
-message (valid certificates and tokens, 16 per identity) and ``--garbage`` peers that keep
-sending bytes that are not a request. Measured per N:
+round, push one real-sized update (reward, critic, actor), fetch the aggregate, report a final
+evaluation and leave. Beside them, for the whole run, one more process holds ``--stalled``
+streams that never send a message (valid certificates and tokens, 16 per identity) and
+``--garbage`` peers that keep sending bytes that are not a request. Measured per N:
 
 * the server's peak RSS (VmHWM of its process);
 * the round's wall time (the server's ``round_seconds``: open to close), updates folded per
@@ -69,8 +68,6 @@ SENDING = 48
 """Model transfers (uploads, fetches of the aggregate) in flight per client process."""
 RAMP_S = 10.0
 """Seconds over which a thousand clients start."""
-WAIT_MS = 5000
-"""How long a long poll may be held, as fml-client asks (``client.session.WAIT_MS``)."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -87,29 +84,6 @@ def _dial(creds_dir: Path, cid: str, target: str) -> tuple[Any, tuple[tuple[str,
     sec = resolve_client_security(False, str(creds_dir / cid))
     return (grpc.aio.secure_channel(target, sec.channel_credentials(), client_channel_options()),
             sec.metadata())
-
-
-class Uploads:
-    """PushUpdate as a stream-unary call (the same HTTP/2 stream and message as the stub's):
-    its request is written inside the process's transfer slots (``sending``), and its answer,
-    which a last chunk's ``wait_next_ms`` holds until the next round's model can come with it,
-    is awaited outside them."""
-
-    def __init__(self, channel: Any, sending: asyncio.Semaphore) -> None:
-        from fmlirl.proto.v1 import federation_pb2 as pb
-
-        self._push = channel.stream_unary(f"/{SERVICE}/PushUpdate",
-                                          request_serializer=pb.UpdateChunk.SerializeToString,
-                                          response_deserializer=pb.PushReply.FromString)
-        self._sending = sending
-
-    async def PushUpdate(self, msg: Any, metadata: Any, timeout: float) -> Any:  # noqa: N802
-        async with self._sending:
-            call = self._push(metadata=metadata, timeout=timeout)
-            with contextlib.suppress(asyncio.InvalidStateError):  # ended: awaiting it says how
-                await call.write(msg)
-                await call.done_writing()
-        return await call
 
 
 class AtOnceRetry:
@@ -201,7 +175,7 @@ async def _honest(cid: str, index: int, creds_dir: Path, target: str, chunks: li
         try:
             while True:  # the round opens when every client has joined
                 rc = await stub.WaitRound(pb.WaitRoundRequest(session_id=sid, round=1,
-                                                              wait_timeout_ms=WAIT_MS),
+                                                              wait_timeout_ms=5000),
                                           metadata=md, timeout=60)
                 if rc.ready:
                     break
@@ -209,18 +183,16 @@ async def _honest(cid: str, index: int, creds_dir: Path, target: str, chunks: li
             nonce = f"{cid}-1"
             if chunks[0].total > 1 and len(chunks[0].data) > reply.chunk_size:
                 raise RuntimeError(f"the server takes chunks of {reply.chunk_size} bytes")
-            # The last chunk's answer waits for the aggregate and carries its first chunk, as
-            # fml-client asks (wait_next_ms): no call of its own for it.
-            uploads = AtOnceRetry(Uploads(ch, out["sending"]), out)
             for chunk in chunks:
                 last = chunk.index == chunk.total - 1
                 while True:
                     try:
-                        pr = await uploads.PushUpdate(pb.UpdateChunk(
-                            session_id=sid, round=1, nonce=nonce, chunk=chunk,
-                            metrics={"irl/reward_gap": 0.0} if last else {},
-                            num_local_steps=1 if last else 0, wait_next_ms=WAIT_MS if last else 0),
-                            metadata=md, timeout=120 + WAIT_MS / 1000)
+                        async with out["sending"]:
+                            await stub.PushUpdate(pb.UpdateChunk(
+                                session_id=sid, round=1, nonce=nonce, chunk=chunk,
+                                metrics={"irl/reward_gap": 0.0} if last else {},
+                                num_local_steps=1 if last else 0),
+                                metadata=md, timeout=120)
                         break
                     except grpc.RpcError as e:  # RESOURCE_EXHAUSTED: the server asks us to retry
                         if e.code() != grpc.StatusCode.RESOURCE_EXHAUSTED:
@@ -228,18 +200,20 @@ async def _honest(cid: str, index: int, creds_dir: Path, target: str, chunks: li
                         out["retries"] += 1
                         await asyncio.sleep(0.2 + random.random() * 0.3)
             pushed.set()
-            total = pr.next.chunk.total if pr.next.ready else 1
-            got, index = (len(pr.next.chunk.data), 1) if pr.next.ready else (0, 0)
-            while index < total:  # the aggregate's other chunks, if any (counted, dropped)
+            out["pushed_at"] = time.time()
+            got = 0
+            index = 0
+            while True:  # the aggregate: the run's final state, chunk by chunk (counted, dropped)
                 async with out["sending"]:
                     rc = await stub.WaitRound(pb.WaitRoundRequest(
-                        session_id=sid, round=2, chunk_index=index, wait_timeout_ms=WAIT_MS),
+                        session_id=sid, round=2, chunk_index=index, wait_timeout_ms=5000),
                         metadata=md, timeout=60)
                 if not rc.ready:
                     continue
                 got += len(rc.chunk.data)
                 index += 1
-                total = rc.chunk.total
+                if index >= rc.chunk.total:
+                    break
             out["aggregate_bytes"] = got
             await stub.Heartbeat(pb.HeartbeatRequest(
                 session_id=sid, round=2, eval_round=1,
@@ -275,7 +249,8 @@ async def _honest_proc(ids: list[str], indices: list[int], n: int, creds_dir: Pa
             "cancelled_at_once": sum(o["cancelled"] for o in outs),
             "aggregate_bytes": sorted({o["aggregate_bytes"] for o in outs}),
             "seconds": time.perf_counter() - t0,
-            "opened_at": min(cast(float, o["opened_at"]) for o in outs)}
+            "window": [min(cast(float, o["opened_at"]) for o in outs),
+                       max(cast(float, o["pushed_at"]) for o in outs)]}
 
 
 async def _hostile_proc(stall_ids: list[str], junk_ids: list[str], n_stalled: int, n_garbage: int,
@@ -460,8 +435,7 @@ class Point:
     """The most sockets the server held open at once (clients' connections, the attackers',
     its listener)."""
     window_s: float
-    """The round as its clients saw it: from the first seeing it open, for the server's
-    ``round_seconds`` (its last update folded)."""
+    """The round as its clients saw it: from the first seeing it open to the last push answered."""
     cpu_s: dict[str, float]
     """CPU seconds in that window of the server, the honest clients' processes and the attackers'."""
     raw_cpu_s: dict[str, float]
@@ -666,9 +640,6 @@ def run_point(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: 
                 raise RuntimeError(f"{n} clients: client process {failed or 'timeout'} failed: {err}")
             time.sleep(0.2)
         results = [_result(proc, timeout=60) for proc in honest]
-        got = {b for r in results for b in r["aggregate_bytes"]}
-        if len(got) != 1 or 0 in got:
-            raise RuntimeError(f"{n} clients: the aggregate arrived as {sorted(got)} bytes")
         (tmp / f"honest-{n}.results.json").write_text(json.dumps(results))
         stop.write_text("stop")  # while the server still lingers: count what it answered
         hostile_res = _result(hostile, timeout=120)
@@ -685,11 +656,8 @@ def run_point(n: int, args: argparse.Namespace, creds: Path, tmp: Path, update: 
     log_lines = len((tmp / f"server-{n}.log").read_text(errors="replace").splitlines())
     row = json.loads((run_dir / "metrics.jsonl").read_text().splitlines()[0])
     ingest = sum(row["bytes_in"].values())
-    # The round as the clients saw it: from the first seeing it open, for as long as the server
-    # kept it open (its last update's fold closes it; the pushes are answered after that, with
-    # the aggregate).
-    w0 = min(r["opened_at"] for r in results)
-    w1 = w0 + row["round_seconds"]
+    # The round as the clients saw it: from the first seeing it open to the last push answered.
+    w0, w1 = _span(results)
     cpu = {role: trace.between(role, w0, w1) for role in ("server", "clients", "attackers")}
     raw, raw_rss, raw_cpu = _raw_ceiling(n, args, creds, tmp, update, ingest, "Swap")
     oneway, _, _ = _raw_ceiling(n, args, creds, tmp, update, ingest, "Take")

@@ -1,14 +1,12 @@
 """A client's side of the protocol: calls with retries, rejoining, and the round loop.
 
-Per round: WaitRound (long poll, one chunk per call; the first chunk comes instead with the
-reply to the last round's push, which asks for it with ``wait_next_ms``) -> ``set_groups``
-(nothing in round 1: every client starts from its own initialisation) -> ``evaluate`` if the
-server asks, reported at once in a Heartbeat with ``eval_round`` -> T local steps with a
-progress Heartbeat after each but the last (and one from the :class:`Pacemaker` after every
-``heartbeat_interval_s`` without a call) -> the update's chunks with one nonce, retried with the
-same nonce. After the last round the server answers (the push, or WaitRound) with ``finished``
-and the final state: the client loads it, evaluates, reports that (with ``final/*`` metrics)
-and leaves.
+Per round: WaitRound (long poll, one chunk per call) -> ``set_groups`` (nothing in round 1: every
+client starts from its own initialisation) -> ``evaluate`` if the server asks, reported at once in
+a Heartbeat with ``eval_round`` -> T local steps with a progress Heartbeat after each but the
+last (and one from the :class:`Pacemaker` after every ``heartbeat_interval_s`` without a call) -> the
+update's chunks with one nonce, retried with the same nonce. After the last round the server
+answers WaitRound with ``finished`` and the final state: the client loads it, evaluates, reports
+that (with ``final/*`` metrics) and leaves.
 """
 
 from __future__ import annotations
@@ -66,8 +64,6 @@ RETRY = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED,
 stops or sheds load cancels open calls; every call is safe to repeat: pushes carry a nonce)."""
 FINAL_REPORT_GIVE_UP_S = 10.0
 """How long the final evaluation report is retried (the finished server lingers only briefly)."""
-WAIT_MS = 5000
-"""How long a long poll (WaitRound, or a push waiting for the next round) may be held."""
 WAIT_MARGIN_S = 5.0
 """A WaitRound attempt may take its long-poll time plus this much before it is retried."""
 HEARTBEAT_TIMEOUT_S = 10.0
@@ -150,9 +146,6 @@ class Session:
         self.compression = CompressionConfig()
         self.privacy = PrivacyConfig()
         self.clip_norm = 0.0
-        self.ahead: pb.RoundChunk | None = None
-        """The next round's first chunk, answered with our last push (``wait_next_ms``): the
-        next :meth:`fetch` starts from it instead of asking."""
         self.last_answer = time.monotonic()
         """When the server last answered a call of ours (any call renews the session's liveness:
         the :class:`Pacemaker` beats only after ``heartbeat_interval_s`` of silence)."""
@@ -204,7 +197,6 @@ class Session:
         self.privacy = _run_setting(PrivacyConfig, reply.privacy_json, "privacy")
         self.clip_norm = reply.clip_norm
         self.session_id = reply.session_id
-        self.ahead = None  # answered to the session before
         self.requested_index = reply.client_index  # a rejoin keeps the same seed slot
         self.join_reply = reply
         log.info("joined", client_id=self.client_id, index=reply.client_index,
@@ -212,21 +204,17 @@ class Session:
         return reply
 
     def fetch(self, round_: int, spec: GroupsSpec | None,
-              wait_ms: int = WAIT_MS) -> tuple[pb.RoundChunk, Groups]:
+              wait_ms: int = 5000) -> tuple[pb.RoundChunk, Groups]:
         """The global state of round ``round_`` or later: its first chunk's header and the groups."""
         while True:
             asm = Reassembler(self.limits)
             head: pb.RoundChunk | None = None
             index, want = 0, round_
             while True:
-                ahead, self.ahead = self.ahead, None
-                if ahead is not None and index == 0 and ahead.round >= want:
-                    rc: pb.RoundChunk = ahead
-                else:
-                    req = pb.WaitRoundRequest(session_id=self.session_id, round=want,
-                                              chunk_index=index, wait_timeout_ms=wait_ms)
-                    rc = self.call(partial(self.stub.WaitRound, req, metadata=self.md,
-                                           timeout=wait_ms / 1000 + WAIT_MARGIN_S))
+                req = pb.WaitRoundRequest(session_id=self.session_id, round=want, chunk_index=index,
+                                          wait_timeout_ms=wait_ms)
+                rc: pb.RoundChunk = self.call(partial(self.stub.WaitRound, req, metadata=self.md,
+                                                      timeout=wait_ms / 1000 + WAIT_MARGIN_S))
                 if not rc.ready:
                     break
                 head = head or rc
@@ -240,13 +228,11 @@ class Session:
                 log.info("round moved on while fetching", reason=rc.reason)
 
     def push(self, round_: int, groups: Groups, metrics: dict[str, float], steps: int,
-             reference: Groups | None = None, wait_next_ms: int = 0) -> bool:
+             reference: Groups | None = None) -> bool:
         """Upload one update, retrying with the same nonce; False if the server refused it.
 
         ``reference`` is the round's global model as fetched (empty in the first round): under
-        the run's compression each group travels as its coded delta from it. With
-        ``wait_next_ms`` the last chunk's reply is held (as a long poll) for the next round's
-        first chunk, kept in :attr:`ahead` for the next :meth:`fetch`: one call a round fewer."""
+        the run's compression each group travels as its coded delta from it."""
         metrics = finite_metrics(metrics)
         if self.compression.active():
             try:
@@ -261,13 +247,10 @@ class Session:
             last = i == len(chunks) - 1
             msg = pb.UpdateChunk(session_id=self.session_id, round=round_, nonce=nonce,
                                  chunk=chunks[i], metrics=metrics if last else {},
-                                 num_local_steps=steps if last else 0,
-                                 wait_next_ms=wait_next_ms if last else 0)
+                                 num_local_steps=steps if last else 0)
             try:
-                reply: pb.PushReply = self.call(partial(
-                    self.stub.PushUpdate, msg, metadata=self.md,
-                    timeout=self.rpc_timeout_s + (msg.wait_next_ms / 1000 + WAIT_MARGIN_S
-                                                  if msg.wait_next_ms else 0)))
+                reply: pb.PushReply = self.call(partial(self.stub.PushUpdate, msg, metadata=self.md,
+                                                        timeout=self.rpc_timeout_s))
             except grpc.RpcError as e:
                 if e.code() in (grpc.StatusCode.FAILED_PRECONDITION,
                                 grpc.StatusCode.INVALID_ARGUMENT):
@@ -275,13 +258,11 @@ class Session:
                     return False
                 raise
             if reply.complete:
-                if reply.HasField("next") and reply.next.ready:
-                    self.ahead = reply.next
                 return True
             i = reply.next_chunk_index
         return True
 
-    def secagg(self, req: pb.SecAggRequest, wait_ms: int = WAIT_MS) -> pb.SecAggReply:
+    def secagg(self, req: pb.SecAggRequest, wait_ms: int = 5000) -> pb.SecAggReply:
         """One secure-aggregation step, asked again (the same request: a duplicate for the
         server) until the server has what the next step needs or says the round is lost to us."""
         req.session_id, req.wait_timeout_ms = self.session_id, wait_ms
@@ -413,7 +394,7 @@ def _one_round(session: Session, learner: Learner, names: list[str],
         return r + 1
     means = _train(session, learner, r, head.local_steps)
     ok = session.push(r, learner.get_groups(names) if names else {}, means, head.local_steps,
-                      reference=groups, wait_next_ms=WAIT_MS)
+                      reference=groups)
     blog.info("pushed", counted=ok)
     return r + 1
 

@@ -83,19 +83,6 @@ calls of a source are held; more are refused at once."""
 GRPC_PREFIX = 5
 """Bytes gRPC puts before every message (a compressed flag and the length), counted on the wire."""
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Federation"].full_name
-PUSH_NEXT = pb.PushReply.DESCRIPTOR.fields_by_name["next"].number
-
-
-def _field(number: int, data: bytes) -> bytes:
-    """``data`` (a serialized message) as field ``number`` of an enclosing message: its tag
-    (wire type 2), the length as a varint, the bytes."""
-    head = bytearray([number << 3 | 2])
-    n = len(data)
-    while n > 0x7F:
-        head.append(n & 0x7F | 0x80)
-        n >>= 7
-    head.append(n)
-    return bytes(head) + data
 
 
 def bounded(text: str, limit: int = MAX_DETAIL) -> str:
@@ -290,17 +277,7 @@ class Changes:
         self.event = asyncio.Event()
 
 
-@dataclass(frozen=True)
-class Held:
-    """What a handler answers when its reply waits past the slot it was dispatched in (a
-    complete upload that asked for the next round): ``then(context)`` is awaited after the
-    upload slot is left, and returns (or writes) the reply."""
-
-    then: Callable[[grpc.aio.ServicerContext], Awaitable[bytes | None]]
-
-
-Handler = Callable[[Any, grpc.aio.ServicerContext, str | None, int],
-                   Awaitable[bytes | Held | None]]
+Handler = Callable[[Any, grpc.aio.ServicerContext, str | None, int], Awaitable[bytes | None]]
 """A method: the decoded request, the call, the caller's identity, the request's size in bytes
 -> the reply's bytes (None when the method wrote its reply itself)."""
 
@@ -415,8 +392,6 @@ class FederationService:
                         self.uploading.discard(key)
                 else:
                     reply = await self._dispatch(method, request_type, fn, context, identity)
-                if isinstance(reply, Held):  # out of the upload slot
-                    reply = await reply.then(context)
                 if reply is not None:
                     await context.write(reply)
                 self.answered.add((method, "OK"))
@@ -444,8 +419,7 @@ class FederationService:
         return bytes(raw)
 
     async def _dispatch(self, method: str, request_type: type[Message], fn: Handler,
-                        context: grpc.aio.ServicerContext,
-                        identity: str | None) -> bytes | Held | None:
+                        context: grpc.aio.ServicerContext, identity: str | None) -> bytes | None:
         raw = await self._read(context, method)
         try:
             request = request_type.FromString(raw)
@@ -497,43 +471,26 @@ class FederationService:
     async def wait_round(self, r: pb.WaitRoundRequest, context: grpc.aio.ServicerContext,
                          identity: str | None, size: int = 0) -> bytes | None:
         self._owner_check(identity, r.session_id)
-        v = await self._view(r.session_id, r.round, r.chunk_index, r.wait_timeout_ms)
-        return await self._send_view(v, context)
-
-    async def _view(self, session_id: str, round_: int, chunk_index: int, wait_ms: int) -> Any:
-        """The coordinator's view of ``round_``'s chunk, waited for (a long poll) at most
-        ``wait_ms`` (and MAX_WAIT_S) while the round has not opened."""
-        end = self.loop.time() + max(0.0, min(wait_ms / 1000.0, MAX_WAIT_S))
+        end = self.loop.time() + max(0.0, min(r.wait_timeout_ms / 1000.0, MAX_WAIT_S))
         while True:
             changed = self.changes.event  # taken before looking, so no change is missed
-            v = self._run(lambda: self.c.round_view(session_id, round_, chunk_index))
+            v = self._run(lambda: self.c.round_view(r.session_id, r.round, r.chunk_index))
             left = end - self.loop.time()
             if v.ready or v.reason != NOT_OPEN or left <= 0:
-                return v
+                break
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(changed.wait(), left)
-
-    def _round_chunk(self, v: Any) -> pb.RoundChunk:
-        return pb.RoundChunk(ready=v.ready, round=v.round, local_steps=self.c.settings.local_steps,
-                             finished=v.finished, groups=list(self.c.names), reason=v.reason,
-                             selected=v.selected, evaluate=v.evaluate,
-                             secagg_context=v.secagg_context)
-
-    async def _send_view(self, v: Any, context: grpc.aio.ServicerContext,
-                         before: bytes = b"") -> bytes | None:
-        """The reply for view ``v``: a ``RoundChunk``, or with ``before`` (a serialized
-        ``PushReply``) that reply with the ``RoundChunk`` as its ``next``. Returned when it
-        carries no model chunk; written here, in a send slot, when it does."""
-        head = self._round_chunk(v).SerializeToString()
+        reply = pb.RoundChunk(ready=v.ready, round=v.round, local_steps=self.c.settings.local_steps,
+                              finished=v.finished, groups=list(self.c.names),
+                              reason=v.reason, selected=v.selected, evaluate=v.evaluate,
+                              secagg_context=v.secagg_context)
         if v.chunk is None:
-            return head if not before else before + _field(PUSH_NEXT, head)
+            return reply.SerializeToString()
         # A model chunk: at most payload_sends replies carrying one are built and in the sending
         # at once. The reply is built inside the slot, not before it: a thousand long polls woken
         # by a round's opening would otherwise each hold a copy of the chunk while they queue.
         async with self.sends:
-            data = head + self._chunk_field(v.chunk)
-            if before:
-                data = before + _field(PUSH_NEXT, data)
+            data = reply.SerializeToString() + self._chunk_field(v.chunk)
             await context.write(data)
         if not v.finished:
             self.c.sent(v.round, len(data) + GRPC_PREFIX)
@@ -557,7 +514,7 @@ class FederationService:
         return data
 
     async def push_update(self, r: pb.UpdateChunk, context: grpc.aio.ServicerContext,
-                          identity: str | None, size: int) -> bytes | Held:
+                          identity: str | None, size: int) -> bytes:
         self._owner_check(identity, r.session_id)
         metrics = dict(r.metrics)
         # On the folding thread: the digest, decoding and checks of an update release the GIL
@@ -565,18 +522,8 @@ class FederationService:
         res = await self.loop.run_in_executor(self.folder, lambda: self._run(
             lambda: self.c.push(r.session_id, r.round, r.nonce, r.chunk, metrics,
                                 r.num_local_steps, wire_bytes=size + GRPC_PREFIX)))
-        reply = pb.PushReply(accepted=True, next_chunk_index=res.next_chunk_index,
-                             complete=res.complete, duplicate=res.duplicate).SerializeToString()
-        if not (res.complete and r.wait_next_ms):
-            return reply
-
-        async def next_round(context: grpc.aio.ServicerContext) -> bytes | None:
-            # Held as WaitRound's long poll for the next round, once the upload slot is free:
-            # the reply then carries that round's first chunk (or the final state), and the
-            # client makes no call of its own for it.
-            v = await self._view(r.session_id, r.round + 1, 0, r.wait_next_ms)
-            return await self._send_view(v, context, before=reply)
-        return Held(next_round)
+        return pb.PushReply(accepted=True, next_chunk_index=res.next_chunk_index,
+                            complete=res.complete, duplicate=res.duplicate).SerializeToString()
 
     async def secagg(self, r: pb.SecAggRequest, context: grpc.aio.ServicerContext,
                      identity: str | None, size: int = 0) -> bytes:

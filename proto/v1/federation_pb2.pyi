@@ -178,7 +178,7 @@ class RoundChunk(_message.Message):
     def __init__(self, ready: _Optional[bool] = ..., round: _Optional[int] = ..., local_steps: _Optional[int] = ..., finished: _Optional[bool] = ..., groups: _Optional[_Iterable[str]] = ..., chunk: _Optional[_Union[PayloadChunk, _Mapping]] = ..., reason: _Optional[str] = ..., selected: _Optional[bool] = ..., evaluate: _Optional[bool] = ..., secagg_context: _Optional[bytes] = ...) -> None: ...
 
 class UpdateChunk(_message.Message):
-    __slots__ = ("session_id", "round", "nonce", "chunk", "metrics", "num_local_steps", "wait_next_ms")
+    __slots__ = ("session_id", "round", "nonce", "chunk", "metrics", "num_local_steps")
     class MetricsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -192,31 +192,27 @@ class UpdateChunk(_message.Message):
     CHUNK_FIELD_NUMBER: _ClassVar[int]
     METRICS_FIELD_NUMBER: _ClassVar[int]
     NUM_LOCAL_STEPS_FIELD_NUMBER: _ClassVar[int]
-    WAIT_NEXT_MS_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     round: int
     nonce: str
     chunk: PayloadChunk
     metrics: _containers.ScalarMap[str, float]
     num_local_steps: int
-    wait_next_ms: int
-    def __init__(self, session_id: _Optional[str] = ..., round: _Optional[int] = ..., nonce: _Optional[str] = ..., chunk: _Optional[_Union[PayloadChunk, _Mapping]] = ..., metrics: _Optional[_Mapping[str, float]] = ..., num_local_steps: _Optional[int] = ..., wait_next_ms: _Optional[int] = ...) -> None: ...
+    def __init__(self, session_id: _Optional[str] = ..., round: _Optional[int] = ..., nonce: _Optional[str] = ..., chunk: _Optional[_Union[PayloadChunk, _Mapping]] = ..., metrics: _Optional[_Mapping[str, float]] = ..., num_local_steps: _Optional[int] = ...) -> None: ...
 
 class PushReply(_message.Message):
-    __slots__ = ("accepted", "reason", "next_chunk_index", "complete", "duplicate", "next")
+    __slots__ = ("accepted", "reason", "next_chunk_index", "complete", "duplicate")
     ACCEPTED_FIELD_NUMBER: _ClassVar[int]
     REASON_FIELD_NUMBER: _ClassVar[int]
     NEXT_CHUNK_INDEX_FIELD_NUMBER: _ClassVar[int]
     COMPLETE_FIELD_NUMBER: _ClassVar[int]
     DUPLICATE_FIELD_NUMBER: _ClassVar[int]
-    NEXT_FIELD_NUMBER: _ClassVar[int]
     accepted: bool
     reason: str
     next_chunk_index: int
     complete: bool
     duplicate: bool
-    next: RoundChunk
-    def __init__(self, accepted: _Optional[bool] = ..., reason: _Optional[str] = ..., next_chunk_index: _Optional[int] = ..., complete: _Optional[bool] = ..., duplicate: _Optional[bool] = ..., next: _Optional[_Union[RoundChunk, _Mapping]] = ...) -> None: ...
+    def __init__(self, accepted: _Optional[bool] = ..., reason: _Optional[str] = ..., next_chunk_index: _Optional[int] = ..., complete: _Optional[bool] = ..., duplicate: _Optional[bool] = ...) -> None: ...
 
 class HeartbeatRequest(_message.Message):
     __slots__ = ("session_id", "round", "local_step", "local_steps", "env_steps", "metrics", "eval_round")

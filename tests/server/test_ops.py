@@ -100,11 +100,9 @@ def test_live_server_metrics_status_page_and_tensorboard(
     calls = {dict(k)["method"]: v for (name, k), v in m.items()
              if name == "fmlirl_requests_total" and dict(k)["code"] == "OK"}
     # One chunk an update here. A call is counted as its answer leaves, after the fold that may
-    # close the round (and a push's answer waits for the next round's model, which it carries):
-    # the last round's uploads may not be counted yet. The first round's models are fetched by
-    # WaitRound; the later ones come with the pushes, so fetches are at least the first three.
+    # close the round: the last round's uploads and fetches may not be counted yet.
     assert calls["Join"] >= 3 and calls["PushUpdate"] >= 3 * (done - 1)
-    assert calls["WaitRound"] >= 3 and calls["Heartbeat"] > 0
+    assert calls["WaitRound"] >= 3 * (done - 1) and calls["Heartbeat"] > 0
 
     status = json.loads(get(mport, "/status.json"))
     assert sorted(s["client_id"] for s in status["sites"]) == ["client0", "client1", "client2"]
