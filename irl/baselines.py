@@ -187,6 +187,10 @@ class GAILLearner(ContinuousLearner):
         self.disc_steps = cfg.disc_steps or max(1, cfg.env_steps // 10)
         self.disc_batch = cfg.disc_batch or 256
 
+    def relabel_net(self) -> None:
+        """SAC's rewards come from the discriminator (`policy_reward`), not from a reward net."""
+        return None
+
     def policy_reward(self, obs: Tensor, act: Tensor) -> Tensor:
         """``gail_reward_scale`` times -log(1 - D(s)), log D(s) or the logit of D(s)
         (``irl.gail_reward``), with D = sigmoid(logit)."""

@@ -1,12 +1,16 @@
 """F-ML-IRL's local bi-level loop for continuous control: SAC below, a reward MLP above.
 
-One local step (one ML-IRL iteration): ``env_steps`` environment steps, each followed by SAC
-updates whose batch rewards are relabeled by the CURRENT reward net at sampling time; then
-``agent_trajectories`` trajectories from the stochastic policy; then one reward step ascending
-E_expert[sum_t w_t r(s_t, a_t)] - E_agent[sum_t w_t r(s_t, a_t)] (eq. 10-12; w_t = gamma^t or 1).
-Expert and agent sums use the same rule: the first ``horizon`` real steps of each trajectory,
-(s_t, a_t) aligned, stopping at a real termination. The SAC networks, optimisers and replay buffer
-persist across local steps and rounds.
+One local step (one ML-IRL iteration, :meth:`ContinuousLearner.local_step`): ``env_steps``
+environment steps, each followed by SAC updates whose batch rewards are relabelled by the CURRENT
+reward net at sampling time (the lower level, eq. 7-9); then ``agent_trajectories`` trajectories
+from the stochastic policy; then one reward step ascending
+E_expert[sum_t w_t r(s_t, a_t)] - E_agent[sum_t w_t r(s_t, a_t)] (the upper level, eq. 10-12;
+w_t = gamma^t or 1). Expert and agent sums use the same rule: the first ``horizon`` real steps of
+each trajectory, (s_t, a_t) aligned, stopping at a real termination. The SAC networks, optimisers
+and replay buffer persist across local steps and rounds.
+
+This module is one client, top to bottom. :mod:`fmlirl.irl.lockstep` runs the same steps for a
+batch of clients at once (what ``fml simulate`` does), with the same bits per client.
 """
 
 from __future__ import annotations
@@ -19,13 +23,13 @@ import gymnasium as gym
 import numpy as np
 import torch
 from torch import Tensor, nn
+from torch.func import functional_call, grad, vmap
 
 from fmlirl.common.aggregation import Groups
 from fmlirl.common.shards import Shard
 from fmlirl.irl.config import LearnerConfig
 from fmlirl.irl.dp import noise_generator, poisson_sample, release
-from fmlirl.irl.sac import SAC, Batch, ReplayBuffer, evaluate_rollouts
-from fmlirl.irl.sac_batched import BatchedSAC
+from fmlirl.irl.sac import SAC, ReplayBuffer, evaluate_rollouts
 
 EVAL_SEED = 1_000_003  # evaluation episodes use fixed env seeds, disjoint from training seeds
 
@@ -44,6 +48,64 @@ class RewardNet(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         return self.net(x).squeeze(-1).clamp(-self.clamp, self.clamp)
+
+
+def reward_nets_forward(nets: Sequence[RewardNet], x: Tensor) -> Tensor:
+    """r of n reward nets of one shape at once, (n, B), row i of x (n, B, in) through net i, no
+    gradient needed: the hidden layers as batched matmuls (each row gets the same bits whatever
+    n, so also a net alone, n = 1), the output layer (width 1) as a product and a sum over each
+    row (a batched matmul of width 1 rounds differently for one net than for several)."""
+    linears = [[m for m in net.net if isinstance(m, nn.Linear)] for net in nets]
+    h = x
+    for k in range(len(linears[0])):
+        if len(nets) > 1:
+            w = torch.stack([lin[k].weight for lin in linears])
+            b = torch.stack([lin[k].bias for lin in linears])
+        else:
+            w, b = linears[0][k].weight.unsqueeze(0), linears[0][k].bias.unsqueeze(0)
+        if k < len(linears[0]) - 1:
+            h = torch.baddbmm(b.unsqueeze(1), h, w.transpose(1, 2)).relu()
+        else:
+            h = torch.mul(h, w).sum(-1).add(b)
+    return h.clamp(-nets[0].clamp, nets[0].clamp)
+
+
+class Rollouts:
+    """K trajectories of one learner's stochastic policy, being collected from its K sampling
+    envs: observations and normalised actions (K, H, .), the mask of real steps (K, H), every
+    env's current observation and whether it still runs. Each trajectory starts from a reset
+    seeded by the learner's seed and its count of resets so far."""
+
+    def __init__(self, learner: ContinuousLearner) -> None:
+        K, H = len(learner.sample_envs), learner.horizon
+        self.horizon = H
+        self.obs = np.zeros((K, H, learner.obs_dim), dtype=np.float32)
+        self.act = np.zeros((K, H, learner.act_dim), dtype=np.float32)
+        self.mask = np.zeros((K, H), dtype=np.float32)
+        first = learner.seed * 7 + 100_000 + learner.sample_resets
+        self.current = np.stack([np.ravel(env.reset(seed=first + i)[0])
+                                 for i, env in enumerate(learner.sample_envs)]).astype(np.float32)
+        learner.sample_resets += K
+        self.alive = np.ones(K, dtype=bool)
+
+    def running(self, t: int) -> bool:
+        """Whether step t is still to be taken: within the horizon and some env still running."""
+        return t < self.horizon and bool(self.alive.any())
+
+    def step(self, learner: ContinuousLearner, t: int, actions: np.ndarray) -> None:
+        """Record step t (the current observations, ``actions`` (K, act)), then step every env
+        that still runs; a real termination or the time limit ends its trajectory."""
+        self.obs[:, t], self.act[:, t], self.mask[:, t] = self.current, actions, self.alive
+        for k in np.flatnonzero(self.alive):
+            o, _, terminated, truncated, _ = learner.sample_envs[k].step(learner.sac.to_env(actions[k]))
+            learner.env_steps += 1
+            self.current[k] = np.ravel(o)
+            if terminated or truncated:
+                self.alive[k] = False
+
+    def tensors(self) -> tuple[Tensor, Tensor, Tensor]:
+        """(obs, act, mask) as tensors, what `ContinuousLearner.reward_step` takes."""
+        return torch.from_numpy(self.obs), torch.from_numpy(self.act), torch.from_numpy(self.mask)
 
 
 class ContinuousLearner:
@@ -116,61 +178,47 @@ class ContinuousLearner:
         t = torch.arange(mask.shape[1], dtype=torch.float32)
         return mask * self.config.sac.gamma ** t
 
-    # -- lower level: SAC under the current reward -------------------------------------------
-    def train_policy(self, steps: int) -> None:
-        """``steps`` env steps of SAC, each followed by its updates on the current reward
-        (relabelled at sampling time); the first ``start_steps`` env steps of the learner's
-        life (its ``env_steps``, agent trajectories included) take uniform random actions.
-        (:func:`train_policies` for a batch of one.)"""
-        train_policies([self], steps)
-
-    def policy_reward(self, obs: Tensor, act: Tensor) -> Tensor:
-        """The reward SAC learns from, (B,), for a batch of (s, normalised a): the reward net.
-        A hook: GAIL (:mod:`fmlirl.irl.baselines`) relabels with its discriminator instead."""
-        return self.reward_net(self.reward_input(obs, act))
-
-    # -- the learner interface ---------------------------------------------------------------
+    # -- one local step, top to bottom ------------------------------------------------------
     def local_step(self) -> dict[str, float]:
-        """One ML-IRL iteration: SAC steps, agent samples, one reward gradient step."""
-        return lockstep_local_step([self])[0]
+        """One ML-IRL iteration (Algorithm 1, one local step of client i): the lower level, SAC
+        under the current reward (eq. 7-9); K trajectories of the resulting policy; the upper
+        level, one reward step up the likelihood gradient, expert minus agent (eq. 10-12)."""
+        self.train_policy(self.config.irl.env_steps)
+        agent_obs, agent_act, agent_mask = self.sample_trajectories()
+        metrics = self.reward_step(agent_obs, agent_act, agent_mask)
+        self.steps += 1
+        return {**metrics, **self.sac.metrics()}
 
-    def lockstep_key(self) -> tuple[str, str, str]:
-        """Learners with the same key can run their local steps in lockstep
-        (:func:`lockstep_local_step`): the same class, task and configuration."""
-        return (type(self).__qualname__, self.env_id, self.config.model_dump_json())
+    def train_policy(self, steps: int) -> None:
+        """The lower level: ``steps`` env steps of SAC, each followed by ``updates_per_step``
+        updates on a replay batch whose rewards are relabelled by the current reward at sampling
+        time (soft Q-learning under r_theta, eq. 7-9). The first ``start_steps`` env steps of the
+        learner's life (its ``env_steps``, agent trajectories included) take random actions."""
+        cfg = self.config.sac
+        for _ in range(steps):
+            if self.env_steps < cfg.start_steps:
+                action = self.random_action()
+            else:
+                noise = torch.randn(1, self.act_dim, generator=self.sac.generator)
+                action = self.sac.sample_actions(torch.from_numpy(self.current_obs)[None], noise).numpy()[0]
+            self.step_env(action)
+            if self.env_steps >= cfg.start_steps and len(self.buffer) >= cfg.batch_size:
+                for _ in range(cfg.updates_per_step):
+                    batch = self.buffer.sample(cfg.batch_size, self.sac.generator)
+                    with torch.no_grad():  # relabel with the current reward at sampling time
+                        batch = batch._replace(reward=self.policy_reward(batch.obs, batch.act))
+                    self.sac.update(batch)
 
-    def expert_gradient(self) -> list[Tensor]:
-        """DP's release of the expert term's gradient, E_expert[grad sum_t w_t r(s_t, a_t)],
-        per reward parameter (irl/dp.py): per-unit gradients of a Poisson sample (torch.func),
-        each clipped, summed, noised."""
-        from torch.func import functional_call, grad, vmap
-
-        dp = self.config.dp
-        obs, act = self.expert_obs, self.expert_act
-        w = self.step_weights(self.expert_mask)
-        if dp.unit == "transition":  # one unit per real step, as a trajectory of length 1
-            real = w.reshape(-1) != 0
-            obs = obs.reshape(-1, 1, obs.shape[-1])[real]
-            act = act.reshape(-1, 1, act.shape[-1])[real]
-            w = w.reshape(-1, 1)[real]
-        idx = poisson_sample(obs.shape[0], dp, self.dp_generator)
-        params = {k: v.detach() for k, v in self.reward_net.named_parameters()}
-
-        def value(p: dict[str, Tensor], o: Tensor, a: Tensor, wt: Tensor) -> Tensor:
-            r = functional_call(self.reward_net, p, (self.reward_input(o, a),))
-            return (r * wt).sum()
-
-        if len(idx):
-            per = vmap(grad(value), in_dims=(None, 0, 0, 0))(params, obs[idx], act[idx], w[idx])
-            rows = torch.cat([per[k].reshape(len(idx), -1) for k in params], 1)
-        else:
-            rows = torch.zeros((0, sum(v.numel() for v in params.values())))
-        flat = release(rows, self.num_demos, dp, self.dp_generator)
-        out, offset = [], 0
-        for v in params.values():
-            out.append(flat[offset:offset + v.numel()].reshape(v.shape).to(v.dtype))
-            offset += v.numel()
-        return out
+    def sample_trajectories(self) -> tuple[Tensor, Tensor, Tensor]:
+        """K trajectories of the current stochastic policy (obs, act (K, H, .), mask (K, H)),
+        the agent's side of the reward gradient; all K envs step together until each ended."""
+        rollouts, t = Rollouts(self), 0
+        while rollouts.running(t):
+            noise = torch.randn(len(self.sample_envs), self.act_dim, generator=self.sac.generator)
+            actions = self.sac.sample_actions(torch.from_numpy(rollouts.current), noise)
+            rollouts.step(self, t, actions.numpy())
+            t += 1
+        return rollouts.tensors()
 
     def reward_step(self, a_obs: Tensor, a_act: Tensor, a_mask: Tensor) -> dict[str, float]:
         """The upper level on K agent trajectories (K, H, .), mask (K, H): one ML-IRL reward
@@ -201,6 +249,69 @@ class ContinuousLearner:
         return {**metrics, "irl/grad_norm": float(grad_norm),
                 "irl/agent_length": float(a_mask.sum(1).mean())}
 
+    # -- what the steps above use ---------------------------------------------------------------
+    def random_action(self) -> np.ndarray:
+        """A uniformly random normalised action (SAC's warm-up), from the learner's generator."""
+        return (torch.rand(self.act_dim, generator=self.sac.generator) * 2 - 1).numpy()
+
+    def step_env(self, action: np.ndarray) -> None:
+        """One training env step with the normalised ``action``, stored in the replay buffer
+        (terminal only on a real termination, never on the time limit); the env is reset when
+        its episode ends."""
+        next_obs, reward, terminated, truncated, _ = self.env.step(self.sac.to_env(action))
+        next_obs = np.ravel(next_obs).astype(np.float32)
+        self.buffer.add(self.current_obs, action, float(reward), next_obs, bool(terminated))
+        self.current_obs = (np.ravel(self.env.reset()[0]).astype(np.float32)
+                            if terminated or truncated else next_obs)
+        self.env_steps += 1
+
+    def policy_reward(self, obs: Tensor, act: Tensor) -> Tensor:
+        """The reward SAC learns from, (B,), for a batch (B, .) of (s, normalised a): the reward
+        net, evaluated as a batch of one (:func:`reward_nets_forward`, the bits the lockstep
+        engine gives it). GAIL (:mod:`fmlirl.irl.baselines`) relabels with its discriminator."""
+        return reward_nets_forward([self.reward_net], self.reward_input(obs, act).unsqueeze(0))[0]
+
+    def relabel_net(self) -> RewardNet | None:
+        """The net `policy_reward` evaluates, which the lockstep engine evaluates for a batch of
+        learners in one pass; None where `policy_reward` is something else (GAIL)."""
+        return self.reward_net
+
+    def lockstep_key(self) -> tuple[str, str, str]:
+        """Learners with the same key can run their local steps in lockstep
+        (:mod:`fmlirl.irl.lockstep`): the same class, task and configuration."""
+        return (type(self).__qualname__, self.env_id, self.config.model_dump_json())
+
+    def expert_gradient(self) -> list[Tensor]:
+        """DP's release of the expert term's gradient, E_expert[grad sum_t w_t r(s_t, a_t)],
+        per reward parameter (irl/dp.py): per-unit gradients of a Poisson sample (torch.func),
+        each clipped, summed, noised."""
+        dp = self.config.dp
+        obs, act = self.expert_obs, self.expert_act
+        w = self.step_weights(self.expert_mask)
+        if dp.unit == "transition":  # one unit per real step, as a trajectory of length 1
+            real = w.reshape(-1) != 0
+            obs = obs.reshape(-1, 1, obs.shape[-1])[real]
+            act = act.reshape(-1, 1, act.shape[-1])[real]
+            w = w.reshape(-1, 1)[real]
+        idx = poisson_sample(obs.shape[0], dp, self.dp_generator)
+        params = {k: v.detach() for k, v in self.reward_net.named_parameters()}
+
+        def value(p: dict[str, Tensor], o: Tensor, a: Tensor, wt: Tensor) -> Tensor:
+            r = functional_call(self.reward_net, p, (self.reward_input(o, a),))
+            return (r * wt).sum()
+
+        if len(idx):
+            per = vmap(grad(value), in_dims=(None, 0, 0, 0))(params, obs[idx], act[idx], w[idx])
+            rows = torch.cat([per[k].reshape(len(idx), -1) for k in params], 1)
+        else:
+            rows = torch.zeros((0, sum(v.numel() for v in params.values())))
+        flat = release(rows, self.num_demos, dp, self.dp_generator)
+        out, offset = [], 0
+        for v in params.values():
+            out.append(flat[offset:offset + v.numel()].reshape(v.shape).to(v.dtype))
+            offset += v.numel()
+        return out
+
     def set_reward_lr(self) -> float:
         """The learning rate of the coming reward step, reward_lr / k^sigma for the k-th step of
         this learner's life (k = steps + 1; eq. (12) with ``irl.reward_lr_decay`` = sigma), set
@@ -211,6 +322,7 @@ class ContinuousLearner:
             group["lr"] = lr
         return lr
 
+    # -- the learner interface: groups, evaluation ----------------------------------------------
     def get_groups(self, names: Sequence[str] | None = None) -> Groups:
         out: Groups = {}
         for n in names or self.group_names:
@@ -273,145 +385,3 @@ def random_policy_return(env_id: str, episodes: int, seed: int) -> float:
     finally:
         env.close()
     return total / episodes
-
-
-# -- a batch of clients in lockstep ---------------------------------------------------------------
-# The functions below run the local steps of several learners of one `lockstep_key` together: every
-# env step acts for all of them in one batched forward pass, and every SAC update is one batched
-# update (fmlirl.irl.sac_batched). Each learner keeps its own environments, buffer, generators and
-# networks, and draws from its own generator in the order it would alone, so a learner's results
-# are the same bits in a batch of one (the daemon, `ContinuousLearner.local_step`) and in a batch
-# of N (`fml simulate`): tests/irl/test_batched.py.
-
-
-LOCKSTEP_MAX_WIDTH = 128
-"""Widest hidden layer at which `fml simulate` batches its clients' SAC updates. Measured on the
-2-core VM (one torch thread, Hopper-v5 dims, docs/throughput.md): one update of 5 clients at
-once against 5 alone, 64x64 batch 100: 2.46 against 3.42 ms; 128x128: 6.28 against 6.84 ms;
-256x256: 20.9 against 17.4 ms (batch 100) and 41 against 33 ms (batch 256), where the N
-clients' activations no longer fit the caches and every elementwise pass goes to memory. Wider
-nets run their clients one after another through the same code (the same bits either way)."""
-
-
-def _policy_rewards(learners: Sequence[ContinuousLearner], obs: Tensor, act: Tensor) -> Tensor:
-    """Each learner's relabelling reward (n, B) of its batch (row i of obs, act (n, B, .)).
-    The ML-IRL reward nets run as batched matmuls (the same bits for any n, so also for one
-    learner alone); a learner with its own `policy_reward` (GAIL) runs it."""
-    if any(type(lr).policy_reward is not ContinuousLearner.policy_reward for lr in learners):
-        return torch.stack([lr.policy_reward(o, a) for lr, o, a in zip(learners, obs, act, strict=True)])
-    layers = [[m for m in lr.reward_net.net if isinstance(m, nn.Linear)] for lr in learners]
-    h = learners[0].reward_input(obs, act)
-    for k in range(len(layers[0])):
-        w = torch.stack([lin[k].weight for lin in layers]) if len(learners) > 1 \
-            else layers[0][k].weight.unsqueeze(0)
-        b = torch.stack([lin[k].bias for lin in layers]) if len(learners) > 1 \
-            else layers[0][k].bias.unsqueeze(0)
-        if k < len(layers[0]) - 1:
-            h = torch.baddbmm(b.unsqueeze(1), h, w.transpose(1, 2)).relu()
-        else:  # width 1: a product and a sum over each row (a batched matmul of width 1
-            # rounds differently for one learner than for several)
-            h = torch.mul(h, w).sum(-1).add(b)
-    clamp = learners[0].reward_net.clamp
-    return h.clamp(-clamp, clamp)
-
-
-def train_policies(learners: Sequence[ContinuousLearner], steps: int,
-                   engine: BatchedSAC | None = None) -> None:
-    """`ContinuousLearner.train_policy` of every learner, in lockstep: one env step of each, then
-    the updates of those past ``start_steps`` (one batched update for all of them)."""
-    engine = engine if engine is not None else BatchedSAC()
-    lead = learners[0]
-    cfg, act_dim, batch_size = lead.config.sac, lead.act_dim, lead.config.sac.batch_size
-    for _ in range(steps):
-        acting = [lr for lr in learners if lr.env_steps >= cfg.start_steps]
-        actions: dict[int, np.ndarray] = {}
-        for lr in learners:
-            if lr.env_steps < cfg.start_steps:
-                actions[id(lr)] = (torch.rand(act_dim, generator=lr.sac.generator) * 2 - 1).numpy()
-        if acting:
-            obs = torch.from_numpy(np.stack([lr.current_obs for lr in acting]))[:, None]
-            noise = torch.stack([torch.randn(1, act_dim, generator=lr.sac.generator) for lr in acting])
-            for lr, a in zip(acting, engine.act([lr.sac for lr in acting], obs, noise).numpy(), strict=True):
-                actions[id(lr)] = a[0]
-        for lr in learners:
-            action = actions[id(lr)]
-            next_obs, reward, terminated, truncated, _ = lr.env.step(lr.sac.to_env(action))
-            next_obs = np.ravel(next_obs).astype(np.float32)
-            lr.buffer.add(lr.current_obs, action, float(reward), next_obs, bool(terminated))
-            lr.current_obs = (np.ravel(lr.env.reset()[0]).astype(np.float32)
-                       if terminated or truncated else next_obs)
-            lr.env_steps += 1
-        active = [lr for lr in learners
-                  if lr.env_steps >= cfg.start_steps and len(lr.buffer) >= batch_size]
-        for _ in range(cfg.updates_per_step if active else 0):
-            rows = torch.stack([lr.buffer.sample_rows(batch_size, lr.sac.generator) for lr in active])
-            batch = lead.buffer.split(rows)
-            with torch.no_grad():  # relabel with the current reward at sampling time
-                batch = batch._replace(reward=_policy_rewards(active, batch.obs, batch.act))
-            if len(active) == 1:
-                active[0].sac.update(Batch(*(t[0] for t in batch)))
-            else:
-                noise = torch.stack([torch.randn((2, batch_size, act_dim), generator=lr.sac.generator)
-                                     for lr in active])
-                engine.update([lr.sac for lr in active], batch, noise)
-
-
-def agent_trajectories(learners: Sequence[ContinuousLearner], engine: BatchedSAC | None = None,
-                       ) -> list[tuple[Tensor, Tensor, Tensor]]:
-    """K trajectories of each learner's stochastic policy (obs, act (K, H, .), mask (K, H)),
-    every env of every learner stepped in lockstep; a learner stops once its K have ended."""
-    engine = engine if engine is not None else BatchedSAC()
-    lead = learners[0]
-    K, obs_dim, act_dim = len(lead.sample_envs), lead.obs_dim, lead.act_dim
-    out, cur, alive = [], [], []
-    for lr in learners:
-        H = lr.horizon
-        out.append((np.zeros((K, H, obs_dim), dtype=np.float32), np.zeros((K, H, act_dim), dtype=np.float32),
-                    np.zeros((K, H), dtype=np.float32)))
-        cur.append(np.stack([np.ravel(e.reset(seed=lr.seed * 7 + 100_000 + lr.sample_resets + i)[0])
-                             for i, e in enumerate(lr.sample_envs)]).astype(np.float32))
-        lr.sample_resets += K
-        alive.append(np.ones(K, dtype=bool))
-    for t in range(max(lr.horizon for lr in learners)):
-        live = [i for i, lr in enumerate(learners) if t < lr.horizon and alive[i].any()]
-        if not live:
-            break
-        noise = torch.stack([torch.randn(K, act_dim, generator=learners[i].sac.generator) for i in live])
-        acts = engine.act([learners[i].sac for i in live],
-                          torch.from_numpy(np.stack([cur[i] for i in live])), noise).numpy()
-        for i, a in zip(live, acts, strict=True):
-            lr, (obs, act, mask) = learners[i], out[i]
-            obs[:, t], act[:, t], mask[:, t] = cur[i], a, alive[i]
-            for k in np.flatnonzero(alive[i]):
-                o, _, terminated, truncated, _ = lr.sample_envs[k].step(lr.sac.to_env(a[k]))
-                lr.env_steps += 1
-                cur[i][k] = np.ravel(o)
-                if terminated or truncated:
-                    alive[i][k] = False
-    return [(torch.from_numpy(o), torch.from_numpy(a), torch.from_numpy(m)) for o, a, m in out]
-
-
-def lockstep_local_step(learners: Sequence[ContinuousLearner],
-                        engine: BatchedSAC | None = None) -> list[dict[str, float]]:
-    """One local step (`ContinuousLearner.local_step`) of every learner, in lockstep: SAC steps,
-    agent samples, then each learner's own reward step; each one's metrics."""
-    engine = engine if engine is not None else BatchedSAC()
-    train_policies(learners, learners[0].config.irl.env_steps, engine)
-    out = []
-    for lr, traj in zip(learners, agent_trajectories(learners, engine), strict=True):
-        metrics = lr.reward_step(*traj)
-        lr.steps += 1
-        out.append({**metrics, **lr.sac.metrics()})
-    return out
-
-
-def lockstep_local_steps(learners: Sequence[ContinuousLearner], steps: int) -> list[dict[str, float]]:
-    """``steps`` lockstep local steps; each learner's mean metrics over them (what
-    :func:`fmlirl.irl.learner.run_local_steps` returns for one)."""
-    engine = BatchedSAC()
-    sums: list[dict[str, float]] = [{} for _ in learners]
-    for _ in range(steps):
-        for total, metrics in zip(sums, lockstep_local_step(learners, engine), strict=True):
-            for key, v in metrics.items():
-                total[key] = total.get(key, 0.0) + v / steps
-    return sums

@@ -1,7 +1,8 @@
 """Algorithm 1 in one process: N learners, T local steps, then aggregation, for M rounds.
 
-The same learners (:func:`fmlirl.irl.learner.federated_learner`), local steps
-(:func:`fmlirl.irl.learner.run_local_steps`), aggregation (:func:`fmlirl.common.aggregation.aggregate`)
+The same learners (:func:`fmlirl.irl.factory.federated_learner`), local steps
+(:func:`fmlirl.irl.learner.run_local_steps`; continuous clients in lockstep,
+:mod:`fmlirl.irl.lockstep`, the same bits), aggregation (:func:`fmlirl.common.aggregation.aggregate`)
 and metric rows (:mod:`fmlirl.irl.records`) as the networked server and client; only the
 transport differs. ``centralized`` runs a single learner on all shards pooled (the paper's
 upper bound). An experiment may pass a :class:`Tamper` that changes chosen clients' updates
@@ -34,8 +35,11 @@ from fmlirl.common.shards import Shard
 from fmlirl.common.tensors import save_tensors
 from fmlirl.irl import soft
 from fmlirl.irl.config import RunSettings
+from fmlirl.irl.continuous import ContinuousLearner
+from fmlirl.irl.factory import federated_learner
 from fmlirl.irl.finite import FiniteLearner
-from fmlirl.irl.learner import Learner, federated_learner, run_clients_local_steps
+from fmlirl.irl.learner import Learner, run_local_steps
+from fmlirl.irl.lockstep import LOCKSTEP_MAX_WIDTH, lockstep_local_steps
 from fmlirl.irl.records import add_evaluations, privacy_ledger, round_row, run_summary
 
 
@@ -73,6 +77,23 @@ def build_learners(settings: RunSettings, shards: Sequence[Shard]) -> list[Learn
         return [federated_learner(settings.env, list(shards), learner, settings.seed, 0)]
     return [federated_learner(settings.env, [s], learner, settings.seed, i)
             for i, s in enumerate(shards)]
+
+
+def run_clients_local_steps(learners: Sequence[Learner], steps: int) -> list[dict[str, float]]:
+    """`run_local_steps` of every learner of a simulation: continuous learners with the same
+    `lockstep_key` run together as one batch (:func:`fmlirl.irl.lockstep.lockstep_local_steps`,
+    the same bits per learner as alone) where their nets are at most `LOCKSTEP_MAX_WIDTH` wide,
+    the others one after another."""
+    groups: dict[tuple[str, ...], dict[int, ContinuousLearner]] = {}
+    out: dict[int, dict[str, float]] = {}
+    for i, learner in enumerate(learners):
+        if isinstance(learner, ContinuousLearner) and max(learner.config.sac.hidden) <= LOCKSTEP_MAX_WIDTH:
+            groups.setdefault(learner.lockstep_key(), {})[i] = learner
+        else:  # wider nets are faster one by one
+            out[i] = run_local_steps(learner, steps)
+    for batch in groups.values():
+        out.update(zip(batch, lockstep_local_steps(list(batch.values()), steps), strict=True))
+    return [out[i] for i in range(len(learners))]
 
 
 def run_round(learners: Sequence[Learner], settings: RunSettings, reference: Groups | None = None,

@@ -20,7 +20,18 @@ from torch import Tensor
 from tqdm import tqdm
 
 from fmlirl.irl.flat import FlatAdam, FlatParameters
-from fmlirl.irl.sac_nets import LOG_STD_MAX, LOG_STD_MIN, Actor, Batch, TwinQ, UpdateResult
+from fmlirl.irl.sac_fast import FastUpdate
+from fmlirl.irl.sac_nets import (
+    LOG_STD_MAX,
+    LOG_STD_MIN,
+    Actor,
+    Batch,
+    TwinQ,
+    UpdateResult,
+    actor_tensors,
+    stacked_actions,
+)
+from fmlirl.irl.sac_reference import ReferenceUpdate
 
 __all__ = ["LOG_STD_MAX", "LOG_STD_MIN", "SAC", "Actor", "Batch", "ReplayBuffer", "Rollouts",
            "SACConfig", "TwinQ", "evaluate", "evaluate_rollouts", "train_sac"]
@@ -155,9 +166,6 @@ class SAC:
 
     def _flatten(self) -> None:
         """Move each network's parameters into its flat vector; (re)build the update."""
-        from fmlirl.irl.sac_fast import FastUpdate
-        from fmlirl.irl.sac_reference import ReferenceUpdate
-
         self.actor_flat = FlatParameters(list(self.actor.parameters()))
         self.critic_flat = FlatParameters(list(self.critic.parameters()))
         self.target_flat = FlatParameters(list(self.critic_target.parameters()))
@@ -176,6 +184,15 @@ class SAC:
                 a, _ = self.actor(x, torch.randn(x.shape[0], self.act_dim, generator=self.generator))
         out: np.ndarray = a.numpy()
         return out[0] if single else out
+
+    def sample_actions(self, obs: Tensor, noise: Tensor) -> Tensor:
+        """Actions tanh(mean + std * noise) of the stochastic policy, (K, act), for obs (K, obs)
+        and the caller's noise (K, act), no gradient: what training and the agent's trajectories
+        act with, computed as a batch of one (:func:`fmlirl.irl.sac_nets.stacked_actions`) so
+        that a client acting alone and in a batch of clients gets the same bits."""
+        with torch.no_grad():
+            actor = [t.unsqueeze(0) for t in actor_tensors(self.actor)]
+            return stacked_actions(actor, obs.unsqueeze(0), noise.unsqueeze(0))[0]
 
     def to_env(self, action: np.ndarray) -> np.ndarray:
         """Map a normalised action in [-1, 1] to the env's bounds (affine)."""

@@ -30,7 +30,15 @@ from torch import Tensor
 from fmlirl.irl.flat import FlatParameters, adam_steps
 from fmlirl.irl.sac import SAC
 from fmlirl.irl.sac_fast import CriticActs, relu_backward_, twin_q_into
-from fmlirl.irl.sac_nets import LOG_STD_MAX, LOG_STD_MIN, LOGP_CONST, Batch, UpdateResult
+from fmlirl.irl.sac_nets import (
+    LOG_STD_MAX,
+    LOG_STD_MIN,
+    LOGP_CONST,
+    Batch,
+    UpdateResult,
+    actor_tensors,
+    stacked_actions,
+)
 
 
 class _Stack:
@@ -50,8 +58,7 @@ class _Stack:
 
 
 def _actor_tensors(sac: SAC) -> list[Tensor]:
-    """The actor's weights and biases in its parameters' order (body layers, then the head)."""
-    return [p for layer in (*sac.actor.layers, sac.actor.head) for p in (layer.weight, layer.bias)]
+    return actor_tensors(sac.actor)
 
 
 def _critic_tensors(sac: SAC) -> list[Tensor]:
@@ -243,9 +250,8 @@ class BatchedSAC:
 
     def act(self, agents: Sequence[SAC], obs: Tensor, noise: Tensor) -> Tensor:
         """tanh(mean + std * noise) of every agent's actor, (n, K, act), for obs (n, K, obs) and
-        noise (n, K, act): ``Actor.forward``'s action by batched matmuls. A batched matmul gives
-        each client the same bits whatever n (not those of ``F.linear``, which rounds small
-        matmuls differently), so one client acting alone calls this too (with n = 1)."""
+        noise (n, K, act) (:func:`fmlirl.irl.sac_nets.stacked_actions`: each agent gets the bits
+        of its own `SAC.sample_actions`)."""
         with torch.no_grad():
             if len(agents) == 1:
                 actor = [t.unsqueeze(0) for t in _actor_tensors(agents[0])]
@@ -254,13 +260,7 @@ class BatchedSAC:
                 if stack is None:
                     stack = self._actors[len(agents)] = _Stack(agents, _actor_tensors)
                 actor = stack.refresh(agents)
-            h = obs
-            for k in range(len(actor) // 2 - 1):
-                h = torch.baddbmm(actor[2 * k + 1].unsqueeze(1), h, actor[2 * k].transpose(1, 2)).relu_()
-            out = torch.baddbmm(actor[-1].unsqueeze(1), h, actor[-2].transpose(1, 2))
-            mean, log_std = out.chunk(2, dim=-1)
-            log_std = log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
-            return torch.tanh(torch.addcmul(mean, log_std.exp(), noise))
+            return stacked_actions(actor, obs, noise)
 
     def update(self, agents: Sequence[SAC], batch: Batch, noise: Tensor) -> None:
         """One SAC update of each agent i on its batch (row i of every (n, B, ...) tensor of

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 import torch
@@ -113,6 +114,26 @@ class Actor(nn.Module):
         per_dim = 2.0 * torch.logaddexp(u, -u) - 0.5 * noise.square() - log_std
         logp = per_dim.sum(-1) - noise.shape[-1] * LOGP_CONST
         return torch.tanh(u), logp
+
+
+def actor_tensors(actor: Actor) -> list[Tensor]:
+    """The actor's weights and biases in its parameters' order (body layers, then the head)."""
+    return [p for layer in (*actor.layers, actor.head) for p in (layer.weight, layer.bias)]
+
+
+def stacked_actions(actor: Sequence[Tensor], obs: Tensor, noise: Tensor) -> Tensor:
+    """tanh(mean + std * noise) of n actors at once, (n, K, act), for obs (n, K, obs) and noise
+    (n, K, act); ``actor`` holds the n actors' `actor_tensors` stacked along a leading axis.
+    ``Actor.forward``'s action by batched matmuls: a batched matmul gives each actor the same
+    bits whatever n (not those of ``F.linear``, which rounds small matmuls differently), so one
+    agent acting alone computes this too, with n = 1 (:meth:`fmlirl.irl.sac.SAC.sample_actions`)."""
+    h = obs
+    for k in range(len(actor) // 2 - 1):
+        h = torch.baddbmm(actor[2 * k + 1].unsqueeze(1), h, actor[2 * k].transpose(1, 2)).relu_()
+    out = torch.baddbmm(actor[-1].unsqueeze(1), h, actor[-2].transpose(1, 2))
+    mean, log_std = out.chunk(2, dim=-1)
+    log_std = log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+    return torch.tanh(torch.addcmul(mean, log_std.exp(), noise))
 
 
 class TwinQ(nn.Module):

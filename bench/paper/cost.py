@@ -9,7 +9,7 @@ from pathlib import Path
 
 from fmlirl.bench.paper.cells import data_status, read_cell
 from fmlirl.bench.paper.tiers import METHODS, Cell, Tier, exp_cells, is_finite, method_config
-from fmlirl.irl.continuous import LOCKSTEP_MAX_WIDTH
+from fmlirl.irl.lockstep import LOCKSTEP_MAX_WIDTH
 
 # Per-operation costs in ms, measured 2026-12-13 on this machine at 1 torch thread while another
 # job used the second core (a throwaway probe timing SAC.update at batch 100, one env step

@@ -1,5 +1,6 @@
-"""A batch of clients in one process (irl/sac_batched.py, the lockstep functions of
-irl/continuous.py) is exactly N learners run one by one: the same bits, over several rounds."""
+"""A batch of clients in one process (irl/sac_batched.py, irl/lockstep.py) is N learners run one
+by one (each learner's own `local_step`, irl/continuous.py): the same bits in a batch of one, the
+same maths in a batch of N, over several rounds."""
 
 from __future__ import annotations
 
@@ -12,8 +13,11 @@ import torch
 from fmlirl.common.aggregation import aggregate
 from fmlirl.common.shards import Shard
 from fmlirl.irl.config import ContinuousConfig, LearnerConfig
-from fmlirl.irl.continuous import ContinuousLearner, lockstep_local_steps
-from fmlirl.irl.learner import federated_learner, run_clients_local_steps, run_local_steps
+from fmlirl.irl.continuous import ContinuousLearner
+from fmlirl.irl.factory import federated_learner
+from fmlirl.irl.federation import run_clients_local_steps
+from fmlirl.irl.learner import run_local_steps
+from fmlirl.irl.lockstep import lockstep_local_steps, train_policies
 from fmlirl.irl.sac import SAC, ReplayBuffer, SACConfig
 from fmlirl.irl.sac_batched import BatchedSAC
 
@@ -119,3 +123,35 @@ def test_lockstep_metrics_are_each_learners_own() -> None:
     together = [federated_learner("Pendulum-v1", [s], config, 3, i) for i, s in enumerate(shards)]
     alone = [federated_learner("Pendulum-v1", [s], config, 3, i) for i, s in enumerate(shards)]
     assert lockstep_local_steps(together, 2) == [run_local_steps(lr, 2) for lr in alone]  # type: ignore[arg-type]
+
+
+def _state(lr: ContinuousLearner) -> list[torch.Tensor]:
+    """Everything a local step changes: the groups, the target critic, the optimisers' moments."""
+    groups = [v for g in lr.get_groups().values() for v in g.values()]
+    return [*groups, lr.sac.target_flat.data, lr.sac.actor_opt.exp_avg_sq, lr.sac.critic_opt.exp_avg,
+            *(s for st in lr.reward_opt.state_dict()["state"].values() for s in st.values())]
+
+
+@pytest.mark.parametrize(("env_id", "dims", "method"), [
+    ("Pendulum-v1", (3, 1), "mlirl"), ("Hopper-v5", (11, 3), "mlirl"), ("Hopper-v5", (11, 3), "gail")])
+def test_one_learners_local_step_is_a_lockstep_batch_of_one_bit_for_bit(
+        env_id: str, dims: tuple[int, int], method: str) -> None:
+    """The daemon runs `ContinuousLearner.local_step` (written for one client, top to bottom);
+    `fml simulate` runs irl/lockstep.py. For one learner the two are the same bits, exactly: warm-up
+    actions, policy actions, relabelled rewards, updates and agent trajectories alike."""
+    config = LearnerConfig(
+        irl=ContinuousConfig(env_steps=70, agent_trajectories=3, eval_episodes=1, method=method),
+        sac=SACConfig(hidden=(32, 32), batch_size=32, start_steps=60))
+    shard = _shard(env_id, *dims, 0, [45, 30])
+    alone = federated_learner(env_id, [shard], config, 5, 1)
+    batch = federated_learner(env_id, [shard], config, 5, 1)
+    assert isinstance(alone, ContinuousLearner) and isinstance(batch, ContinuousLearner)
+    metrics = [run_local_steps(alone, 1) for _ in range(3)]
+    assert metrics == [lockstep_local_steps([batch], 1)[0] for _ in range(3)]
+    assert (alone.env_steps, alone.sample_resets) == (batch.env_steps, batch.sample_resets)
+    for x, y in zip(_state(alone), _state(batch), strict=True):
+        assert torch.equal(x, y)
+    alone.train_policy(10)  # the lower level alone, too
+    train_policies([batch], 10)
+    for x, y in zip(_state(alone), _state(batch), strict=True):
+        assert torch.equal(x, y)
