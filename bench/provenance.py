@@ -17,8 +17,8 @@ def _checkout() -> Path | None:
 
 def git_state(where: Path | None = None) -> dict[str, Any]:
     """The commit (git rev-parse HEAD) and whether tracked files had changes, apart from those
-    under ``docs/results/`` (benchmark outputs: a concurrent run's report rewrite is no change to
-    the code that made a cell).
+    under ``docs/results/`` and ``results/`` (benchmark outputs: a concurrent run's report
+    rewrite is no change to the code that made a cell).
 
     Asked of ``where``, by default of the checkout the code was imported from, so a benchmark
     started from another directory (or a worktree's code on ``PYTHONPATH``) names the code that
@@ -32,7 +32,8 @@ def git_state(where: Path | None = None) -> dict[str, Any]:
     try:
         return {"sha": git("rev-parse", "HEAD").strip(),
                 "dirty": bool(git("status", "--porcelain", "--untracked-files=no", "--",
-                                      ":(top)", ":(top,exclude)docs/results").strip())}
+                                      ":(top)", ":(top,exclude)docs/results",
+                                      ":(top,exclude)results").strip())}
     except (OSError, subprocess.CalledProcessError):
         return {"sha": "unknown", "dirty": None}
 

@@ -24,6 +24,11 @@ from fmlirl.bench.paper.report import write_reports
 from fmlirl.bench.paper.tiers import EXPERIMENTS, METHODS, TIERS, Cell, exp_cells, resolve_tier
 from fmlirl.common.config import ConfigError
 
+RESULTS = "results"
+"""The results store (repository only, not in the wheel): every cell file and its run's work folder."""
+REPORTS = "docs/results"
+"""The reports (Markdown, PNG, claims.json) computed from the cells alone."""
+
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="fml bench paper", description=__doc__,
@@ -32,8 +37,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--exp", nargs="+", default=["all"], choices=[*EXPERIMENTS, "all"])
     p.add_argument("--tasks", nargs="+", help="only these env ids")
     p.add_argument("--seeds", type=int, nargs="+", help="override the tier's seeds")
-    p.add_argument("--cells-dir", help="default docs/results/<tier>/cells (committed with the "
-                   "reports, so that a tier run over several sessions resumes from them)")
+    p.add_argument("--cells-dir", help="default results/<tier>/cells (the results store, committed "
+                   "beside the reports, so that a tier run over several sessions resumes from them)")
     p.add_argument("--out", help="reports; default docs/results/<tier>")
     p.add_argument("--dry-run", action="store_true", help="list the cells and estimates only")
     p.add_argument("--report-only", action="store_true",
@@ -51,7 +56,8 @@ def main(argv: list[str] | None = None) -> int:
                    metavar="METHOD", help="Table I methods the tier does not list, e.g. firl_rkl "
                    "firl_js (needs --variant)")
     p.add_argument("--variant", help="name of a --set / --extra-methods experiment: its cells "
-                   "and reports go to docs/results/<tier>/variants/<name>/, apart from the tier's")
+                   "go to results/<tier>/variants/<name>/cells/ and its reports to "
+                   "docs/results/<tier>/variants/<name>/, apart from the tier's")
     p.add_argument("--executor", choices=["local", "ray"], default="local",
                    help="local: the cells one after another in this process; ray: as Ray tasks, "
                    "one core each (the ray extra)")
@@ -65,15 +71,15 @@ def main(argv: list[str] | None = None) -> int:
     if bool(args.overrides or args.extra_methods) != bool(args.variant):
         raise ConfigError("--set / --extra-methods and --variant go together (a variant's cells "
                           "must not mix with the tier's)")
-    base = f"docs/results/{tier.name}"
+    base = tier.name  # cells under results/<base>/cells, reports under docs/results/<base>
     if args.variant:
         if not re.fullmatch(r"[a-z0-9][a-z0-9_.-]{0,63}", args.variant):
             raise ConfigError(f"--variant {args.variant!r}: use lower-case letters, digits, . _ -")
         tier = resolve_tier(args.tier, args.overrides, args.extra_methods)
         base = f"{base}/variants/{args.variant}"
     exps = list(EXPERIMENTS) if "all" in args.exp else list(args.exp)
-    cells_dir = Path(args.cells_dir or f"{base}/cells")
-    out = Path(args.out or base)
+    cells_dir = Path(args.cells_dir or f"{RESULTS}/{base}/cells")
+    out = Path(args.out or f"{REPORTS}/{base}")
     for t in args.tasks or []:
         tier.task(t)
     if args.dry_run:

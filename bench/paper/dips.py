@@ -58,7 +58,8 @@ def table(results: Path, tier: str, task: str, pattern: str, learned: float, bel
 
 def main(argv: Sequence[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--results", type=Path, default=Path("docs/results"))
+    p.add_argument("--results", type=Path, default=Path("results"),
+                   help="the results store (default: results/, at the repository root)")
     p.add_argument("--tier", default="cpu")
     p.add_argument("--task", default="Pendulum-v1")
     p.add_argument("--pattern", default="n3_L200_M16_T5_fmlirl_s*",

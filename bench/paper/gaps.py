@@ -62,7 +62,8 @@ def table(results: Path, tier: str, task: str, pattern: str) -> list[str]:
 
 def main(argv: Sequence[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--results", type=Path, default=Path("docs/results"))
+    p.add_argument("--results", type=Path, default=Path("results"),
+                   help="the results store (default: results/, at the repository root)")
     p.add_argument("--tier", default="mujoco")
     p.add_argument("--task", default="Hopper-v5")
     p.add_argument("--pattern", default="n5_L1000_M8_T5_fmlirl_s*",

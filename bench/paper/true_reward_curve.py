@@ -8,12 +8,12 @@ under it? Same SAC config, budget per client (M x T x env steps) and evaluation 
 episodes) as the tier's cells of that task.
 
     .venv/bin/python -m fmlirl.bench.paper.true_reward_curve --task Pendulum-v1 --seeds 0 1 2 \
-        --out docs/results/cpu/diagnostics/sac-true-reward-Pendulum-v1.json
+        --out results/cpu/diagnostics/sac-true-reward-Pendulum-v1.json
     .venv/bin/python -m fmlirl.bench.paper.true_reward_curve --tier mujoco --task Walker2d-v5 \
-        --seeds 0 --out docs/results/mujoco/diagnostics/sac-true-reward-Walker2d-v5.json
+        --seeds 0 --out results/mujoco/diagnostics/sac-true-reward-Walker2d-v5.json
     .venv/bin/python -m fmlirl.bench.paper.true_reward_curve --tier mujoco --task Walker2d-v5 \
         --seeds 0 --set 'sac.hidden=[128,128]' \
-        --out docs/results/mujoco/diagnostics/sac-true-reward-Walker2d-v5-128x128.json
+        --out results/mujoco/diagnostics/sac-true-reward-Walker2d-v5-128x128.json
 """
 
 from __future__ import annotations

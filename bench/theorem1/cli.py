@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="full: docs/theorem1.md; quick: a 3x3 gridworld in seconds (the tests')")
     p.add_argument("--jobs", type=int, default=2, help="processes running disjoint cells")
     p.add_argument("--draws", type=int, help="data draws per setting (default: the plan's)")
-    p.add_argument("--cells-dir", help="default runs/theorem1/<plan>")
+    p.add_argument("--cells-dir", help="default results/theorem1/<plan> (the results store)")
     p.add_argument("--docs", default="docs", help="where theorem1.md and its PNGs go")
     p.add_argument("--report-only", action="store_true",
                    help="run nothing: the report from the cells already stored")
@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
         plan = replace(plan, draws=args.draws, frozen_draws=min(plan.frozen_draws, args.draws))
     if args.jobs < 1:
         raise ConfigError("--jobs must be at least 1")
-    cells_dir = Path(args.cells_dir or f"runs/theorem1/{plan.name}")
+    cells_dir = Path(args.cells_dir or f"results/theorem1/{plan.name}")
     cells = all_cells(plan)
     t0 = time.perf_counter()
     records: dict[Cell, dict[str, Any]] = {}

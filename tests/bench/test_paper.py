@@ -324,7 +324,7 @@ def test_a_variant_overrides_every_tasks_learner_and_keeps_its_cells_apart(
     assert main(["--tier", "cpu", "--exp", "fig4", "--tasks", "Pendulum-v1", "--methods", "fmlirl",
                  "--set", "irl.reward_lr=1e-4", "--variant", "lr1e-4", "--dry-run"]) == 0
     out = capsys.readouterr().out
-    assert "cells dir docs/results/cpu/variants/lr1e-4/cells" in out
+    assert "cells dir results/cpu/variants/lr1e-4/cells" in out
     assert "fig4: 3 cells" in out and "q_only" not in out
 
 

@@ -1,6 +1,6 @@
 """The committed cpu-tier reports are computed from the committed cells alone: written again from
-``docs/results/cpu/cells`` they are the same bytes (tables, claims, figures), and so is
-``docs/results/README.md`` from the tiers' claims and findings."""
+the results store's ``results/cpu/cells`` they are the same bytes as ``docs/results/cpu/`` (tables,
+claims, figures), and so is ``docs/results/README.md`` from the tiers' claims and findings."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ def regenerated(repo: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """``fml bench paper --tier cpu --report-only``'s reports, written into a fresh directory."""
     tier = TIERS["cpu"]
     results = tmp_path_factory.mktemp("results")
-    written = write_reports(tier, list(EXPERIMENTS), repo / "docs" / "results" / "cpu" / "cells",
+    written = write_reports(tier, list(EXPERIMENTS), repo / "results" / "cpu" / "cells",
                             results / "cpu", None, sorted(tier.seeds), readme=False)
     assert {p.name for p in written} == set(REPORTS)
     return results

@@ -361,7 +361,7 @@ def test_dockerignore_keeps_secrets_runs_and_benchmark_data_out_of_the_context(d
     for private in (".git", ".venv", ".env", "runs/x/state.json", "build/lib", "deploy/secrets/ca.key",
                     "secrets/server/server.key", "x/client.pem", "site0/token", "server/clients.toml",
                     "data/paper/Hopper-v5/level1_1.00.npz", "data/Pendulum-v1/checkpoints/a.safetensors",
-                    "docs/results/cpu/cells/x.json", "tests/conftest.py"):
+                    "docs/results/cpu/cells/x.json", "results/cpu/cells/x.json", "tests/conftest.py"):
         assert excluded(private), f"{private} reaches the build context"
     for needed in ("pyproject.toml", "README.md", "src/fmlirl/__init__.py", "server/coordinator.py",
                    "data/fmlirl/Gridworld-v0/0_expert.npz", "deploy/healthcheck.py"):
