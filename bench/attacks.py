@@ -23,7 +23,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from fmlirl.common.aggregation import Group, Groups
-from fmlirl.irl.learner import client_seed
+from fmlirl.irl.factory import client_seed
 
 AttackKind = Literal["none", "scale", "sign_flip", "random"]
 

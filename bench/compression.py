@@ -29,15 +29,20 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import matplotlib
 import numpy as np
+import torch
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
 
 from fmlirl.bench.provenance import code_state, short_commit
 from fmlirl.common.compression import Codec, encode_groups_for_wire
 from fmlirl.common.shards import bundled_shards, load_shard
 from fmlirl.common.wire import serialize_groups
 from fmlirl.irl.config import RunSettings
+from fmlirl.irl.factory import space_spec
 from fmlirl.irl.federation import build_learners, simulate
-from fmlirl.irl.learner import space_spec
 from fmlirl.irl.mdp import GRIDWORLD_ID
 
 TASKS: dict[str, dict[str, Any]] = {
@@ -182,11 +187,6 @@ def report(docs: Path, command: str) -> list[str]:
 def _plot(points: Points, path: Path) -> None:
     if not points:
         return
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     fig, ax = plt.subplots(figsize=(6.8, 4.2))
     markers = {"none": "o", "float16": "s", "int8": "^"}
     for i, (task, pts) in enumerate(points.items()):
@@ -217,8 +217,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--docs", default="docs", help="where the cells, table and plot go")
     p.add_argument("--report-only", action="store_true", help="rewrite the table and plot only")
     args = p.parse_args(argv)
-    import torch
-
     torch.set_num_threads(1)  # small nets: one thread is fastest, and it avoids oversubscription
     code_state()  # the code this process imported: asked now, before edits made while it runs
     docs = Path(args.docs)

@@ -13,14 +13,19 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import matplotlib
 import numpy as np
+import torch
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
 
 from fmlirl.bench.plots import convergence_plot
 from fmlirl.bench.provenance import short_commit
 from fmlirl.common.shards import bundled_shards, load_shard
-from fmlirl.irl.config import LearnerConfig, RunSettings
+from fmlirl.irl.config import FiniteConfig, LearnerConfig, RunSettings
+from fmlirl.irl.factory import space_spec
 from fmlirl.irl.federation import simulate
-from fmlirl.irl.learner import space_spec
 
 MODES = ("centralized", "dual", "q_only", "reward_only", "none")
 SIGMA_NOTE = {
@@ -80,11 +85,6 @@ def table(env_id: str, results: dict[str, list[dict[str, Any]]]) -> list[str]:
 
 
 def curves(results: dict[str, list[dict[str, Any]]], path: Path, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
     for mode, runs in results.items():
         xs = [h["round"] for h in runs[0]["history"] if "true_return_mean" in h]
@@ -114,8 +114,6 @@ def main(argv: list[str] | None = None, which: str = "finite") -> int:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2] if which == "finite" else [0])
     p.add_argument("--rounds", type=int, default=None)
     args = p.parse_args(argv)
-    import torch
-
     torch.set_num_threads(1)  # small nets: one thread is fastest, and it avoids oversubscription
     docs = Path(args.docs)
     docs.mkdir(parents=True, exist_ok=True)
@@ -123,8 +121,6 @@ def main(argv: list[str] | None = None, which: str = "finite") -> int:
     command = f"fml bench {which} " + " ".join(argv or [])
     lines: list[str] = []
     if which == "finite":
-        from fmlirl.irl.config import FiniteConfig
-
         for env_id, rounds in (("fmlirl/Gridworld-v0", 40), ("FrozenLake8x8-v1", 25)):
             name = env_id.replace("/", "_")
             for gradient in ("exact", "sampled"):
@@ -164,3 +160,13 @@ def main(argv: list[str] | None = None, which: str = "finite") -> int:
     print("\n".join(lines))
     print(f"wrote {doc}")
     return 0
+
+
+def finite(argv: list[str] | None = None) -> int:
+    """``fml bench finite``: the finite MDPs (Gridworld, FrozenLake 8x8), exact and sampled."""
+    return main(argv, which="finite")
+
+
+def pendulum(argv: list[str] | None = None) -> int:
+    """``fml bench pendulum``: 3 Pendulum-v1 clients on the bundled shards."""
+    return main(argv, which="pendulum")

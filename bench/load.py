@@ -43,6 +43,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import hashlib
 import json
 import os
 import random
@@ -56,7 +57,25 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, cast
 
+import grpc
 import numpy as np
+import torch
+
+from fmlirl.bench.provenance import git_state
+from fmlirl.client.security import resolve_client_security
+from fmlirl.common.aggregation import GroupAggregator
+from fmlirl.common.credentials import init_deployment
+from fmlirl.common.grpc_options import channel_options, client_channel_options
+from fmlirl.common.logs import configure_logging
+from fmlirl.common.wire import DTYPES, PROTOCOL_VERSION, WireLimits, chunk_payload, serialize_groups
+from fmlirl.irl.factory import space_spec
+from fmlirl.irl.mdp import GRIDWORLD_ID
+from fmlirl.proto.v1 import federation_pb2 as pb
+from fmlirl.proto.v1 import federation_pb2_grpc as pb_grpc
+from fmlirl.server.auth import resolve_security
+from fmlirl.server.coordinator import Coordinator, expected_groups, update_bytes_bound
+from fmlirl.server.rounds import OpenRound
+from fmlirl.server.settings import ServerSettings
 
 SERVICE = "fmlirl.v1.Federation"
 PER_IDENTITY = 16
@@ -76,11 +95,6 @@ RAMP_S = 10.0
 def _dial(creds_dir: Path, cid: str, target: str) -> tuple[Any, tuple[tuple[str, str], ...]]:
     """A mutual-TLS asyncio channel with client ``cid``'s credentials, as fml-client dials, and
     its bearer-token metadata."""
-    import grpc
-
-    from fmlirl.client.security import resolve_client_security
-    from fmlirl.common.grpc_options import client_channel_options
-
     sec = resolve_client_security(False, str(creds_dir / cid))
     return (grpc.aio.secure_channel(target, sec.channel_credentials(), client_channel_options()),
             sec.metadata())
@@ -100,8 +114,6 @@ class AtOnceRetry:
         """When a call last answered (a client heartbeats after an interval without one)."""
 
     def __getattr__(self, name: str) -> Any:
-        import grpc
-
         method = getattr(self._stub, name)
 
         async def call(*args: Any, **kwargs: Any) -> Any:
@@ -127,12 +139,6 @@ async def _honest(cid: str, index: int, creds_dir: Path, target: str, chunks: li
     heartbeats when no call has answered for the interval the server asks for (as fml-client's
     Pacemaker does), and with ``measure`` times a heartbeat and a WaitRound probe every
     MEASURE_S instead."""
-    import grpc
-
-    from fmlirl.common.wire import PROTOCOL_VERSION
-    from fmlirl.proto.v1 import federation_pb2 as pb
-    from fmlirl.proto.v1 import federation_pb2_grpc as pb_grpc
-
     channel, md = _dial(creds_dir, cid, target)
     async with channel as ch:
         stub = AtOnceRetry(pb_grpc.FederationStub(ch), out)
@@ -232,8 +238,6 @@ async def _honest(cid: str, index: int, creds_dir: Path, target: str, chunks: li
 async def _honest_proc(ids: list[str], indices: list[int], n: int, creds_dir: Path, target: str,
                        update_path: Path, chunk_size: int, measure: bool,
                        space: list[Any]) -> dict[str, Any]:
-    from fmlirl.common.wire import chunk_payload
-
     chunks = chunk_payload(update_path.read_bytes(), chunk_size)  # the same update for all
     lat: dict[str, list[float]] = {"heartbeat": [], "wait_round": []}
     # A site has one transfer in flight; a process that plays hundreds of sites lets SENDING of
@@ -257,8 +261,6 @@ async def _hostile_proc(stall_ids: list[str], junk_ids: list[str], n_stalled: in
                         creds_dir: Path, target: str, stop_file: Path) -> dict[str, Any]:
     """Keep ``n_stalled`` streams open that never send (one that the server ends is opened
     again at once), and run ``n_garbage`` peers that send junk once a second."""
-    import grpc
-
     ended: dict[str, int] = {}
     answers: dict[str, int] = {}
     channels = [_dial(creds_dir, cid, target)
@@ -312,12 +314,6 @@ async def _hostile_proc(stall_ids: list[str], junk_ids: list[str], n_stalled: in
 async def _raw_server(creds_dir: Path, port_file: Path, update_path: Path) -> None:
     """A gRPC server that only receives messages (Take) or answers each with the model (Swap):
     the ceilings; and Echo, a stream-stream call with one message each way (``--call-cost``)."""
-    import grpc
-
-    from fmlirl.common.grpc_options import channel_options
-    from fmlirl.server.auth import resolve_security
-    from fmlirl.server.settings import ServerSettings
-
     d = creds_dir / "server"
 
     model = update_path.read_bytes()
@@ -542,13 +538,6 @@ class CpuTrace:
 
 def _update_bytes(env: str, tmp: Path) -> tuple[Path, list[Any], int]:
     """One real-sized update of the server's groups (random values), serialized."""
-    import torch
-
-    from fmlirl.common.wire import DTYPES, serialize_groups
-    from fmlirl.irl.learner import space_spec
-    from fmlirl.server.coordinator import expected_groups
-    from fmlirl.server.settings import ServerSettings
-
     s = ServerSettings.model_validate({"env": env, "preset": "paper"})
     spec = expected_groups(env, s.learner())
     g = torch.Generator().manual_seed(0)
@@ -736,14 +725,6 @@ def fold_cost(env: str, tmp: Path, repeat: int = 200) -> dict[str, float]:
     """Milliseconds the server spends per real-sized update in each stage of taking it (one
     thread, nothing else running): the digest, decoding and checks, and adding it to the round's
     running means."""
-    import hashlib
-
-    from fmlirl.common.aggregation import GroupAggregator
-    from fmlirl.common.wire import WireLimits
-    from fmlirl.server.coordinator import expected_groups, update_bytes_bound
-    from fmlirl.server.rounds import OpenRound
-    from fmlirl.server.settings import ServerSettings
-
     path, _, _ = _update_bytes(env, tmp)
     payload = path.read_bytes()
     s = ServerSettings.model_validate({"env": env, "preset": "paper"})
@@ -780,12 +761,6 @@ def call_cost(tmp: Path, clients: int = 20, calls: int = 500) -> dict[str, float
     stream-stream call (one message each way, as every fml-server method is served), then a real
     fml-server's Heartbeat and WaitRound answered at once (no round opens). What fml-server adds
     to gRPC per call, and what gRPC itself costs, apart from any model's bytes."""
-    from fmlirl.common.credentials import init_deployment
-    from fmlirl.common.wire import PROTOCOL_VERSION
-    from fmlirl.irl.learner import space_spec
-    from fmlirl.proto.v1 import federation_pb2 as pb
-    from fmlirl.proto.v1 import federation_pb2_grpc as pb_grpc
-
     ids = [f"call{k:03d}" for k in range(clients)]
     creds = tmp / "creds"
     init_deployment(creds, ids, ["localhost", "127.0.0.1"])
@@ -874,12 +849,6 @@ def join_cost(tmp: Path, n: int) -> dict[str, float]:
     """Seconds for ``n`` clients to join one coordinator in process (no gRPC), then for each to
     leave and join again, and the sessions it holds after: a join must not cost more with more
     clients (it runs under the lock every call takes)."""
-    from fmlirl.common.wire import PROTOCOL_VERSION
-    from fmlirl.irl.learner import space_spec
-    from fmlirl.irl.mdp import GRIDWORLD_ID
-    from fmlirl.server.coordinator import Coordinator
-    from fmlirl.server.settings import ServerSettings
-
     sp = space_spec(GRIDWORLD_ID)
     space = (sp.kind, sp.obs_dim, sp.act_dim)
     c = Coordinator(ServerSettings.model_validate({"run_dir": str(tmp / "run"), "rounds": 1,
@@ -988,8 +957,6 @@ def main(argv: Sequence[str] | None = None) -> int:
                    "coordinator in process, then N leaves and joins again, and exit")
     args = p.parse_args(argv)
     if args.join_cost:
-        from fmlirl.common.logs import configure_logging
-
         configure_logging("warning")  # not a line per join
         with tempfile.TemporaryDirectory(prefix="fml-joins-") as t:
             got = join_cost(Path(t), args.join_cost)
@@ -1002,8 +969,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(" ".join(f"{k}={v:.0f}" for k, v in cost.items()))
         return 0
     if args.fold_cost:
-        import torch
-
         torch.set_num_threads(1)
         with tempfile.TemporaryDirectory(prefix="fml-fold-") as t:
             cost = fold_cost(args.env, Path(t))
@@ -1012,9 +977,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.stalled > args.stall_identities * PER_IDENTITY:
         p.error(f"--stalled {args.stalled} needs at least {-(-args.stalled // PER_IDENTITY)} "
                 "--stall-identities")
-    from fmlirl.bench.provenance import git_state
-    from fmlirl.common.credentials import init_deployment
-
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="fml-load-") as t:

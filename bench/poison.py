@@ -16,14 +16,16 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from fmlirl.bench.attacks import AttackConfig, Poisoner
 from fmlirl.bench.provenance import short_commit
 from fmlirl.common.aggregation import AggregateMode, RobustConfig
 from fmlirl.common.shards import Shard, load_shard
 from fmlirl.irl.config import LearnerConfig, RunSettings
 from fmlirl.irl.experts import finite_expert_shards
+from fmlirl.irl.factory import space_spec
 from fmlirl.irl.federation import simulate
-from fmlirl.irl.learner import space_spec
 from fmlirl.irl.mdp import GRIDWORLD_ID
 
 # Five expertise levels (best first) per env: the bundled three plus two in between.
@@ -209,8 +211,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-sweep", action="store_true", help="skip the attack-strength table")
     p.add_argument("--docs", default="docs", help="where robust-aggregation.md goes")
     args = p.parse_args(argv)
-    import torch
-
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     lines: list[str] = ["## Results", ""]

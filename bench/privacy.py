@@ -33,17 +33,41 @@ import argparse
 import contextlib
 import json
 import math
+import tempfile
 import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import grpc
+import gymnasium as gym
+import matplotlib
 import numpy as np
+import torch
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
 
 from fmlirl.bench.compression import write_section
 from fmlirl.bench.provenance import code_state, short_commit
+from fmlirl.client.session import SecureStep, Session
+from fmlirl.common.aggregation import aggregate
+from fmlirl.common.grpc_options import client_channel_options
+from fmlirl.common.shards import Shard, bundled_shards, load_shard, save_shard
+from fmlirl.common.tensors import load_tensors
+from fmlirl.irl.config import RunSettings
+from fmlirl.irl.experts import finite_expert_shards, rollouts
+from fmlirl.irl.factory import space_spec
+from fmlirl.irl.federation import simulate
 from fmlirl.irl.mdp import GRIDWORLD_ID
+from fmlirl.irl.sac import SAC, SACConfig
+from fmlirl.proto.v1 import federation_pb2_grpc as pb_grpc
+from fmlirl.server import secround
+from fmlirl.server.coordinator import Coordinator, expected_groups
+from fmlirl.server.rounds import OpenRound
+from fmlirl.server.service import start_server
+from fmlirl.server.settings import ServerSettings
 
 BEGIN = "<!-- begin: fml bench privacy -->"
 END = "<!-- end: fml bench privacy -->"
@@ -83,9 +107,6 @@ def utility_shards(task: str, cache: Path) -> list[Path]:
     ``cache``: the
     bundled levels' experts (the finite soft-optimal policies; Pendulum's SAC checkpoints) with
     :data:`TRAJECTORIES` trajectories each, from fixed seeds."""
-    from fmlirl.common.shards import Shard, save_shard
-    from fmlirl.irl.experts import finite_expert_shards
-
     task = SHARDS_OF.get(task, task)
     env = TASKS[task]["env"]
     out = cache / task
@@ -96,13 +117,6 @@ def utility_shards(task: str, cache: Path) -> list[Path]:
     n = TRAJECTORIES[task]
     if task != "pendulum":
         return finite_expert_shards(env, out, trajectories=n, seed=7)
-    import gymnasium as gym
-
-    from fmlirl.common.shards import bundled_shards
-    from fmlirl.common.tensors import load_tensors
-    from fmlirl.irl.experts import rollouts
-    from fmlirl.irl.sac import SAC, SACConfig
-
     bundled = bundled_shards(env)[0].parent  # the checkpoints stay in the repository
     levels = json.loads((bundled / "experts.json").read_text())[:3]
     gym_env = gym.make(env)
@@ -125,8 +139,6 @@ def utility_shards(task: str, cache: Path) -> list[Path]:
 
 
 def utility_settings(task: str, eps: float, seed: int) -> Any:
-    from fmlirl.irl.config import RunSettings
-
     spec = dict(TASKS[task])
     privacy = {} if math.isinf(eps) else {"privacy": {"dp_epsilon": eps, "dp_delta": DELTA}}
     if math.isinf(eps):
@@ -139,10 +151,6 @@ def utility_cell(docs: Path, task: str, eps: float, seed: int) -> Path:
 
 
 def run_utility_cell(task: str, eps: float, seed: int, path: Path, cache: Path) -> dict[str, Any]:
-    from fmlirl.common.shards import load_shard
-    from fmlirl.irl.federation import simulate
-    from fmlirl.irl.learner import space_spec
-
     settings = utility_settings(task, eps, seed)
     spec = space_spec(settings.env)
     shards = [load_shard(p, spec) for p in utility_shards(task, cache)]
@@ -203,11 +211,6 @@ def utility_table(docs: Path) -> tuple[list[str], dict[str, list[tuple[float, fl
 def plot_utility(points: dict[str, list[tuple[float, float, float]]], path: Path) -> None:
     if not points:
         return
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     ticks = list(range(len(EPSILONS)))
     for i, (task, pts) in enumerate(points.items()):
@@ -241,8 +244,6 @@ class _Bytes:
 
 
 def _counting(counter: _Bytes) -> Any:
-    import grpc
-
     class Interceptor(grpc.UnaryUnaryClientInterceptor):
         def intercept_unary_unary(self, continuation: Any, details: Any, request: Any) -> Any:
             counter.add(request.ByteSize())
@@ -274,11 +275,6 @@ class _CPU:
 
 def pendulum_update(seed: int) -> Any:
     """A Pendulum ``cpu``-preset learner's reward, critic and actor, as random tensors."""
-    import torch
-
-    from fmlirl.irl.config import RunSettings
-    from fmlirl.server.coordinator import expected_groups
-
     s = RunSettings.model_validate({"env": "Pendulum-v1"})
     spec = expected_groups(s.env, s.learner())
     g = torch.Generator().manual_seed(seed)
@@ -290,21 +286,6 @@ def cost_round(n: int, secure: bool, run_dir: Path, drops: dict[int, str] | None
                neighbours: int = 0) -> dict[str, Any]:
     """One round of ``n`` lightweight clients against a live server in this process: what it
     cost, and the aggregate against the plain mean of the updates that arrived."""
-    import grpc
-    import torch
-
-    from fmlirl.client.session import SecureStep, Session
-    from fmlirl.common.aggregation import aggregate
-    from fmlirl.common.grpc_options import client_channel_options
-    from fmlirl.common.shards import bundled_shards, load_shard
-    from fmlirl.irl.learner import space_spec
-    from fmlirl.proto.v1 import federation_pb2_grpc as pb_grpc
-    from fmlirl.server import secround
-    from fmlirl.server.coordinator import Coordinator
-    from fmlirl.server.rounds import OpenRound
-    from fmlirl.server.service import start_server
-    from fmlirl.server.settings import ServerSettings
-
     drops = drops or {}
     env = "Pendulum-v1"
     privacy = {"secure_aggregation": True, "secagg_neighbours": neighbours} if secure else {}
@@ -497,10 +478,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cache", default="runs/privacy-shards", help="the utility cells' shards")
     p.add_argument("--report-only", action="store_true", help="rewrite the section only")
     args = p.parse_args(argv)
-    import tempfile
-
-    import torch
-
     torch.set_num_threads(1)
     code_state()
     docs = Path(args.docs)

@@ -41,8 +41,8 @@ def _time_block(fn: Callable[[], object], n: int) -> list[float]:
 
 def _sb3_model(batch_size: int, hidden: int, obs_dim: int, act_dim: int, data: Any) -> Any:
     """An SB3 SAC with fixed alpha 0.2, matching our defaults, and a filled replay buffer."""
-    from stable_baselines3 import SAC as SB3SAC  # optional dependency (extra "bench")
-    from stable_baselines3.common.logger import Logger
+    from stable_baselines3 import SAC as SB3SAC  # optional extra: stable-baselines3 (fmlirl[bench])
+    from stable_baselines3.common.logger import Logger  # optional extra: as above
 
     with torch.random.fork_rng(devices=[]):  # SB3's init draws from torch's global RNG
         torch.manual_seed(0)
@@ -140,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"{args.env} has no flat Box spaces")
     obs_dim, act_dim = int(np.prod(obs_shape)), int(np.prod(act_shape))
     r = sac_speed(args.batch_size, args.hidden, obs_dim, act_dim, args.iters, threads=args.threads)
-    import stable_baselines3
+    import stable_baselines3  # optional extra: stable-baselines3 (fmlirl[bench])
 
     print(f"env={args.env} obs={obs_dim} act={act_dim} hidden={args.hidden}x{args.hidden} "
           f"batch={args.batch_size} iters={args.iters} threads={int(r['threads'])} "

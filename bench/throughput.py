@@ -2,7 +2,7 @@
 
 For N = 1, 3, 5, 10 clients and each network size, N continuous F-ML-IRL learners on Hopper-v5
 (random demonstrations: the cost does not depend on them) run their local steps in lockstep
-(:func:`fmlirl.irl.continuous.lockstep_local_steps`, what `fml simulate` does): every env step
+(:func:`fmlirl.irl.lockstep.lockstep_local_steps`, what `fml simulate` does): every env step
 acts for all N in one batched forward pass, every SAC update of the N is one batched update.
 Beside it, in the same run and with the same torch threads: stable-baselines3's SAC at the
 same sizes as N separate learners, one after another (what N clients in one process cost
@@ -24,6 +24,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch
 
@@ -31,7 +32,8 @@ from fmlirl.bench.compression import write_section
 from fmlirl.bench.provenance import short_commit
 from fmlirl.common.shards import Shard
 from fmlirl.irl.config import ContinuousConfig, LearnerConfig
-from fmlirl.irl.continuous import ContinuousLearner, lockstep_local_steps
+from fmlirl.irl.continuous import ContinuousLearner
+from fmlirl.irl.lockstep import lockstep_local_steps
 from fmlirl.irl.sac import SACConfig
 
 ENV = "Hopper-v5"
@@ -68,8 +70,7 @@ def time_ours(n: int, hidden: tuple[int, ...], batch: int, env_steps: int, steps
 def time_sb3(n: int, hidden: tuple[int, ...], batch: int, env_steps: int) -> float:
     """Per-client env steps per second of n stable-baselines3 SACs learning one after another
     in this process, ``env_steps`` each after ``batch`` warm-up steps (untimed)."""
-    import gymnasium as gym
-    from stable_baselines3 import SAC as SB3SAC  # the bench extra
+    from stable_baselines3 import SAC as SB3SAC  # optional extra: stable-baselines3 (fmlirl[bench])
 
     models = []
     for i in range(n):

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from fmlirl.common.credentials import (
     CredentialsError,
@@ -69,8 +70,6 @@ def run(args: argparse.Namespace) -> int:
             revoke_client(args.out, args.client_id, revoked=not args.undo)
             print(f"fml credentials: {args.client_id} {'admitted' if args.undo else 'revoked'}")
         else:
-            from pathlib import Path
-
             reg = load_registry(Path(args.out) / "server" / "clients.toml")
             for cid, rec in sorted(reg.clients.items()):
                 pem = Path(args.out) / cid / "client.pem"

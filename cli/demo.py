@@ -22,7 +22,10 @@ from typing import Any
 
 from tqdm import tqdm
 
+from fmlirl.common.credentials import init_deployment
 from fmlirl.common.shards import bundled_envs, bundled_shards
+from fmlirl.irl.config import RunSettings
+from fmlirl.server.checkpoint import read_state
 
 
 def _wait_for_port(run_dir: Path, server: subprocess.Popen[bytes], timeout_s: float) -> int:
@@ -39,8 +42,6 @@ def _wait_for_port(run_dir: Path, server: subprocess.Popen[bytes], timeout_s: fl
 
 
 def _rounds_done(run_dir: Path) -> int:
-    from fmlirl.server.checkpoint import read_state
-
     try:
         state = read_state(run_dir)
     except OSError:  # the run directory is being made
@@ -66,8 +67,6 @@ def run_demo(env_id: str, run_dir: Path, rounds: int | None, local_steps: int | 
              timeout_s: float) -> int:
     """The server's cpu preset sizes the run (minutes on 2 cores); ``rounds`` and
     ``local_steps`` override it."""
-    from fmlirl.irl.config import RunSettings
-
     shards = bundled_shards(env_id)
     if not shards:
         print(f"fml demo: no bundled shards for {env_id}", file=sys.stderr)
@@ -78,8 +77,6 @@ def run_demo(env_id: str, run_dir: Path, rounds: int | None, local_steps: int | 
     if run_dir.exists():  # a demo starts afresh (a real server would resume from it)
         shutil.rmtree(run_dir)
     run_dir.mkdir(parents=True)
-    from fmlirl.common.credentials import init_deployment
-
     creds = run_dir / "credentials"
     init_deployment(creds, [f"client{i}" for i in range(len(shards))], ["127.0.0.1", "localhost"])
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -127,7 +124,7 @@ def run_demo(env_id: str, run_dir: Path, rounds: int | None, local_steps: int | 
                 p.wait()
     summary = json.loads((run_dir / "summary.json").read_text())
     history = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    from fmlirl.bench.plots import convergence_plot
+    from fmlirl.bench.plots import convergence_plot  # start-up: matplotlib, ~0.7 s on fml --help
 
     convergence_plot(history, summary, run_dir / "convergence.png")
     lines = [f"# fml demo: {env_id}, {summary['aggregate']}, {len(shards)} client processes "

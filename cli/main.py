@@ -14,18 +14,41 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 from pathlib import Path
 
+import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from fmlirl.bench.attacks import AttackConfig
+from fmlirl.bench.attacks import AttackConfig, Poisoner
+from fmlirl.cli import credentials, demo
 from fmlirl.common.config import ConfigError, add_flags, load_settings
 from fmlirl.common.shards import ShardError, bundled_shards, load_shard, summary
+from fmlirl.common.tensorboard import TensorBoardSink
 from fmlirl.irl.config import RunSettings
+from fmlirl.irl.experts import continuous_expert_shards, finite_expert_shards, paper_expert_shards
+from fmlirl.irl.factory import is_finite, space_spec
+from fmlirl.irl.federation import simulate
 from fmlirl.irl.presets import epilog as presets_epilog
 from fmlirl.irl.sac import SACConfig
+
+BENCHMARKS: dict[str, str] = {
+    "sac-speed": "fmlirl.bench.sac_speed:main",
+    "finite": "fmlirl.bench.federation:finite",
+    "pendulum": "fmlirl.bench.federation:pendulum",
+    "poison": "fmlirl.bench.poison:main",
+    "paper": "fmlirl.bench.paper.cli:main",
+    "theorem1": "fmlirl.bench.theorem1.cli:main",
+    "load": "fmlirl.bench.load:main",
+    "compression": "fmlirl.bench.compression:main",
+    "privacy": "fmlirl.bench.privacy:main",
+    "throughput": "fmlirl.bench.throughput:main",
+}
+"""``fml bench NAME ARGS...`` -> the ``module:function`` called with ARGS; the module is imported
+only when its benchmark runs (start-up: they pull in matplotlib, stable-baselines3, the paper's
+tables; ``fml --help`` stays fast)."""
 
 
 class SimulateSettings(RunSettings):
@@ -54,14 +77,9 @@ def data_dir(env_id: str) -> Path:
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    from fmlirl.bench.attacks import Poisoner
-    from fmlirl.bench.plots import convergence_plot
-    from fmlirl.irl.federation import simulate
-    from fmlirl.irl.learner import space_spec
+    from fmlirl.bench.plots import convergence_plot  # start-up: matplotlib, ~0.7 s on fml --help
 
     settings = load_settings(SimulateSettings, args, args.config)
-    import torch
-
     torch.set_num_threads(settings.threads)
     shard_paths = [Path(p) for p in (args.shards or settings.shards)]
     if not shard_paths:
@@ -78,8 +96,6 @@ def _simulate(args: argparse.Namespace) -> int:
     tamper = Poisoner(settings.attack, settings.seed) if settings.attack.active() else None
     sink = None
     if settings.tensorboard:
-        from fmlirl.common.tensorboard import TensorBoardSink
-
         sink = TensorBoardSink(settings.tensorboard)
     try:
         result, history = simulate(run, shards, out, tamper=tamper, on_round=sink)
@@ -95,20 +111,14 @@ def _simulate(args: argparse.Namespace) -> int:
 
 
 def _experts(args: argparse.Namespace) -> int:
-    from fmlirl.irl.learner import is_finite
-
     out = Path(args.out) if args.out else data_dir(args.env)
     if is_finite(args.env) and args.levels is not None:
         raise ConfigError("--levels (the paper layout) is for continuous tasks; finite MDPs "
                           "take their levels from FINITE_LEVELS")
     if is_finite(args.env):
-        from fmlirl.irl.experts import finite_expert_shards
-
         paths = finite_expert_shards(args.env, out, trajectories=args.trajectories or 5,
                                      length=args.length, seed=args.seed)
     elif args.levels is not None:
-        from fmlirl.irl.experts import paper_expert_shards
-
         sac = load_settings(ExpertSettings, args).sac
         out = Path(args.out) if args.out else Path("data") / "paper" / args.env
         try:
@@ -123,8 +133,6 @@ def _experts(args: argparse.Namespace) -> int:
             raise ConfigError(str(e)) from None
         print((out / "experts.md").read_text())
     else:
-        from fmlirl.irl.experts import continuous_expert_shards
-
         sac = load_settings(ExpertSettings, args).sac
         paths = continuous_expert_shards(args.env, out, steps=args.steps,
                                          trajectories=args.trajectories or 5,
@@ -136,8 +144,6 @@ def _experts(args: argparse.Namespace) -> int:
 
 
 def _inspect(args: argparse.Namespace) -> int:
-    from fmlirl.irl.learner import space_spec
-
     shard = load_shard(args.file)
     if args.check_env:
         load_shard(args.file, space_spec(shard.meta["env_id"]))
@@ -146,43 +152,10 @@ def _inspect(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    if args.what == "sac-speed":
-        from fmlirl.bench.sac_speed import main as sac_speed_main
-
-        return sac_speed_main(args.rest)
-    if args.what in ("finite", "pendulum"):
-        from fmlirl.bench.federation import main as federation_main
-
-        return federation_main(args.rest, which=args.what)
-    if args.what == "paper":
-        from fmlirl.bench.paper.cli import main as paper_main
-
-        return paper_main(args.rest)
-    if args.what == "poison":
-        from fmlirl.bench.poison import main as poison_main
-
-        return poison_main(args.rest)
-    if args.what == "privacy":
-        from fmlirl.bench.privacy import main as privacy_main
-
-        return privacy_main(args.rest)
-    if args.what == "compression":
-        from fmlirl.bench.compression import main as compression_main
-
-        return compression_main(args.rest)
-    if args.what == "load":
-        from fmlirl.bench.load import main as load_main
-
-        return load_main(args.rest)
-    if args.what == "throughput":
-        from fmlirl.bench.throughput import main as throughput_main
-
-        return throughput_main(args.rest)
-    if args.what == "theorem1":
-        from fmlirl.bench.theorem1.cli import main as theorem1_main
-
-        return theorem1_main(args.rest)
-    raise ConfigError(f"unknown benchmark {args.what!r}")
+    if args.what not in BENCHMARKS:
+        raise ConfigError(f"unknown benchmark {args.what!r}")
+    module, function = BENCHMARKS[args.what].split(":")
+    return int(getattr(importlib.import_module(module), function)(args.rest))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -228,22 +201,16 @@ def build_parser() -> argparse.ArgumentParser:
                      help="also check it against its environment's spaces")
     ins.set_defaults(func=_inspect)
 
-    from fmlirl.cli import demo
-
     d = sub.add_parser("demo", help="server + one client process per bundled shard, over gRPC")
     demo.add_arguments(d)
     d.set_defaults(func=demo.run)
-
-    from fmlirl.cli import credentials
 
     c = sub.add_parser("credentials", help="certificates, tokens and the client registry of a "
                        "deployment (TLS, mutual TLS)")
     credentials.add_arguments(c)
 
     b = sub.add_parser("bench", help="benchmarks")
-    b.add_argument("what", choices=["sac-speed", "finite", "pendulum", "poison", "paper",
-                                         "theorem1", "load", "compression",
-                                         "privacy", "throughput"])
+    b.add_argument("what", choices=list(BENCHMARKS))
     b.add_argument("rest", nargs=argparse.REMAINDER)
     b.set_defaults(func=_bench)
     return parser

@@ -57,17 +57,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    # start-up: fml-client --help and a bad flag answer at once, not after torch, gymnasium and
+    # grpc load (~2.5 s), so the rest is imported here, once the flags are known
+    import grpc
     import torch
     from gymnasium import error as gym_error
 
+    from fmlirl.client.security import SecurityError, resolve_client_security
+    from fmlirl.client.session import Backoff, ClientError, Session, run_client
     from fmlirl.common.logs import configure_logging
     from fmlirl.common.shards import ShardError, load_shard
+    from fmlirl.common.wire import WireError
+    from fmlirl.irl.factory import space_spec
 
     torch.set_num_threads(args.threads)
     configure_logging(args.log_level)
     try:
-        from fmlirl.irl.learner import space_spec
-
         shard = load_shard(args.data)
         env_id = args.env or shard.meta["env_id"]
         try:
@@ -83,8 +88,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.index is not None and args.index < 0:
         print("fml-client: error: --index must be >= 0", file=sys.stderr)
         return 2
-    from fmlirl.client.security import SecurityError, resolve_client_security
-
     try:
         security = resolve_client_security(args.insecure, args.credentials, args.ca, args.cert,
                                            args.key, args.token_file, args.tls_server_name)
@@ -94,11 +97,6 @@ def main(argv: list[str] | None = None) -> int:
     if security.insecure:
         print("fml-client: warning: plaintext gRPC (--insecure): the models and the token travel "
               "unencrypted", file=sys.stderr)
-    import grpc
-
-    from fmlirl.client.session import Backoff, ClientError, Session, run_client
-    from fmlirl.common.wire import WireError
-
     client_id = args.client_id or security.client_id or f"{socket.gethostname()}-{os.getpid()}"
     session = Session(args.server, client_id, shard, space, args.index,
                       Backoff(give_up_s=args.give_up_s), security=security)

@@ -52,7 +52,8 @@ from fmlirl.common.wire import (
     group_spec,
 )
 from fmlirl.irl.config import LearnerConfig
-from fmlirl.irl.learner import Learner, federated_learner, run_local_steps
+from fmlirl.irl.factory import federated_learner
+from fmlirl.irl.learner import Learner, run_local_steps
 from fmlirl.proto.v1 import federation_pb2 as pb
 from fmlirl.proto.v1 import federation_pb2_grpc as pb_grpc
 

@@ -37,6 +37,11 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from cryptography import x509
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
 from fmlirl.common.files import write_atomic
 
 CLIENT_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
@@ -184,21 +189,15 @@ def _write(path: Path, data: bytes, private: bool) -> None:
 
 
 def _new_key() -> object:
-    from cryptography.hazmat.primitives.asymmetric import ec
-
     return ec.generate_private_key(ec.SECP256R1())
 
 
 def _key_pem(key: object) -> bytes:
-    from cryptography.hazmat.primitives import serialization
-
     return key.private_bytes(serialization.Encoding.PEM,  # type: ignore[attr-defined]
                              serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
 
 
 def _sans(names: Iterable[str]) -> list[object]:
-    from cryptography import x509
-
     out: list[object] = []
     for n in names:
         try:
@@ -211,10 +210,6 @@ def _sans(names: Iterable[str]) -> list[object]:
 def _cert(subject_cn: str, key: object, issuer_cert: object | None, issuer_key: object,
           days: int, *, ca: bool = False, server_names: Sequence[str] = (),
           client: bool = False) -> object:
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes
-    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
-
     name = x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, "fmlirl"),
                       x509.NameAttribute(NameOID.COMMON_NAME, subject_cn)])
     now = dt.datetime.now(dt.UTC)
@@ -242,15 +237,10 @@ def _cert(subject_cn: str, key: object, issuer_cert: object | None, issuer_key: 
 
 
 def _cert_pem(cert: object) -> bytes:
-    from cryptography.hazmat.primitives import serialization
-
     return cert.public_bytes(serialization.Encoding.PEM)  # type: ignore[attr-defined]
 
 
 def _load_ca(out: Path) -> tuple[object, object]:
-    from cryptography import x509
-    from cryptography.hazmat.primitives import serialization
-
     try:
         cert = x509.load_pem_x509_certificate((out / "ca.pem").read_bytes())
         key = serialization.load_pem_private_key((out / "ca.key").read_bytes(), password=None)
@@ -350,9 +340,6 @@ def revoke_client(out: str | Path, client_id: str, revoked: bool = True) -> None
 
 def certificate_cn(pem: bytes) -> str:
     """The common name of a PEM certificate (the identity mutual TLS proves)."""
-    from cryptography import x509
-    from cryptography.x509.oid import NameOID
-
     cert = x509.load_pem_x509_certificate(pem)
     attrs = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
     return str(attrs[0].value) if attrs else ""

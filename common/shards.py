@@ -27,6 +27,7 @@ import struct
 import zipfile
 import zlib
 from dataclasses import dataclass, field
+from importlib.resources import as_file, files
 from pathlib import Path
 from typing import Any, Literal
 
@@ -106,16 +107,12 @@ def save_shard(path: str | Path, shard: Shard) -> None:
 def bundled_shards(env_id: str) -> list[Path]:
     """The shards installed with the package for ``env_id`` (``fmlirl.data``: one per expertise
     level, best first), from a checkout and from a wheel alike; empty if none are bundled."""
-    from importlib.resources import as_file, files
-
     with as_file(files("fmlirl.data")) as root:  # a real directory: the package is not zipped
         return sorted((Path(root) / env_id).glob("*.npz"))
 
 
 def bundled_envs() -> list[str]:
     """The env ids with bundled shards."""
-    from importlib.resources import as_file, files
-
     with as_file(files("fmlirl.data")) as root:
         return sorted({p.parent.relative_to(root).as_posix() for p in Path(root).rglob("*.npz")
                        if not {"paper", "checkpoints"} & set(p.relative_to(root).parts)})

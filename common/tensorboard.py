@@ -72,7 +72,7 @@ class TensorBoardSink:
 
     def __init__(self, logdir: str | Path) -> None:
         try:
-            from torch.utils.tensorboard import SummaryWriter
+            from torch.utils.tensorboard import SummaryWriter  # optional extra: tensorboard
         except ImportError as e:
             raise ConfigError(f"TensorBoard logging needs the tensorboard package ({e}); install "
                               "the extra: pip install 'fmlirl[tensorboard]'") from None

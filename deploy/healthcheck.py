@@ -16,6 +16,10 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
+
+import grpc
+from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -25,11 +29,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--credentials", metavar="DIR", help="the server's credentials directory")
     p.add_argument("--server-name", help="name the server certificate must carry (default: the host)")
     args = p.parse_args(argv)
-
-    from pathlib import Path
-
-    import grpc
-    from grpc_health.v1 import health_pb2, health_pb2_grpc
 
     options = [("grpc.ssl_target_name_override", args.server_name)] if args.server_name else []
     if args.credentials:

@@ -45,6 +45,8 @@ import shlex
 import sys
 from pathlib import Path
 
+from fmlirl.irl.presets import DEFAULT_PRESET, preset_values
+
 ROOT = Path(__file__).resolve().parent.parent
 PORT = 50051
 IMAGE = "fmlirl:latest"
@@ -317,8 +319,6 @@ def main(argv: list[str] | None = None) -> int:
     env_id = args.env or infer_env(shards)
     if env_id is None:
         return fail("cannot tell the environment from the shard paths: give --env")
-    from fmlirl.irl.presets import DEFAULT_PRESET, preset_values
-
     preset = preset_values(DEFAULT_PRESET, env_id)  # what the server will fill in
     settings: dict[str, str] = {}
     for item in args.set:

@@ -5,6 +5,10 @@
 #   bash scripts/run.sh test [pytest args]               lint, types, packaging, tests (with the
 #                                                        container tests: a Docker engine is
 #                                                        started when none answers, as root)
+#   bash scripts/run.sh test --quick [pytest args]       the edit loop's tier: lint, types and the
+#                                                        tests not marked slow (minutes on 2 cores;
+#                                                        no wheel, containers or browser; CI runs
+#                                                        everything)
 #   bash scripts/run.sh fml ARGS...                      any fml command
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -130,9 +134,20 @@ case "$cmd" in
         exec "$VENV/bin/fml" "$cmd" "$@"
         ;;
     test)
+        quick=0
+        if [ "${1:-}" = "--quick" ]; then
+            quick=1
+            shift
+        fi
         bootstrap
         "$VENV/bin/ruff" check .
         "$VENV/bin/mypy" -p fmlirl
+        if [ "$quick" = 1 ]; then
+            # The slow tests (marked in place or listed in tests/conftest.py) are left out; so
+            # are the wheel check and the container and browser set-up, whose tests are slow.
+            bash scripts/check_proto.sh
+            exec "$PY" -m pytest -m "not slow" --durations=10 "$@"
+        fi
         check_wheel
         bash scripts/check_proto.sh
         prepare_containers

@@ -21,14 +21,69 @@ from typing import Any
 import pytest
 import torch
 
+from fmlirl.common.credentials import init_deployment
+from fmlirl.common.logs import configure_logging
 from fmlirl.common.shards import bundled_shards
+
+TESTS = Path(__file__).resolve().parent
+
+SLOW: dict[str, tuple[str, ...]] = {
+    "bench/test_load.py": ("test_bench_load_small", "test_call_cost"),
+    "bench/test_paper.py": ("test_ray_executor_writes_the_local_executors_cells",
+                            "test_quick_tier_writes_every_report",
+                            "test_cells_record_commit_command_seeds_and_counted_env_steps",
+                            "test_rerun_does_no_work_and_redoes_a_partial_cell",
+                            "test_extra_methods_run_as_a_variant_with_their_own_table_column"),
+    "bench/test_paper_reports.py": (),
+    "bench/test_privacy.py": ("test_cells_cost_dropout_and_section",),
+    "bench/test_sac_speed.py": ("test_sac_speed_smoke",),
+    "bench/test_theorem1.py": ("test_command_writes_the_report_and_resumes",
+                               "test_gradient_norm_falls_with_m_at_sigma_one_half"),
+    "cli/test_demo.py": (),
+    "client/test_network_equivalence.py": (),
+    "irl/test_baselines.py": ("test_bc_beats_random_on_the_expert_shard",),
+    "irl/test_batched.py": ("test_lockstep_federation_equals_clients_one_by_one",),
+    "irl/test_continuous_learns.py": (),
+    "irl/test_dp.py": ("test_the_accountant_is_dp_accountings_and_the_gaussian_mechanisms",),
+    "server/test_faults.py": ("test_server_killed_and_resumed",
+                              "test_client_killed_mid_round_then_rejoins"),
+    "server/test_fuzz.py": (
+        "test_coordinator_refuses_or_counts_and_global_model_changes_only_by_valid_updates",),
+    "server/test_ops.py": ("test_live_server_metrics_status_page_and_tensorboard",),
+    "server/test_secure_aggregation.py": ("test_ten_clients_three_dropped",
+                                          "test_hostile_steps_are_refused_and_the_round_stays_correct"),
+}
+"""Test module (under tests/) -> its slow tests, () for all of it: the tests of 5 s or more on 2
+busy cores (``pytest --durations=0``), marked ``slow`` here beside those marked so in place, so
+that ``bash scripts/run.sh test --quick`` (``-m "not slow"``) leaves them out. A new test is
+quick until it is listed here; CI runs everything."""
+
+
+@pytest.hookimpl(tryfirst=True)  # before -m deselects
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Mark the tests :data:`SLOW` names ``slow``; a name there that is no test is an error."""
+    for rel in SLOW:
+        if not (TESTS / rel).is_file():
+            raise pytest.UsageError(f"tests/conftest.py SLOW names tests/{rel}, which does not exist")
+    checked: set[str] = set()
+    for item in items:
+        rel = item.path.relative_to(TESTS).as_posix() if item.path.is_relative_to(TESTS) else ""
+        names = SLOW.get(rel)
+        if names is None:
+            continue
+        if rel not in checked and isinstance(item, pytest.Function):
+            checked.add(rel)
+            missing = [n for n in names if not hasattr(item.module, n)]
+            if missing:
+                raise pytest.UsageError(f"tests/conftest.py SLOW names {missing} in tests/{rel}, "
+                                        "which has no such test")
+        if not names or getattr(item, "originalname", item.name) in names:
+            item.add_marker(pytest.mark.slow)
 
 
 @pytest.fixture(autouse=True, scope="session")
 def _single_thread_and_logging() -> None:
     """One torch thread; in-process servers and clients log JSON to stderr, as deployed."""
-    from fmlirl.common.logs import configure_logging
-
     torch.set_num_threads(1)
     configure_logging("info", json=True)
 
@@ -61,8 +116,6 @@ class Cluster:
     security (mutual TLS, a token per client); every process is killed when the test ends."""
 
     def __init__(self, tmp: Path, clients: int = 3) -> None:
-        from fmlirl.common.credentials import init_deployment
-
         self.tmp = tmp
         self.procs: list[subprocess.Popen[bytes]] = []
         self.env = process_env()

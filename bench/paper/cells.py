@@ -35,7 +35,7 @@ from fmlirl.common.aggregation import AggregateMode
 from fmlirl.common.config import ConfigError
 from fmlirl.common.files import write_atomic
 from fmlirl.common.shards import Shard, load_shard
-from fmlirl.irl.learner import space_spec
+from fmlirl.irl.factory import space_spec
 
 
 # -- data -------------------------------------------------------------------------------------
@@ -117,8 +117,8 @@ def run_cell(tier: Tier, cell: Cell, cells_dir: Path, command: str,
              progress: bool = False) -> dict[str, Any]:
     """Run one federation cell and return its record (not yet written)."""
     from fmlirl.irl.config import RunSettings
+    from fmlirl.irl.factory import client_seed
     from fmlirl.irl.federation import simulate
-    from fmlirl.irl.learner import client_seed
 
     t0 = time.perf_counter()
     budget = tier.task(cell.task)
@@ -178,7 +178,7 @@ def run_transfer(tier: Tier, cell: Cell, cells_dir: Path, command: str,
 
     from fmlirl.common.tensors import load_tensors
     from fmlirl.irl.continuous import EVAL_SEED, ContinuousLearner
-    from fmlirl.irl.learner import make_learner
+    from fmlirl.irl.factory import make_learner
     from fmlirl.irl.sac import evaluate_rollouts, train_sac
 
     t0 = time.perf_counter()

@@ -20,7 +20,7 @@ from pydantic import ValidationError
 from fmlirl.common.aggregation import AggregateMode
 from fmlirl.common.config import ConfigError
 from fmlirl.irl.config import LearnerConfig
-from fmlirl.irl.learner import is_finite as _is_finite
+from fmlirl.irl.factory import is_finite as _is_finite
 from fmlirl.irl.presets import FIRL_EXPERT_RESAMPLE, preset_values
 
 CELL_VERSION = 1

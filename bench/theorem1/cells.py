@@ -26,8 +26,8 @@ from fmlirl.common.files import write_atomic
 from fmlirl.common.shards import Shard, bundled_shards, load_shard
 from fmlirl.irl.config import FiniteConfig, LearnerConfig, RunSettings
 from fmlirl.irl.experts import finite_level_shard, finite_levels
+from fmlirl.irl.factory import space_spec
 from fmlirl.irl.federation import simulate
-from fmlirl.irl.learner import space_spec
 from fmlirl.irl.mdp import make_mdp
 
 SERIES = {

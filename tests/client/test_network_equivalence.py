@@ -22,8 +22,8 @@ import torch
 from fmlirl.common.shards import load_shard, save_shard
 from fmlirl.common.tensors import load_tensors
 from fmlirl.irl.config import RunSettings
+from fmlirl.irl.factory import space_spec
 from fmlirl.irl.federation import simulate
-from fmlirl.irl.learner import space_spec
 from fmlirl.irl.mdp import GRIDWORLD_ID as GRID
 
 if TYPE_CHECKING:

@@ -17,7 +17,7 @@ from fmlirl.client.session import (
     finite_metrics,
 )
 from fmlirl.common.shards import bundled_shards, load_shard
-from fmlirl.irl.learner import space_spec
+from fmlirl.irl.factory import space_spec
 from fmlirl.irl.mdp import GRIDWORLD_ID
 from fmlirl.proto.v1 import federation_pb2 as pb
 
@@ -176,7 +176,8 @@ def test_what_a_client_reports_is_what_docs_privacy_lists(env_id: str) -> None:
     round), training means as irl/* and sac/* (the latter checked over the network in
     test_network_equivalence.check_wire_record), the join as its declared fields."""
     from fmlirl.irl.config import LearnerConfig
-    from fmlirl.irl.learner import federated_learner, run_local_steps
+    from fmlirl.irl.factory import federated_learner
+    from fmlirl.irl.learner import run_local_steps
 
     space = space_spec(env_id)
     shard = load_shard(bundled_shards(env_id)[0], space)

@@ -28,8 +28,8 @@ from fmlirl.irl.baselines import (
 )
 from fmlirl.irl.config import ContinuousConfig, LearnerConfig, RunSettings
 from fmlirl.irl.continuous import ContinuousLearner
+from fmlirl.irl.factory import make_learner
 from fmlirl.irl.federation import simulate
-from fmlirl.irl.learner import make_learner
 from fmlirl.irl.sac import Actor, SACConfig
 
 ENV = "Pendulum-v1"

@@ -21,8 +21,8 @@ from __future__ import annotations
 
 from fmlirl.common.shards import bundled_shards, load_shard
 from fmlirl.irl.config import RunSettings
+from fmlirl.irl.factory import space_spec
 from fmlirl.irl.federation import simulate
-from fmlirl.irl.learner import space_spec
 
 ENV = "Pendulum-v1"
 

@@ -17,7 +17,7 @@ from pydantic import ValidationError
 from fmlirl.common.shards import bundled_shards, load_shard
 from fmlirl.irl.config import RunSettings
 from fmlirl.irl.dp import DPConfig, calibrate, noise_generator, release, spent
-from fmlirl.irl.learner import make_learner, space_spec
+from fmlirl.irl.factory import make_learner, space_spec
 from fmlirl.irl.mdp import GRIDWORLD_ID
 
 PENDULUM = "Pendulum-v1"

@@ -12,7 +12,7 @@ import pytest
 from fmlirl.cli.main import main
 from fmlirl.common.shards import bundled_shards, load_shard
 from fmlirl.irl import experts
-from fmlirl.irl.learner import space_spec
+from fmlirl.irl.factory import space_spec
 from fmlirl.irl.sac import SAC, SACConfig
 
 ENV = "Pendulum-v1"

@@ -11,8 +11,8 @@ import pytest
 
 from fmlirl.common.shards import bundled_shards, load_shard
 from fmlirl.irl.config import RunSettings
+from fmlirl.irl.factory import space_spec
 from fmlirl.irl.federation import simulate
-from fmlirl.irl.learner import space_spec
 
 
 def run(env_id: str, mode: str, gradient: str = "exact", step_decay: float = 0.0) -> dict[str, Any]:
