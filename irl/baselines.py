@@ -191,6 +191,10 @@ class GAILLearner(ContinuousLearner):
         """SAC's rewards come from the discriminator (`policy_reward`), not from a reward net."""
         return None
 
+    def reward_of(self, obs: Tensor, act: Tensor) -> Tensor:
+        """GAIL's learned reward is SAC's reward, the discriminator's (`policy_reward`)."""
+        return self.policy_reward(obs, act)
+
     def policy_reward(self, obs: Tensor, act: Tensor) -> Tensor:
         """``gail_reward_scale`` times -log(1 - D(s)), log D(s) or the logit of D(s)
         (``irl.gail_reward``), with D = sigmoid(logit)."""

@@ -87,6 +87,8 @@ class Rollouts:
                                  for i, env in enumerate(learner.sample_envs)]).astype(np.float32)
         learner.sample_resets += K
         self.alive = np.ones(K, dtype=bool)
+        self.terminated = np.zeros(K, dtype=bool)
+        """Which trajectories ended in a real termination (not the time limit or the horizon)."""
 
     def running(self, t: int) -> bool:
         """Whether step t is still to be taken: within the horizon and some env still running."""
@@ -100,6 +102,7 @@ class Rollouts:
             o, _, terminated, truncated, _ = learner.sample_envs[k].step(learner.sac.to_env(actions[k]))
             learner.env_steps += 1
             self.current[k] = np.ravel(o)
+            self.terminated[k] = bool(terminated)
             if terminated or truncated:
                 self.alive[k] = False
 
@@ -141,6 +144,8 @@ class ContinuousLearner:
         self.sample_envs = [gym.make(env_id) for _ in range(cfg.agent_trajectories)]
         self.sample_resets = 0
         self._load_expert(shards)
+        self.falling_states = falling_states(env_id, self.sac)
+        """(obs, normalised act) of a fixed random policy's episodes: `diagnostics`' yardstick."""
         self.steps = 0  # local steps done
         self.env_steps = 0  # learning env steps (SAC steps + agent trajectories)
 
@@ -184,10 +189,11 @@ class ContinuousLearner:
         under the current reward (eq. 7-9); K trajectories of the resulting policy; the upper
         level, one reward step up the likelihood gradient, expert minus agent (eq. 10-12)."""
         self.train_policy(self.config.irl.env_steps)
-        agent_obs, agent_act, agent_mask = self.sample_trajectories()
-        metrics = self.reward_step(agent_obs, agent_act, agent_mask)
+        rollouts = self.sample_trajectories()
+        diagnostics = self.diagnostics(rollouts)  # of the reward the policy was trained on
+        metrics = self.reward_step(*rollouts.tensors())
         self.steps += 1
-        return {**metrics, **self.sac.metrics()}
+        return {**diagnostics, **metrics, **self.sac.metrics()}
 
     def train_policy(self, steps: int) -> None:
         """The lower level: ``steps`` env steps of SAC, each followed by ``updates_per_step``
@@ -209,16 +215,17 @@ class ContinuousLearner:
                         batch = batch._replace(reward=self.policy_reward(batch.obs, batch.act))
                     self.sac.update(batch)
 
-    def sample_trajectories(self) -> tuple[Tensor, Tensor, Tensor]:
-        """K trajectories of the current stochastic policy (obs, act (K, H, .), mask (K, H)),
-        the agent's side of the reward gradient; all K envs step together until each ended."""
+    def sample_trajectories(self) -> Rollouts:
+        """K trajectories of the current stochastic policy (``tensors()``: obs, act (K, H, .),
+        mask (K, H)), the agent's side of the reward gradient; all K envs step together until
+        each ended."""
         rollouts, t = Rollouts(self), 0
         while rollouts.running(t):
             noise = torch.randn(len(self.sample_envs), self.act_dim, generator=self.sac.generator)
             actions = self.sac.sample_actions(torch.from_numpy(rollouts.current), noise)
             rollouts.step(self, t, actions.numpy())
             t += 1
-        return rollouts.tensors()
+        return rollouts
 
     def reward_step(self, a_obs: Tensor, a_act: Tensor, a_mask: Tensor) -> dict[str, float]:
         """The upper level on K agent trajectories (K, H, .), mask (K, H): one ML-IRL reward
@@ -250,6 +257,30 @@ class ContinuousLearner:
                 "irl/agent_length": float(a_mask.sum(1).mean())}
 
     # -- what the steps above use ---------------------------------------------------------------
+    def reward_of(self, obs: Tensor, act: Tensor) -> Tensor:
+        """The learned reward of (s, normalised a) for any leading shape (..., .) -> (...): the
+        reward net (GAIL: its `policy_reward`, the discriminator's reward)."""
+        return self.reward_net(self.reward_input(obs, act))
+
+    def diagnostics(self, rollouts: Rollouts) -> dict[str, float]:
+        """What the learned reward pays and how the agent's trajectories end, for this step's
+        rollouts (before the reward step): the mean reward per real step on the agent's states
+        (``irl/reward_agent_step``), on the demonstrations (``irl/reward_expert_step``; not under
+        DP: computed from the demonstrations in the clear) and on `FALLING_EPISODES` fixed
+        episodes of a uniformly random policy (``irl/reward_falling_step``; on a task with
+        terminations, a policy that falls: if that pays more than the agent's states, falling
+        early is the better deal), and the fraction of the K trajectories that ended in a real
+        termination (``irl/agent_terminated``)."""
+        obs, act, mask = rollouts.tensors()
+        with torch.no_grad():
+            out = {"irl/reward_agent_step": _per_step(self.reward_of(obs, act), mask),
+                   "irl/reward_falling_step": float(self.reward_of(*self.falling_states).mean()),
+                   "irl/agent_terminated": float(rollouts.terminated.mean())}
+            if not self.config.dp.enabled:
+                out["irl/reward_expert_step"] = _per_step(
+                    self.reward_of(self.expert_obs, self.expert_act), self.expert_mask)
+        return out
+
     def random_action(self) -> np.ndarray:
         """A uniformly random normalised action (SAC's warm-up), from the learner's generator."""
         return (torch.rand(self.act_dim, generator=self.sac.generator) * 2 - 1).numpy()
@@ -355,6 +386,43 @@ class ContinuousLearner:
 
     def reward_state(self) -> dict[str, Tensor]:
         return self.get_groups(["reward"])["reward"]
+
+
+FALLING_EPISODES = 10
+FALLING_SEED = 2_000_003
+FALLING_MAX_STEPS = 200
+"""`falling_states`: episodes, their env seeds (disjoint from training and evaluation seeds),
+and the most steps kept of one (a task without terminations never falls)."""
+
+
+def falling_states(env_id: str, sac: SAC) -> tuple[Tensor, Tensor]:
+    """The states and normalised actions of `FALLING_EPISODES` episodes of uniformly random
+    actions (at most `FALLING_MAX_STEPS` steps each), the same for every learner of a task: on a
+    locomotion task a policy that falls within tens of steps. Its own env and numpy generator:
+    no learner state or torch generator is touched."""
+    env = gym.make(env_id)
+    rng = np.random.default_rng(FALLING_SEED)
+    obs_rows, act_rows = [], []
+    try:
+        for ep in range(FALLING_EPISODES):
+            o = np.ravel(env.reset(seed=FALLING_SEED + ep)[0])
+            for _ in range(FALLING_MAX_STEPS):
+                a = rng.uniform(-1.0, 1.0, sac.act_dim)
+                obs_rows.append(o)
+                act_rows.append(a)
+                o, _, terminated, truncated, _ = env.step(sac.to_env(a))
+                o = np.ravel(o)
+                if terminated or truncated:
+                    break
+    finally:
+        env.close()
+    return (torch.as_tensor(np.array(obs_rows), dtype=torch.float32),
+            torch.as_tensor(np.array(act_rows), dtype=torch.float32))
+
+
+def _per_step(r: Tensor, mask: Tensor) -> float:
+    """The mean of r over the real steps of ``mask`` (same shape)."""
+    return float((r * mask).sum() / mask.sum().clamp(min=1.0))
 
 
 def true_return_metrics(env_id: str, sac: SAC, episodes: int) -> dict[str, float]:

@@ -74,7 +74,7 @@ def train_policies(learners: Sequence[ContinuousLearner], steps: int,
 
 
 def agent_trajectories(learners: Sequence[ContinuousLearner], engine: BatchedSAC | None = None,
-                       ) -> list[tuple[Tensor, Tensor, Tensor]]:
+                       ) -> list[Rollouts]:
     """`ContinuousLearner.sample_trajectories` of every learner, every env of every learner
     stepped in lockstep; a learner stops once its K have ended."""
     engine = engine if engine is not None else BatchedSAC()
@@ -89,7 +89,7 @@ def agent_trajectories(learners: Sequence[ContinuousLearner], engine: BatchedSAC
                           torch.from_numpy(np.stack([rollouts[i].current for i in live])), noise).numpy()
         for i, a in zip(live, acts, strict=True):
             rollouts[i].step(learners[i], t, a)
-    return [r.tensors() for r in rollouts]
+    return rollouts
 
 
 def lockstep_local_step(learners: Sequence[ContinuousLearner],
@@ -99,10 +99,11 @@ def lockstep_local_step(learners: Sequence[ContinuousLearner],
     engine = engine if engine is not None else BatchedSAC()
     train_policies(learners, learners[0].config.irl.env_steps, engine)
     out = []
-    for lr, traj in zip(learners, agent_trajectories(learners, engine), strict=True):
-        metrics = lr.reward_step(*traj)
+    for lr, rollouts in zip(learners, agent_trajectories(learners, engine), strict=True):
+        diagnostics = lr.diagnostics(rollouts)
+        metrics = lr.reward_step(*rollouts.tensors())
         lr.steps += 1
-        out.append({**metrics, **lr.sac.metrics()})
+        out.append({**diagnostics, **metrics, **lr.sac.metrics()})
     return out
 
 

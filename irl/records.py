@@ -18,7 +18,13 @@ import numpy as np
 from fmlirl.irl.config import RunSettings
 from fmlirl.irl.dp import spent
 
-MEAN_KEYS = ("irl/reward_gap", "irl/reward_loss", "irl/grad_norm")
+DIAGNOSTIC_KEYS = ("irl/reward_expert_step", "irl/reward_agent_step", "irl/reward_falling_step",
+                   "irl/agent_terminated", "irl/agent_length", "irl/reward_gap")
+"""What the learned reward pays per step on the demonstrations, the agent's and a falling
+policy's states, how the agent's trajectories end, and the reward gap
+(:meth:`fmlirl.irl.continuous.ContinuousLearner.diagnostics`): each client's in every row, its
+last in ``summary.json`` (``diagnostics_per_client``)."""
+MEAN_KEYS = ("irl/reward_gap", "irl/reward_loss", "irl/grad_norm", *DIAGNOSTIC_KEYS[:-1])
 """Training metrics whose mean over clients a row carries as ``<key>_mean`` (where the method
 reports them: BC has no reward step)."""
 
@@ -78,6 +84,8 @@ def run_summary(settings: RunSettings, *, clients: int, learners: Sequence[int],
     steps (over all learners) and the wall time."""
     last = last_evaluated(history)
     per = {c["client"]: c.get("eval/true_return") for c in last["clients"]} if last else {}
+    final = history[-1]["clients"] if history else []
+    diagnostics = [{k: c[k] for k in DIAGNOSTIC_KEYS if k in c} for c in final]
     return {
         "env": settings.env,
         "preset": settings.preset,
@@ -95,5 +103,6 @@ def run_summary(settings: RunSettings, *, clients: int, learners: Sequence[int],
         "random_return": random_return,
         "env_steps": int(env_steps),
         "wall_seconds": wall_seconds,
+        **({"diagnostics_per_client": diagnostics} if any(diagnostics) else {}),
         **privacy_ledger(settings, max((int(r["round"]) for r in history), default=0)),
     }

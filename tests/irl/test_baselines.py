@@ -176,8 +176,10 @@ def test_mlirl_numbers_unchanged(expert: Shard) -> None:
             "irl/grad_norm": 47.001060485839844, "irl/agent_length": 50.0,
             "sac/critic_loss": 0.007671433035284281, "sac/actor_loss": -0.3664748966693878,
             "sac/q_mean": 0.23166169226169586, "sac/entropy": 0.7299855947494507}
-    assert list(m) == list(want)
-    assert m == pytest.approx(want, rel=1e-6)
+    diagnostics = {"irl/reward_agent_step", "irl/reward_falling_step", "irl/agent_terminated",
+                   "irl/reward_expert_step"}  # added later, computed beside the step
+    assert set(m) == set(want) | diagnostics
+    assert {k: m[k] for k in want} == pytest.approx(want, rel=1e-6)
     sums = {n: float(sum(v.double().sum() for v in g.values())) for n, g in lr.get_groups().items()}
     assert sums == pytest.approx({"reward": 7.381855493345938, "critic": 1.4042888772091828,
                                   "actor": 2.9091002731584013}, rel=1e-6)

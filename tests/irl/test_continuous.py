@@ -11,7 +11,7 @@ import torch
 from fmlirl.common.aggregation import AggregateMode
 from fmlirl.common.shards import Shard, save_shard
 from fmlirl.irl.config import ContinuousConfig, LearnerConfig, RunSettings
-from fmlirl.irl.continuous import ContinuousLearner
+from fmlirl.irl.continuous import FALLING_EPISODES, FALLING_MAX_STEPS, ContinuousLearner
 from fmlirl.irl.federation import simulate
 from fmlirl.irl.sac import SACConfig
 
@@ -115,6 +115,43 @@ def test_a_mujoco_task_runs_a_local_step() -> None:
     m = lr.local_step()
     assert np.isfinite(m["irl/reward_gap"]) and 1 <= m["irl/agent_length"] <= 30
     assert set(lr.get_groups()) == {"reward", "critic", "actor"}
+
+
+def test_diagnostics_say_what_the_reward_pays_on_expert_agent_and_falling_states(tmp_path: Path) -> None:
+    """Every local step reports the learned reward's mean per real step on the demonstrations,
+    the agent's trajectories and a fixed random policy's episodes (which fall on Hopper), and
+    how many agent trajectories ended in a real termination; rows carry each client's and the
+    means, the summary each client's last."""
+    rng = np.random.default_rng(0)
+    shard = Shard(rng.normal(size=(2, 30, 11)).astype(np.float32),
+                  rng.uniform(-1, 1, size=(2, 30, 3)).astype(np.float32),
+                  np.array([30, 12]), {"env_id": "Hopper-v5"})
+    config = TINY.model_copy(update={"irl": TINY.irl.model_copy(update={"horizon": 400})})
+    lr = ContinuousLearner("Hopper-v5", [shard], config, seed=0)
+    other = ContinuousLearner("Hopper-v5", [shard], config, seed=9)
+    obs, act = lr.falling_states
+    assert torch.equal(obs, other.falling_states[0]) and torch.equal(act, other.falling_states[1])
+    assert FALLING_EPISODES * 5 < len(obs) < FALLING_EPISODES * FALLING_MAX_STEPS  # they fall
+    with torch.no_grad():  # the reward before the step (SAC steps do not move it)
+        r = lr.reward_net(lr.reward_input(lr.expert_obs, lr.expert_act))
+        expert = float((r * lr.expert_mask).sum() / 42)
+        falling = float(lr.reward_net(torch.cat([obs, act], -1)).mean())
+    m = lr.local_step()
+    assert m["irl/reward_expert_step"] == pytest.approx(expert, rel=1e-6)
+    assert m["irl/reward_falling_step"] == pytest.approx(falling, rel=1e-6)
+    assert np.isfinite(m["irl/reward_agent_step"])
+    assert m["irl/agent_terminated"] == 1.0  # a barely trained Hopper falls within 400 steps
+
+    settings = RunSettings.of(config, env="Hopper-v5", rounds=2, local_steps=1)
+    summary, history = simulate(settings, [shard, shard], None, progress=False)
+    keys = {"irl/reward_expert_step", "irl/reward_agent_step", "irl/reward_falling_step",
+            "irl/agent_terminated", "irl/agent_length", "irl/reward_gap"}
+    for row in history:
+        assert all(keys <= set(c) for c in row["clients"])
+        assert {f"{k}_mean" for k in keys} <= set(row)
+    assert [set(d) for d in summary["diagnostics_per_client"]] == [keys, keys]
+    last = history[-1]["clients"][1]
+    assert summary["diagnostics_per_client"][1]["irl/reward_gap"] == last["irl/reward_gap"]
 
 
 def test_decaying_reward_step_follows_eq_12() -> None:

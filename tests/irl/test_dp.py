@@ -141,7 +141,8 @@ def test_continuous_learner_reads_its_demonstrations_only_through_the_release(un
     lr.expert_gradient = lambda: [torch.zeros_like(p) for p in params]  # type: ignore[attr-defined]
     metrics = lr.local_step()
     assert all(math.isfinite(v) for v in metrics.values())
-    assert not {"irl/reward_gap", "irl/reward_loss"} & set(metrics)
+    assert not {"irl/reward_gap", "irl/reward_loss", "irl/reward_expert_step"} & set(metrics)
+    assert {"irl/reward_agent_step", "irl/reward_falling_step", "irl/agent_terminated"} <= set(metrics)
     assert all(torch.isfinite(t).all() for g in lr.get_groups().values() for t in g.values())
     assert math.isfinite(lr.evaluate()["eval/true_return"])
 
