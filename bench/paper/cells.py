@@ -119,6 +119,7 @@ def run_cell(tier: Tier, cell: Cell, cells_dir: Path, command: str,
     from fmlirl.irl.config import RunSettings
     from fmlirl.irl.factory import client_seed
     from fmlirl.irl.federation import simulate
+    from fmlirl.irl.records import DIAGNOSTIC_KEYS
 
     t0 = time.perf_counter()
     budget = tier.task(cell.task)
@@ -155,6 +156,10 @@ def run_cell(tier: Tier, cell: Cell, cells_dir: Path, command: str,
         "normalised_return": (summary["true_return_mean"] - rand) / (expert_best - rand)
         if expert_best != rand else None,
         "curve": curve,
+        # irl/records.py's diagnostics, each round's mean over clients (before that round's reward steps)
+        "diagnostics": [{"round": h["round"], **{k.removeprefix("irl/"): h[f"{k}_mean"]
+                                                 for k in DIAGNOSTIC_KEYS if f"{k}_mean" in h}}
+                        for h in history],
     }
     n_learners = 1 if aggregate is AggregateMode.CENTRALIZED else cell.clients
     return {**_common(tier, cell, command, t0), "result": result,
