@@ -10,7 +10,8 @@ round from (the previous global model; the common initialisation in round 1):
   norm is about s times the honest update's (when delta is 0, s * RMS(reference), else s).
 
 Only floating tensors are changed. The production client has no such option: the attack
-reaches the in-process simulation as its :class:`~fmlirl.irl.federation.Tamper` hook.
+reaches the in-process simulation as one of its update transforms
+(:class:`~fmlirl.irl.federation.UpdateTransform`).
 """
 
 from __future__ import annotations
@@ -86,8 +87,9 @@ def poison(groups: Groups, reference: Groups, config: AttackConfig,
 
 
 class Poisoner:
-    """The attack of ``config`` as the simulation's tamper hook (:func:`fmlirl.irl.federation.simulate`):
-    client i's noise in round m comes from a generator seeded by its client seed and m."""
+    """The attack of ``config`` as an update transform of the simulation
+    (:func:`fmlirl.irl.federation.simulate`): client i's noise in round m comes from a
+    generator seeded by its client seed and m."""
 
     def __init__(self, config: AttackConfig, run_seed: int) -> None:
         self.config, self.run_seed = config, run_seed

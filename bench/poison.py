@@ -77,8 +77,8 @@ def run_case(env_id: str, shards: Sequence[Shard], rounds: int, robust: RobustCo
     """One dual-aggregation federation with the exact gradient; its summary."""
     settings = RunSettings.of(LearnerConfig(), env=env_id, rounds=rounds, local_steps=5,
                               aggregate=AggregateMode.DUAL, seed=seed, robust=robust)
-    tamper = Poisoner(attack, seed) if attack.active() else None
-    return simulate(settings, shards, progress=False, tamper=tamper).summary
+    transforms = [Poisoner(attack, seed)] if attack.active() else []
+    return simulate(settings, shards, progress=False, transforms=transforms).summary
 
 
 def normalised(value: float, random: float, clean: float) -> float:

@@ -93,12 +93,12 @@ def _simulate(args: argparse.Namespace) -> int:
     out = Path(settings.out or f"runs/{settings.env.replace('/', '_')}-{settings.aggregate.value}"
                                f"{method}-s{settings.seed}")
     run = RunSettings.model_validate(settings.model_dump(include=set(RunSettings.model_fields)))
-    tamper = Poisoner(settings.attack, settings.seed) if settings.attack.active() else None
+    transforms = [Poisoner(settings.attack, settings.seed)] if settings.attack.active() else []
     sink = None
     if settings.tensorboard:
         sink = TensorBoardSink(settings.tensorboard)
     try:
-        result, history = simulate(run, shards, out, tamper=tamper, on_round=sink)
+        result, history = simulate(run, shards, out, transforms=transforms, on_round=sink)
     finally:
         if sink is not None:
             sink.close()

@@ -5,8 +5,8 @@ The same learners (:func:`fmlirl.irl.factory.federated_learner`), local steps
 :mod:`fmlirl.irl.lockstep`, the same bits), aggregation (:func:`fmlirl.common.aggregation.aggregate`)
 and metric rows (:mod:`fmlirl.irl.records`) as the networked server and client; only the
 transport differs. ``centralized`` runs a single learner on all shards pooled (the paper's
-upper bound). An experiment may pass a :class:`Tamper` that changes chosen clients' updates
-before aggregation (the poisoning experiments of :mod:`fmlirl.bench.attacks`).
+upper bound). A caller may pass :class:`UpdateTransform` s that change chosen clients' updates
+before aggregation (the core knows no experiment; a benchmark's attack is one).
 """
 
 from __future__ import annotations
@@ -43,9 +43,9 @@ from fmlirl.irl.lockstep import LOCKSTEP_MAX_WIDTH, lockstep_local_steps
 from fmlirl.irl.records import add_evaluations, privacy_ledger, round_row, run_summary
 
 
-class Tamper(Protocol):
-    """Changes chosen clients' updates before aggregation: an experiment option (the networked
-    server has none)."""
+class UpdateTransform(Protocol):
+    """Changes chosen clients' updates between their local steps and the aggregation: a hook of
+    the in-process simulation (the networked server has none)."""
 
     @property
     def clients(self) -> Collection[int]:
@@ -58,7 +58,7 @@ class Tamper(Protocol):
         ...
 
     def describe(self) -> dict[str, Any]:
-        """What it does, for ``summary.json`` (key ``tamper``)."""
+        """What it does, for ``summary.json`` (key ``update_transforms``, one entry each)."""
         ...
 
 
@@ -97,29 +97,30 @@ def run_clients_local_steps(learners: Sequence[Learner], steps: int) -> list[dic
 
 
 def run_round(learners: Sequence[Learner], settings: RunSettings, reference: Groups | None = None,
-              round_: int = 1, tamper: Tamper | None = None,
+              round_: int = 1, transforms: Sequence[UpdateTransform] = (),
               before_aggregation: Callable[[Sequence[Learner]], None] | None = None,
               ) -> list[dict[str, float]]:
     """T local steps on every client, then the mode's aggregation; per-client mean metrics.
 
     ``reference`` is the previous round's global model (None in round 1), against which robust
-    aggregation clips updates. ``tamper`` changes its clients' updates before aggregation.
+    aggregation clips updates. ``transforms`` change their clients' updates before aggregation,
+    in order.
     ``before_aggregation`` sees the learners after their local steps and before any
     synchronisation (every mode, also when nothing is aggregated).
     """
     names = groups_for_mode(settings.aggregate, learners[0].group_names)
     federated = bool(names) and len(learners) > 1
-    tampered = sorted(i for i in tamper.clients if federated) if tamper is not None else []
-    start = {i: learners[i].get_groups(names) for i in tampered}
+    changed = sorted({i for t in transforms for i in t.clients}) if federated else []
+    start = {i: learners[i].get_groups(names) for i in changed}
     means = run_clients_local_steps(learners, settings.local_steps)
     if before_aggregation is not None:
         before_aggregation(learners)
     if federated:
         weights = aggregation_weights(settings.weighting, [lr.num_demos for lr in learners])
         updates = [lr.get_groups(names) for lr in learners]
-        for i in tampered:
-            assert tamper is not None
-            updates[i] = tamper(i, round_, updates[i], start[i])
+        for transform in transforms if federated else ():
+            for i in sorted(transform.clients):
+                updates[i] = transform(i, round_, updates[i], start[i])
         if settings.compression.active():  # what the server decodes of each coded update
             updates = [roundtrip_groups(u, settings.compression, reference) for u in updates]
         if settings.privacy.secure_aggregation:
@@ -209,25 +210,26 @@ def _finite(learners: Sequence[Learner]) -> list[FiniteLearner]:
     return [lr for lr in learners if isinstance(lr, FiniteLearner)]
 
 
-def _check_tamper(tamper: Tamper, settings: RunSettings, learners: Sequence[Learner]) -> None:
+def _check_transform(transform: UpdateTransform, settings: RunSettings,
+                     learners: Sequence[Learner]) -> None:
     if not groups_for_mode(settings.aggregate, learners[0].group_names) or len(learners) < 2:
-        raise ConfigError(f"tampering changes aggregated updates; aggregate="
+        raise ConfigError(f"an update transform changes aggregated updates; aggregate="
                           f"{settings.aggregate.value} with {len(learners)} learner(s) aggregates none")
-    bad = [i for i in tamper.clients if not 0 <= i < len(learners)]
+    bad = [i for i in transform.clients if not 0 <= i < len(learners)]
     if bad:
-        raise ConfigError(f"tampered clients {sorted(tamper.clients)}: the run has clients "
+        raise ConfigError(f"transformed clients {sorted(transform.clients)}: the run has clients "
                           f"0..{len(learners) - 1}")
 
 
 def simulate(settings: RunSettings, shards: Sequence[Shard], out: Path | None = None,
              progress: bool = True, on_round: Callable[[dict[str, Any]], None] | None = None,
-             tamper: Tamper | None = None) -> RunResult:
+             transforms: Sequence[UpdateTransform] = ()) -> RunResult:
     """Run the federation; with ``out``, write metrics.jsonl (a line per round, as it ends),
     summary.json and the learned reward(s) there. Returns the summary and the rows."""
     t0 = time.perf_counter()
     learners = build_learners(settings, shards)
-    if tamper is not None:
-        _check_tamper(tamper, settings, learners)
+    for transform in transforms:
+        _check_transform(transform, settings, learners)
     random_return = learners[0].random_return()
     # Theorem 1's diagnostics read every shard in the clear: not in a run that is private.
     diagnostics = (FiniteDiagnostics(settings, shards) if isinstance(learners[0], FiniteLearner)
@@ -244,7 +246,7 @@ def simulate(settings: RunSettings, shards: Sequence[Shard], out: Path | None = 
         r = m + 1
         evaluated = r % settings.eval_every == 0 or r == settings.rounds
         hook = diagnostics.before_aggregation if diagnostics is not None and evaluated else None
-        training = run_round(learners, settings, reference, r, tamper, hook)
+        training = run_round(learners, settings, reference, r, transforms, hook)
         if names and len(learners) > 1:
             reference = learners[0].get_groups(names)  # the global model every client now holds
         row = round_row(r, settings.local_steps, dict(enumerate(training)))
@@ -268,8 +270,8 @@ def simulate(settings: RunSettings, shards: Sequence[Shard], out: Path | None = 
                           random_return=random_return,
                           env_steps=sum(lr.env_steps for lr in learners),
                           wall_seconds=time.perf_counter() - t0)
-    if tamper is not None:
-        summary["tamper"] = tamper.describe()
+    if transforms:
+        summary["update_transforms"] = [t.describe() for t in transforms]
     if out is not None:
         save_tensors(out / "reward.safetensors", learners[0].reward_state(),
                      {"env_id": settings.env, "aggregate": settings.aggregate.value})

@@ -98,9 +98,10 @@ def test_attack_needs_a_federation_and_real_clients_and_is_recorded(
                                  (AggregateMode.NONE, (0,), "aggregates none")]:
         attack = Poisoner(AttackConfig(kind="scale", clients=clients), 0)
         with pytest.raises(ConfigError, match=match):
-            simulate(one.model_copy(update={"aggregate": mode}), shards, progress=False, tamper=attack)
+            simulate(one.model_copy(update={"aggregate": mode}), shards, progress=False, transforms=[attack])
     attack = Poisoner(AttackConfig(kind="sign_flip", clients=(1,), strength=4.0), 0)
     median = RunSettings(env=GRID, rounds=1, local_steps=1, robust=RobustConfig(reward="median"))
-    summary = simulate(median, shards, progress=False, tamper=attack).summary
-    assert summary["tamper"]["attack"]["kind"] == "sign_flip" and summary["robust"]["reward"] == "median"
-    assert "tamper" not in simulate(one, shards, progress=False).summary
+    summary = simulate(median, shards, progress=False, transforms=[attack]).summary
+    assert summary["update_transforms"][0]["attack"]["kind"] == "sign_flip"
+    assert summary["robust"]["reward"] == "median"
+    assert "update_transforms" not in simulate(one, shards, progress=False).summary
