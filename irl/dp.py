@@ -86,7 +86,7 @@ def release(sampled: torch.Tensor, trajectories: int, dp: DPConfig,
 # The accountant (Google's dp-accounting).
 
 def _event(noise_multiplier: float, sample_rate: float, steps: int):  # type: ignore[no-untyped-def]
-    import dp_accounting
+    import dp_accounting  # start-up: ~3 s to import, needed only by runs with DP
 
     step = dp_accounting.GaussianDpEvent(noise_multiplier)
     if sample_rate < 1:
@@ -97,7 +97,7 @@ def _event(noise_multiplier: float, sample_rate: float, steps: int):  # type: ig
 def _accountant(kind: Accountant):  # type: ignore[no-untyped-def]
     # RDP's search logs a warning for every order it cannot bound (near 1): not news.
     logging.getLogger("absl").setLevel(logging.ERROR)
-    from dp_accounting import pld, rdp
+    from dp_accounting import pld, rdp  # start-up: as in _event
 
     if kind == "rdp":
         return rdp.RdpAccountant()
@@ -125,7 +125,7 @@ def calibrate(epsilon: float, delta: float, sample_rate: float, steps: int,
     """The smallest noise multiplier (to 1e-3 relative) whose ``steps`` reward steps at
     ``sample_rate`` spend at most ``epsilon`` at ``delta``; :class:`BudgetError` if even
     :data:`MAX_NOISE` does not."""
-    import dp_accounting
+    import dp_accounting  # start-up: as in _event
 
     def make(sigma: float):  # type: ignore[no-untyped-def]
         return _event(sigma, sample_rate, steps)

@@ -16,12 +16,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
+import torch
 
 from fmlirl.common.shards import Shard, save_shard
+from fmlirl.common.tensors import save_tensors
 from fmlirl.irl import soft
+from fmlirl.irl.continuous import random_policy_return
 from fmlirl.irl.finite import default_gamma
 from fmlirl.irl.mdp import GRIDWORLD_ID, TINY_GRIDWORLD_ID, FiniteMDP, make_mdp
+from fmlirl.irl.sac import SAC, SACConfig, evaluate, train_sac
 
 # Expertise levels per finite env: (name, beta), best first; trajectory length per env.
 FINITE_LEVELS: dict[str, tuple[tuple[str, float], ...]] = {
@@ -92,10 +97,6 @@ def continuous_expert_shards(env_id: str, out_dir: Path, steps: int = 30_000,
     """Train SAC on the true reward, keep a checkpoint at every evaluation, and write one shard
     per expertise level from the checkpoint whose score is nearest the level's fraction of
     (best - random). Demonstrations use the deterministic (mean) action."""
-    import gymnasium as gym
-
-    from fmlirl.common.tensors import save_tensors
-
     run = _train_and_score(env_id, steps, seed, eval_every, sac_config)
     sac, checkpoints, scores, random_return = run.sac, run.checkpoints, run.scores, run.random_return
     best = max(scores, key=lambda h: h[1])
@@ -146,11 +147,6 @@ def _train_and_score(env_id: str, steps: int, seed: int, eval_every: int,
                      sac_config: Any, score_episodes: int = 20) -> _ScoredRun:
     """Train SAC, keep the actor every ``eval_every`` steps, and score every checkpoint again on
     ``score_episodes`` fresh deterministic episodes (env seeds seed + 50_000, ...)."""
-    import torch
-
-    from fmlirl.irl.continuous import random_policy_return
-    from fmlirl.irl.sac import SAC, SACConfig, evaluate, train_sac
-
     config = sac_config or SACConfig()
     checkpoints: dict[int, dict[str, torch.Tensor]] = {}
 
@@ -244,11 +240,6 @@ def paper_expert_shards(env_id: str, out_dir: Path, levels: int = 5, trajectorie
     starts from the same initial states (env seeds 100_000 + 10_000 * seed + j), so that the
     levels' returns compare pair by pair.
     """
-    import gymnasium as gym
-
-    from fmlirl.common.tensors import save_tensors
-    from fmlirl.irl.sac import SACConfig, evaluate
-
     if not 1 <= trajectories <= 1000:
         raise ValueError(f"trajectories must be in [1, 1000], got {trajectories}")
     if score_episodes < 1:
