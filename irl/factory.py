@@ -7,7 +7,6 @@ all build their learners here, so client i is the same learner wherever it runs.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
 
 import gymnasium as gym
 import numpy as np
@@ -17,10 +16,8 @@ from fmlirl.irl.baselines import BCLearner, FIRLLearner, GAILLearner
 from fmlirl.irl.config import LearnerConfig
 from fmlirl.irl.continuous import ContinuousLearner
 from fmlirl.irl.finite import FiniteLearner, finite_spec
+from fmlirl.irl.learner import Learner
 from fmlirl.irl.mdp import is_finite_env, make_mdp
-
-if TYPE_CHECKING:  # cycle while fmlirl.irl.learner re-exports this module's names
-    from fmlirl.irl.learner import Learner
 
 
 def is_finite(env_id: str) -> bool:

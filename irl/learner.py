@@ -86,16 +86,3 @@ def run_local_steps(learner: Learner, steps: int,
         if after_step is not None:
             after_step(k + 1)
     return sums
-
-
-# Re-exported while the importers move to fmlirl.irl.factory (removed in the same change).
-from fmlirl.irl.factory import (  # noqa: E402
-    client_seed,
-    federated_learner,
-    is_finite,
-    make_learner,
-    space_spec,
-)
-
-__all__ = ["Learner", "client_seed", "federated_learner", "is_finite", "make_learner",
-           "run_local_steps", "space_spec"]

@@ -23,6 +23,7 @@ from pathlib import Path
 
 from fmlirl.common.config import ConfigError, add_flags, load_settings
 from fmlirl.common.logs import configure_logging, get_logger
+from fmlirl.irl.presets import epilog
 from fmlirl.server.settings import ServerSettings
 
 LINGER_S = 1.0
@@ -30,8 +31,6 @@ LINGER_S = 1.0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from fmlirl.irl.presets import epilog
-
     parser = argparse.ArgumentParser(prog="fml-server", description="F-ML-IRL federation server",
                                      epilog=epilog(), formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", help="TOML file with the same keys as the flags")
@@ -41,11 +40,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def serve(settings: ServerSettings) -> int:
     """Run the federation; returns the exit status."""
+    # reason: torch, grpc and the learners load only to serve, not for --help or a bad flag
     import torch
 
     from fmlirl.common.aggregation import AggregateMode
     from fmlirl.common.files import write_atomic
-    from fmlirl.irl.learner import space_spec
+    from fmlirl.irl.factory import space_spec
     from fmlirl.server.auth import resolve_security
     from fmlirl.server.coordinator import Coordinator
     from fmlirl.server.service import start_server
@@ -69,7 +69,7 @@ def serve(settings: ServerSettings) -> int:
         return 0
     sink = None
     if settings.tensorboard_dir:
-        from fmlirl.common.tensorboard import TensorBoardSink
+        from fmlirl.common.tensorboard import TensorBoardSink  # reason: the tensorboard extra
 
         sink = TensorBoardSink(settings.tensorboard_dir)
         coordinator.row_listeners.append(sink)
@@ -80,7 +80,7 @@ def serve(settings: ServerSettings) -> int:
         run_dir = Path(settings.run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
         if settings.metrics_port >= 0:
-            from fmlirl.server.ops import OpsServer
+            from fmlirl.server.ops import OpsServer  # reason: prometheus-client, only with a port
 
             ops = OpsServer(coordinator.ops_view, server.service.calls,
                             settings.metrics_host, settings.metrics_port)

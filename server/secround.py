@@ -14,11 +14,16 @@ then the sum of the survivors' inputs is unmasked (``DONE``). A round that canno
 than two clients, or than the threshold, left at a step; shares that do not reconstruct) is
 ``ABANDONED``: the coordinator closes it without changing the global model.
 
-Everything here runs under the coordinator's lock; nothing talks to the network.
+Everything here runs under the coordinator's lock; nothing talks to the network, and nothing
+imports protobuf: a client's step arrives as a :class:`StepRequest` and is answered with a
+:class:`StepReply` (the fields of ``fmlirl.v1.SecAggRequest`` / ``SecAggReply``, which the
+servicer converts).
 """
 
 from __future__ import annotations
 
+import hashlib
+import secrets
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import IntEnum
@@ -27,16 +32,15 @@ import numpy as np
 
 from fmlirl.common.logs import get_logger
 from fmlirl.common.secagg import (
-    SHARE_BYTES,
     Advert,
     PrivacyConfig,
     Reveal,
-    SecAggError,
     SecAggServer,
     Shares,
+    check_weights,
     threshold_of,
 )
-from fmlirl.proto.v1 import federation_pb2 as pb
+from fmlirl.common.secagg_maths import SHARE_BYTES, FixedPoint, SecAggError
 from fmlirl.server.refusals import Code, RefusedError
 
 log = get_logger("fmlirl.server")
@@ -49,6 +53,58 @@ def _same(me: int, what: str, same: bool) -> None:
     if not same:
         raise RefusedError(Code.FAILED_PRECONDITION, f"client {me - 1} sent other {what} for "
                            "this round already")
+
+
+NO_KEYS = Advert(0, b"", b"")
+"""The keys of a request that carries none (protobuf's defaults)."""
+
+
+class Step(IntEnum):
+    """A client's step, numbered as ``fmlirl.v1.SecAggStep``."""
+
+    UNSPECIFIED = 0
+    ADVERTISE = 1
+    SHARE = 2
+    REVEAL = 3
+
+
+@dataclass(frozen=True)
+class StepRequest:
+    """One secure-aggregation step of a client (the fields of ``fmlirl.v1.SecAggRequest``; a
+    field the request lacks has its protobuf default)."""
+
+    step: int
+    """A :class:`Step` (any other number is refused)."""
+    keys: Advert = NO_KEYS
+    """ADVERTISE: its id and public keys."""
+    ciphertexts: Sequence[tuple[int, bytes]] = ()
+    """SHARE: (holder, its encrypted shares), as sent (a holder named twice is refused)."""
+    tags: Sequence[tuple[int, str, bytes]] = ()
+    """SHARE: (holder, kind, digest) of every share."""
+    poll: bool = False
+    """REVEAL: ask for the survivors only."""
+    b_shares: Sequence[tuple[int, bytes]] = ()
+    """REVEAL: (owner, share) of the survivors' self-mask seeds."""
+    s_shares: Sequence[tuple[int, bytes]] = ()
+    """REVEAL: (owner, share) of the dropped clients' mask keys."""
+
+
+@dataclass(frozen=True)
+class StepReply:
+    """The answer to a step (the fields of ``fmlirl.v1.SecAggReply``)."""
+
+    ready: bool = False
+    """False: ask again with the same request."""
+    abandoned: bool = False
+    """Skip the rest of this round."""
+    reason: str = ""
+    neighbours: Sequence[Advert] = ()
+    """ADVERTISE: the neighbours' keys."""
+    threshold: int = 0
+    weight: int = 0
+    ciphertexts: Sequence[tuple[int, bytes]] = ()
+    """SHARE: (owner, data) of the shares encrypted to this client."""
+    survivors: Sequence[int] = ()
 
 
 class Phase(IntEnum):
@@ -85,6 +141,27 @@ class SecureRound:
     def __post_init__(self) -> None:
         k = self.config.secagg_neighbours or None
         self.server = SecAggServer(self.context, 0, k)
+
+    @staticmethod
+    def open(epoch: str, number: int, selected: Sequence[int], weights: Sequence[float],
+             config: PrivacyConfig, timeout_s: float, input_deadline: float,
+             now: float) -> SecureRound:
+        """Round ``number``'s protocol for the clients ``selected`` (run indices) with their
+        aggregation ``weights``, under a context no other round or run shares (``epoch`` is the
+        server process's); abandoned at once when the weights cannot be summed exactly."""
+        # A context no other round or run shares: every agreement, share and tag is bound to it.
+        context = hashlib.sha256(f"fmlirl-secagg|{epoch}|round={number}|".encode()
+                                 + secrets.token_bytes(16)).digest()
+        ids = [i + 1 for i in selected]
+        sec = SecureRound(context, config, ids, {}, timeout_s, input_deadline, now)
+        try:
+            ws = check_weights(weights, FixedPoint(config.secagg_clip, config.secagg_frac_bits))
+        except SecAggError as e:
+            sec.phase, sec.reason = Phase.ABANDONED, str(e)
+            log.error("secure aggregation cannot sum this round", round=number, reason=str(e))
+            return sec
+        sec.weights = dict(zip(ids, ws, strict=True))
+        return sec
 
     @property
     def finished(self) -> bool:
@@ -162,25 +239,25 @@ class SecureRound:
         return sum(self.weights[i] for i in self.survivors)
 
     # -- the clients' steps ----------------------------------------------------------------
-    def _out(self, reason: str) -> pb.SecAggReply:
-        return pb.SecAggReply(abandoned=True, reason=reason)
+    def _out(self, reason: str) -> StepReply:
+        return StepReply(abandoned=True, reason=reason)
 
-    def step(self, me: int, r: pb.SecAggRequest) -> pb.SecAggReply:
+    def step(self, me: int, r: StepRequest) -> StepReply:
         """Record client ``me``'s message for its step (a repeat of the same message is a
         harmless duplicate) and answer what the next step needs, or not ready."""
         if me not in self.weights:
             raise RefusedError(Code.FAILED_PRECONDITION, f"client {me - 1} is not in this round")
         if self.phase is Phase.ABANDONED:
             return self._out(f"the round's secure aggregation was abandoned: {self.reason}")
-        if r.step == pb.SECAGG_ADVERTISE:
+        if r.step == Step.ADVERTISE:
             return self._advertise(me, r.keys)
-        if r.step == pb.SECAGG_SHARE:
+        if r.step == Step.SHARE:
             return self._share(me, r)
-        if r.step == pb.SECAGG_REVEAL:
+        if r.step == Step.REVEAL:
             return self._reveal(me, r)
         raise RefusedError(Code.INVALID_ARGUMENT, f"unknown secure-aggregation step {r.step}")
 
-    def _advertise(self, me: int, keys: pb.SecAggKeys) -> pb.SecAggReply:
+    def _advertise(self, me: int, keys: Advert) -> StepReply:
         s = self.server
         if keys.index != me:
             raise RefusedError(Code.INVALID_ARGUMENT, f"keys of id {keys.index} from client "
@@ -195,18 +272,16 @@ class SecureRound:
         else:
             return self._out("the round's keys were collected without this client's")
         if self.phase is Phase.ADVERTISE:
-            return pb.SecAggReply(ready=False, reason="waiting for the other clients' keys")
-        return pb.SecAggReply(
-            ready=True, threshold=self.threshold, weight=self.weights[me],
-            neighbours=[pb.SecAggKeys(index=j, c_public=s.adverts[j].c_public,
-                                      s_public=s.adverts[j].s_public) for j in s.graph[me]])
+            return StepReply(ready=False, reason="waiting for the other clients' keys")
+        return StepReply(ready=True, threshold=self.threshold, weight=self.weights[me],
+                         neighbours=[s.adverts[j] for j in s.graph[me]])
 
-    def _share(self, me: int, r: pb.SecAggRequest) -> pb.SecAggReply:
+    def _share(self, me: int, r: StepRequest) -> StepReply:
         s = self.server
         if me not in s.graph:
             return self._out("this client's keys are not in the round")
-        cts = {c.peer: bytes(c.data) for c in r.ciphertexts}
-        tags = {(t.holder, t.kind): bytes(t.digest) for t in r.tags}
+        cts = {peer: bytes(data) for peer, data in r.ciphertexts}
+        tags = {(holder, kind): bytes(digest) for holder, kind, digest in r.tags}
         if len(cts) != len(r.ciphertexts) or len(tags) != len(r.tags):
             raise RefusedError(Code.INVALID_ARGUMENT, "a holder named twice in the shares")
         if any(len(d) != 2 * SHARE_BYTES + 16 for d in cts.values()) or any(
@@ -226,9 +301,8 @@ class SecureRound:
         else:
             return self._out("the round's shares were collected without this client's")
         if self.phase is Phase.SHARE:
-            return pb.SecAggReply(ready=False, reason="waiting for the other clients' shares")
-        return pb.SecAggReply(ready=True, ciphertexts=[
-            pb.SecAggCiphertext(peer=i, data=d) for i, d in sorted(s.ciphertexts_for(me).items())])
+            return StepReply(ready=False, reason="waiting for the other clients' shares")
+        return StepReply(ready=True, ciphertexts=sorted(s.ciphertexts_for(me).items()))
 
     def check_input(self, me: int) -> None:
         """Whether client ``me`` may push its masked update now (FAILED_PRECONDITION if not)."""
@@ -249,19 +323,19 @@ class SecureRound:
         except SecAggError as e:
             raise RefusedError(Code.INVALID_ARGUMENT, str(e)) from None
 
-    def _reveal(self, me: int, r: pb.SecAggRequest) -> pb.SecAggReply:
+    def _reveal(self, me: int, r: StepRequest) -> StepReply:
         s = self.server
         if self.phase < Phase.REVEAL:
             if me not in s.shares:
                 return self._out("this client sent no shares this round")
-            return pb.SecAggReply(ready=False, reason="waiting for the masked updates")
+            return StepReply(ready=False, reason="waiting for the masked updates")
         if me not in self.survivors:
             return self._out("this client's masked update did not arrive in time")
         if r.poll:
-            return pb.SecAggReply(ready=True, survivors=self.survivors)
+            return StepReply(ready=True, survivors=self.survivors)
 
-        def values(vs: Sequence[pb.SecAggShareValue]) -> dict[int, int]:
-            got = {v.owner: bytes(v.value) for v in vs}
+        def values(vs: Sequence[tuple[int, bytes]]) -> dict[int, int]:
+            got = {owner: bytes(value) for owner, value in vs}
             if len(got) != len(vs) or any(len(b) != SHARE_BYTES for b in got.values()):
                 raise RefusedError(Code.INVALID_ARGUMENT, f"revealed shares have {SHARE_BYTES} "
                                    "bytes, one per owner")
@@ -276,4 +350,4 @@ class SecureRound:
                 s.add_reveal(rev)
             except SecAggError as e:
                 raise RefusedError(Code.INVALID_ARGUMENT, str(e)) from None
-        return pb.SecAggReply(ready=True, survivors=self.survivors)
+        return StepReply(ready=True, survivors=self.survivors)

@@ -1,32 +1,22 @@
-"""The gRPC layer, on grpc's asyncio server: admission, decoding and refusals; the rounds are the
-:class:`Coordinator`'s.
+"""The gRPC layer, on grpc's asyncio server: admission, decoding and refusals, and the conversion
+of protobuf messages to the plain fields the :class:`Coordinator` takes; the rounds are the
+coordinator's.
 
-Every call passes one gate, in this order, before anything per call is committed to it:
+Every call passes one gate (:mod:`fmlirl.server.gate`: who, how many, the request within its
+time, decoded here), then **the coordinator**, which validates the fields and refuses with its
+own codes. Protobuf stops at this module: a pushed chunk is handed in as its fields
+(:class:`~fmlirl.common.wire.Chunk`), a secure-aggregation step as a
+:class:`~fmlirl.server.secround.StepRequest`, and the replies are built here from the
+coordinator's plain answers.
 
-1. **who** (:class:`~fmlirl.server.auth.Authenticator`): the TLS certificate and the bearer token
-   are checked as the call starts, before its request message is read, so a peer without valid
-   credentials is refused at once and holds nothing; so is a client in the
-   :class:`PenaltyBox` (it kept sending malformed requests);
-2. **how many**: one client (one address when authentication is off) may have
-   ``max_calls_per_peer`` calls open at once, and one connection ``max_streams_per_connection``
-   HTTP/2 streams; more are refused with RESOURCE_EXHAUSTED;
-3. **the request**: it must arrive within ``first_message_timeout_s`` (DEADLINE_EXCEEDED
-   otherwise), and it is decoded here: bytes that are not the method's message are refused with
-   INVALID_ARGUMENT;
-4. **the coordinator**, which validates the fields and refuses with its own codes.
-
-Every refusal is logged, with its peer, and its reason is cut to :data:`MAX_DETAIL`
-characters in the status and the log alike; per source (client, or host when unauthenticated)
-and code, the first :data:`REFUSAL_BURST` of every :data:`REFUSAL_WINDOW_S` one line each and
-the rest counted in one line (:class:`RefusalLog`), so junk sent as fast as a peer can costs
-the log a few lines, not one per request. No call holds a thread while it waits: a long poll
-awaits a round's opening or closing (:attr:`Coordinator.listeners`), and at most
-``max_payload_sends`` replies carrying a chunk of the global model are being sent at once (so N
-clients fetching a round cost the server one model, not N; the chunk is serialized once).
-Every call runs on the one event loop except the uploads, which one folding thread takes in
-turn: the digest, decoding and checks of a Hopper-sized update (about a millisecond, most of it
-in hashlib, numpy and torch with the GIL released) run there outside the coordinator's lock, so
-heartbeats and long polls are answered meanwhile (docs/load.md has what it changed).
+No call holds a thread while it waits: a long poll awaits a round's opening or closing
+(:attr:`Coordinator.listeners`), and at most ``max_payload_sends`` replies carrying a chunk of
+the global model are being sent at once (so N clients fetching a round cost the server one
+model, not N; the chunk is serialized once). Every call runs on the one event loop except the
+uploads, which one folding thread takes in turn: the digest, decoding and checks of a
+Hopper-sized update (about a millisecond, most of it in hashlib, numpy and torch with the GIL
+released) run there outside the coordinator's lock, so heartbeats and long polls are answered
+meanwhile (docs/load.md has what it changed).
 
 The handlers are registered raw (bytes in, bytes out) for the service in ``federation.proto``;
 the generated client stubs call them unchanged.
@@ -37,10 +27,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import threading
-import time
 from collections.abc import Awaitable, Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from typing import Any
 
 import grpc
@@ -49,216 +37,61 @@ from grpc_health.v1 import health as grpc_health
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from fmlirl.common.grpc_options import channel_options
-from fmlirl.common.logs import get_logger
-from fmlirl.common.wire import show
+from fmlirl.common.secagg import Advert
+from fmlirl.common.wire import Chunk, chunk_message, show
 from fmlirl.proto.v1 import federation_pb2 as pb
+from fmlirl.server import gate
 from fmlirl.server.auth import Authenticator, AuthError, ServerSecurity
 from fmlirl.server.coordinator import NOT_OPEN, Coordinator, RefusedError
-from fmlirl.server.settings import ServerSettings
+from fmlirl.server.gate import (
+    MAX_DETAIL,
+    GateError,
+    Limits,
+    PeerCalls,
+    PenaltyBox,
+    RefusalLog,
+    Tally,
+    bounded,
+    source_of,
+)
+from fmlirl.server.secround import StepReply, StepRequest
 
-log = get_logger("fmlirl.server")
+__all__ = ["CHUNK_CACHE", "GRPC_PREFIX", "MAX_DETAIL", "MAX_WAIT_S", "SERVICE_NAME", "Changes",
+           "FederationService", "GateError", "Limits", "PeerCalls", "PenaltyBox", "RefusalLog",
+           "ServerHandle", "Tally", "bounded", "secagg_reply", "source_of", "start_server",
+           "step_request"]
+
 MAX_WAIT_S = 10.0
 """Longest a WaitRound call is held."""
-MAX_DETAIL = 512
-"""Characters of a refusal's reason in its status and its log line (a reason may quote what a
-peer sent; gRPC's metadata limit is 8 KiB)."""
 CHUNK_CACHE = 64
 """Serialized model chunks kept for WaitRound replies (of the current round's payload and final
 state; at the default chunk size at most 64 MiB, cleared when full)."""
-REFUSAL_BURST = 5
-"""Refusals logged in full per source and status code in each REFUSAL_WINDOW_S."""
-REFUSAL_WINDOW_S = 30.0
-REFUSAL_SOURCES = 4096
-"""Sources whose refusals are counted apart; beyond, refusals are counted under ``*``."""
-JUNK_STRIKES = 10
-"""Requests refused as malformed (INVALID_ARGUMENT) from one source within JUNK_WINDOW_S that put
-it in the penalty box ..."""
-JUNK_WINDOW_S = 10.0
-JUNK_BOX_S = 30.0
-"""... for this long: its calls are refused unread, each after being held for ..."""
-JUNK_HOLD_S = 10.0
-"""... this long (or the box time left, if less): a source that retries each refusal then costs
-the server a held call every JUNK_HOLD_S, not a call per attempt. At most max_calls_per_peer
-calls of a source are held; more are refused at once."""
 GRPC_PREFIX = 5
 """Bytes gRPC puts before every message (a compressed flag and the length), counted on the wire."""
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Federation"].full_name
 
 
-def bounded(text: str, limit: int = MAX_DETAIL) -> str:
-    """``text`` cut to ``limit`` characters (marked), for a status or a log line."""
-    return text if len(text) <= limit else text[: limit - 14] + " ...(cut here)"
+def step_request(r: pb.SecAggRequest) -> StepRequest:
+    """A ``SecAggRequest``'s fields, plain (lists kept as sent: duplicates are the round's to
+    refuse)."""
+    k = r.keys
+    return StepRequest(
+        step=int(r.step), keys=Advert(k.index, bytes(k.c_public), bytes(k.s_public)),
+        ciphertexts=[(c.peer, bytes(c.data)) for c in r.ciphertexts],
+        tags=[(t.holder, t.kind, bytes(t.digest)) for t in r.tags], poll=r.poll,
+        b_shares=[(v.owner, bytes(v.value)) for v in r.b_shares],
+        s_shares=[(v.owner, bytes(v.value)) for v in r.s_shares])
 
 
-class GateError(Exception):
-    """A call the gate refuses; becomes the status ``code`` with ``reason``."""
-
-    def __init__(self, code: grpc.StatusCode, reason: str) -> None:
-        super().__init__(reason)
-        self.code, self.reason = code, reason
-
-
-@dataclass(frozen=True)
-class Limits:
-    """What one peer and the whole server may hold (from :class:`ServerSettings`)."""
-
-    calls_per_peer: int
-    streams_per_connection: int
-    first_message_s: float
-    payload_sends: int
-    upload_slots: int
-
-    @classmethod
-    def of(cls, s: ServerSettings) -> Limits:
-        return cls(s.max_calls_per_peer, s.max_streams_per_connection, s.first_message_timeout_s,
-                   s.max_payload_sends, s.upload_slots)
-
-
-class PeerCalls:
-    """Open calls per peer, bounded (used on the event loop only)."""
-
-    def __init__(self, limit: int) -> None:
-        self.limit = limit
-        self.open: dict[str, int] = {}
-
-    def enter(self, peer: str) -> None:
-        n = self.open.get(peer, 0)
-        if n >= self.limit:
-            raise GateError(grpc.StatusCode.RESOURCE_EXHAUSTED, f"{n} calls of this peer are open "
-                          f"(limit {self.limit}); retry when one has ended")
-        self.open[peer] = n + 1
-
-    def leave(self, peer: str) -> None:
-        n = self.open.pop(peer, 1) - 1
-        if n > 0:
-            self.open[peer] = n
-
-
-def source_of(identity: str | None, peer: str) -> str:
-    """Whom a refusal is counted against: the authenticated client, else the peer's host (every
-    connection of one host has its own port)."""
-    if identity is not None:
-        return identity
-    host, sep, port = peer.rpartition(":")
-    return host if sep and port.isdigit() else peer
-
-
-class RefusalLog:
-    """Log lines of refusals, bounded: per source and status code, the first
-    :data:`REFUSAL_BURST` of each :data:`REFUSAL_WINDOW_S` are logged one by one, the others
-    counted and reported in one ``refusals not logged`` line when their window ends (at the next
-    refusal, at :meth:`sweep`, or at :meth:`flush`). A peer sending junk as fast as it can costs
-    the log a few lines a second, not one per request. Used on the event loop only."""
-
-    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
-        self.clock = clock
-        self._windows: dict[tuple[str, str], list[float]] = {}
-        """(source, code) -> [window start, lines logged, refusals not logged]."""
-
-    def refused(self, identity: str | None, peer: str, code: str, **fields: Any) -> None:
-        now = self.clock()
-        key = (source_of(identity, peer), code)
-        if key not in self._windows and len(self._windows) >= REFUSAL_SOURCES:
-            self.sweep()
-            if len(self._windows) >= REFUSAL_SOURCES:
-                key = ("*", code)
-        w = self._windows.get(key)
-        if w is not None and now - w[0] >= REFUSAL_WINDOW_S:
-            self._report(key, w)
-            w = None
-        if w is None:
-            w = self._windows[key] = [now, 0, 0]
-        if w[1] < REFUSAL_BURST:
-            w[1] += 1
-            log.warning("refused", code=code, peer=bounded(peer, 128), identity=identity, **fields)
-        else:
-            w[2] += 1
-
-    @property
-    def held(self) -> int:
-        """Windows held (at most :data:`REFUSAL_SOURCES` and one per code for ``*``)."""
-        return len(self._windows)
-
-    def sweep(self) -> None:
-        """Report and forget every window that has ended."""
-        now = self.clock()
-        for key in [k for k, w in self._windows.items() if now - w[0] >= REFUSAL_WINDOW_S]:
-            self._report(key, self._windows.pop(key))
-
-    def flush(self) -> None:
-        """Report every count not yet reported (the server is stopping)."""
-        for key, w in list(self._windows.items()):
-            self._report(key, w)
-        self._windows.clear()
-
-    @staticmethod
-    def _report(key: tuple[str, str], w: list[float]) -> None:
-        if w[2]:
-            log.warning("refusals not logged", source=bounded(key[0], 128), code=key[1],
-                        count=int(w[2]), window_s=REFUSAL_WINDOW_S)
-            w[2] = 0
-
-
-class PenaltyBox:
-    """Sources (see :func:`source_of`) that keep sending malformed requests, refused at the gate
-    for a while: :data:`JUNK_STRIKES` INVALID_ARGUMENT refusals within :data:`JUNK_WINDOW_S` box
-    a source for :data:`JUNK_BOX_S`, during which its calls are refused as they start
-    (RESOURCE_EXHAUSTED, naming the time left) without reading or decoding their request. At most
-    :data:`REFUSAL_SOURCES` sources are tracked; beyond, a new source is not tracked until old
-    ones have expired. Used on the event loop only."""
-
-    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
-        self.clock = clock
-        self._sources: dict[str, list[float]] = {}
-        """source -> [window start, strikes, boxed until]."""
-
-    def boxed(self, source: str) -> float:
-        """Seconds ``source`` stays in the box (0: it is not)."""
-        s = self._sources.get(source)
-        return max(0.0, s[2] - self.clock()) if s is not None else 0.0
-
-    def strike(self, source: str) -> None:
-        now = self.clock()
-        s = self._sources.get(source)
-        if s is None or (now - s[0] >= JUNK_WINDOW_S and now >= s[2]):
-            if s is None and len(self._sources) >= REFUSAL_SOURCES:
-                self._expire(now)
-                if len(self._sources) >= REFUSAL_SOURCES:
-                    return
-            s = self._sources[source] = [now, 0.0, 0.0]
-        s[1] += 1
-        if s[1] >= JUNK_STRIKES and now >= s[2]:
-            s[2] = now + JUNK_BOX_S
-            log.warning("penalty box", source=bounded(source, 128), strikes=int(s[1]),
-                        window_s=JUNK_WINDOW_S, boxed_s=JUNK_BOX_S)
-            s[0], s[1] = now + JUNK_BOX_S, 0.0  # a new window once out of the box
-
-    @property
-    def held(self) -> int:
-        """Sources tracked."""
-        return len(self._sources)
-
-    def _expire(self, now: float) -> None:
-        for k in [k for k, s in self._sources.items() if now - s[0] >= JUNK_WINDOW_S
-                  and now >= s[2]]:
-            del self._sources[k]
-
-
-class Tally:
-    """Counts by key, bumped on the event loop and read from another thread (the operators'
-    view); the keys are few (method x status code)."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._counts: dict[tuple[str, str], int] = {}
-
-    def add(self, key: tuple[str, str]) -> None:
-        with self._lock:
-            self._counts[key] = self._counts.get(key, 0) + 1
-
-    def snapshot(self) -> dict[tuple[str, str], int]:
-        with self._lock:
-            return dict(self._counts)
+def secagg_reply(a: StepReply) -> pb.SecAggReply:
+    """The ``SecAggReply`` of a step's answer."""
+    return pb.SecAggReply(
+        ready=a.ready, abandoned=a.abandoned, reason=a.reason, threshold=a.threshold,
+        weight=a.weight,
+        neighbours=[pb.SecAggKeys(index=n.index, c_public=n.c_public, s_public=n.s_public)
+                    for n in a.neighbours],
+        ciphertexts=[pb.SecAggCiphertext(peer=i, data=d) for i, d in a.ciphertexts],
+        survivors=list(a.survivors))
 
 
 class Changes:
@@ -302,7 +135,7 @@ class FederationService:
         self.sends = asyncio.Semaphore(limits.payload_sends)
         self.upload_slots = asyncio.Semaphore(limits.upload_slots)
         self.uploading: set[str] = set()
-        self._chunks: dict[int, tuple[pb.PayloadChunk, bytes]] = {}
+        self._chunks: dict[int, tuple[Chunk, bytes]] = {}
         self.folder = ThreadPoolExecutor(1, thread_name_prefix="fmlirl-fold")
         self.refusals = RefusalLog()
         self.refused = Tally()
@@ -345,7 +178,7 @@ class FederationService:
 
     async def _sweep_refusals(self) -> None:
         while True:  # counts of refusals not logged are reported within a window of their end
-            await asyncio.sleep(REFUSAL_WINDOW_S)
+            await asyncio.sleep(gate.REFUSAL_WINDOW_S)
             self.refusals.sweep()
 
     # -- the gate ---------------------------------------------------------------------------
@@ -367,7 +200,7 @@ class FederationService:
                 source = source_of(identity, peer)
                 left = self.box.boxed(source)
                 if left:  # held (a tarpit), then refused unread
-                    held = min(left, JUNK_HOLD_S)
+                    held = min(left, gate.JUNK_HOLD_S)
                     self.held.enter(source)  # at most calls_per_peer held per source
                     try:
                         await asyncio.sleep(held)
@@ -496,7 +329,7 @@ class FederationService:
             self.c.sent(v.round, len(data) + GRPC_PREFIX)
         return None
 
-    def _chunk_field(self, chunk: pb.PayloadChunk) -> bytes:
+    def _chunk_field(self, chunk: Chunk) -> bytes:
         """``RoundChunk(chunk=chunk)`` serialized, made once per chunk of a round's payload.
 
         Serialized protobuf messages concatenate into their merge, so the reply is its other
@@ -509,7 +342,7 @@ class FederationService:
             return hit[1]
         if len(self._chunks) >= CHUNK_CACHE:  # the chunks of past rounds and states
             self._chunks.clear()
-        data = pb.RoundChunk(chunk=chunk).SerializeToString()
+        data = pb.RoundChunk(chunk=chunk_message(chunk)).SerializeToString()
         self._chunks[key] = (chunk, data)
         return data
 
@@ -520,7 +353,7 @@ class FederationService:
         # On the folding thread: the digest, decoding and checks of an update release the GIL
         # for most of their time (hashlib, numpy, torch), so the loop serves other calls meanwhile.
         res = await self.loop.run_in_executor(self.folder, lambda: self._run(
-            lambda: self.c.push(r.session_id, r.round, r.nonce, r.chunk, metrics,
+            lambda: self.c.push(r.session_id, r.round, r.nonce, Chunk.of(r.chunk), metrics,
                                 r.num_local_steps, wire_bytes=size + GRPC_PREFIX)))
         return pb.PushReply(accepted=True, next_chunk_index=res.next_chunk_index,
                             complete=res.complete, duplicate=res.duplicate).SerializeToString()
@@ -530,13 +363,14 @@ class FederationService:
         """One secure-aggregation step: recorded at once (a repeat is a duplicate), then held
         like a long poll until what the next step needs is there."""
         self._owner_check(identity, r.session_id)
+        step = step_request(r)
         end = self.loop.time() + max(0.0, min(r.wait_timeout_ms / 1000.0, MAX_WAIT_S))
         while True:
             changed = self.changes.event  # taken before looking, so no change is missed
-            v: pb.SecAggReply = self._run(lambda: self.c.secagg_step(r.session_id, r.round, r))
+            v: StepReply = self._run(lambda: self.c.secagg_step(r.session_id, r.round, step))
             left = end - self.loop.time()
             if v.ready or v.abandoned or left <= 0:
-                return v.SerializeToString()
+                return secagg_reply(v).SerializeToString()
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(changed.wait(), left)
 

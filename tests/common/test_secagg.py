@@ -1,6 +1,6 @@
-"""Secure aggregation's core (common/secagg.py): fixed point, PRG, Shamir, and whole rounds in
-memory: the server's result is the survivors' sum, with dropouts after masking, a sparse
-neighbour graph, and hostile shares and inputs refused."""
+"""Secure aggregation's core (common/secagg_maths.py, common/secagg.py): fixed point, PRG,
+Shamir, and whole rounds in memory: the server's result is the survivors' sum, with dropouts
+after masking, a sparse neighbour graph, and hostile shares and inputs refused."""
 
 from __future__ import annotations
 
@@ -9,21 +9,28 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from pydantic import ValidationError
 
-from fmlirl.common.secagg import (
+from fmlirl.common.aggregation import aggregate
+from fmlirl.common.secagg import PrivacyConfig, SecAggClient, SecAggServer, run_in_memory, secure_mean
+from fmlirl.common.secagg_maths import (
     FixedPoint,
     KeyPair,
-    SecAggClient,
     SecAggError,
-    SecAggServer,
     mask,
     neighbours,
     pair_seed,
     prg,
     reconstruct,
-    run_in_memory,
     share,
 )
+from fmlirl.common.shards import bundled_shards, load_shard
+from fmlirl.irl.config import RunSettings
+from fmlirl.irl.factory import space_spec
+from fmlirl.irl.federation import build_learners, simulate
+from fmlirl.irl.learner import run_local_steps
+from fmlirl.irl.mdp import GRIDWORLD_ID
+from fmlirl.server.settings import ServerSettings
 
 CTX = b"run-1|round-7"
 
@@ -225,12 +232,6 @@ def test_simulate_with_secure_aggregation_equals_the_plain_mean() -> None:
     """The gridworld, 3 clients, weights by demonstration count: every round's aggregate goes
     through masked fixed-point sums, and the run ends where the plain mean's does, to the
     encoding's resolution (2^-24 a coordinate a round)."""
-    from fmlirl.common.shards import bundled_shards, load_shard
-    from fmlirl.irl.config import RunSettings
-    from fmlirl.irl.federation import build_learners, simulate
-    from fmlirl.irl.learner import space_spec
-    from fmlirl.irl.mdp import GRIDWORLD_ID
-
     shards = [load_shard(p, space_spec(GRIDWORLD_ID)) for p in bundled_shards(GRIDWORLD_ID)]
     base = {"env": GRIDWORLD_ID, "rounds": 4, "local_steps": 2, "weighting": "demos"}
     runs = {}
@@ -241,9 +242,6 @@ def test_simulate_with_secure_aggregation_equals_the_plain_mean() -> None:
     assert runs[True] == pytest.approx(runs[False], abs=1e-6)
     # The aggregate itself, one round: secure_mean against aggregate, with a reference (the
     # deltas coded) and without (the values).
-    from fmlirl.common.aggregation import aggregate
-    from fmlirl.common.secagg import PrivacyConfig, secure_mean
-    from fmlirl.irl.learner import run_local_steps
 
     learners = build_learners(RunSettings.model_validate(base), shards)
     reference = learners[0].get_groups(["reward", "critic"])
@@ -260,9 +258,7 @@ def test_simulate_with_secure_aggregation_equals_the_plain_mean() -> None:
 
 
 def test_secure_aggregation_settings_refuse_what_needs_single_updates() -> None:
-    from pydantic import ValidationError
 
-    from fmlirl.irl.config import RunSettings
 
     with pytest.raises(ValidationError, match=r"robust.critic = median"):
         RunSettings.model_validate({"privacy": {"secure_aggregation": True},
@@ -278,8 +274,6 @@ def test_secure_aggregation_settings_refuse_what_needs_single_updates() -> None:
 
 
 def test_secure_mean_refuses_a_coordinate_beyond_its_clip() -> None:
-    from fmlirl.common.secagg import PrivacyConfig, secure_mean
-
     ups = [{"g": {"w": torch.full((3,), v)}} for v in (1.0, 2000.0)]
     with pytest.raises(SecAggError, match=r"beyond privacy.secagg_clip"):
         secure_mean(ups, [1, 1], ["g"], None, PrivacyConfig(), CTX)
@@ -288,9 +282,7 @@ def test_secure_mean_refuses_a_coordinate_beyond_its_clip() -> None:
 
 
 def test_the_server_needs_two_clients_for_secure_aggregation(tmp_path: Path) -> None:
-    from pydantic import ValidationError
 
-    from fmlirl.server.settings import ServerSettings
 
     for bad in ({"min_clients": 1}, {"min_clients": 3, "clients_per_round": 1}):
         with pytest.raises(ValidationError, match="at least 2 clients"):

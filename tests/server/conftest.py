@@ -64,7 +64,7 @@ from fmlirl.common.aggregation import Groups
 from fmlirl.common.shards import load_shard
 from fmlirl.common.wire import PROTOCOL_VERSION, chunk_groups
 from fmlirl.irl.config import LearnerConfig
-from fmlirl.irl.learner import make_learner, space_spec
+from fmlirl.irl.factory import make_learner, space_spec
 from fmlirl.irl.mdp import GRIDWORLD_ID
 from fmlirl.proto.v1 import federation_pb2 as pb
 from fmlirl.server.checkpoint import RunState, read_state

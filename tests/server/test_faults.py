@@ -17,7 +17,7 @@ import torch
 from fmlirl.common.shards import load_shard
 from fmlirl.common.wire import PROTOCOL_VERSION, chunk_groups, group_spec
 from fmlirl.irl.config import LearnerConfig
-from fmlirl.irl.learner import space_spec
+from fmlirl.irl.factory import space_spec
 from fmlirl.irl.mdp import GRIDWORLD_ID as GRID
 from fmlirl.proto.v1 import federation_pb2 as pb
 from fmlirl.proto.v1 import federation_pb2_grpc as pb_grpc

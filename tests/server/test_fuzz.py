@@ -57,7 +57,7 @@ from fmlirl.common.wire import (
     serialize_groups,
 )
 from fmlirl.irl.config import LearnerConfig
-from fmlirl.irl.learner import make_learner, space_spec
+from fmlirl.irl.factory import make_learner, space_spec
 from fmlirl.irl.mdp import GRIDWORLD_ID as GRID
 from fmlirl.proto.v1 import federation_pb2 as pb
 from fmlirl.server.coordinator import Coordinator, RefusedError

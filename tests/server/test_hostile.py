@@ -27,14 +27,15 @@ from fmlirl.common.credentials import init_deployment
 from fmlirl.common.grpc_options import channel_options
 from fmlirl.common.shards import load_shard
 from fmlirl.common.wire import chunk_payload, serialize_groups
-from fmlirl.irl.learner import space_spec
+from fmlirl.irl.factory import space_spec
 from fmlirl.irl.mdp import GRIDWORLD_ID as GRID
 from fmlirl.proto.v1 import federation_pb2 as pb
 from fmlirl.proto.v1 import federation_pb2_grpc as pb_grpc
-from fmlirl.server import service
+from fmlirl.server import gate
 from fmlirl.server.auth import resolve_security
 from fmlirl.server.coordinator import Coordinator
-from fmlirl.server.service import MAX_DETAIL, SERVICE_NAME, start_server
+from fmlirl.server.gate import MAX_DETAIL
+from fmlirl.server.service import SERVICE_NAME, start_server
 from fmlirl.server.settings import ServerSettings
 from tests.server.conftest import Grid, Recorder, client_sec, code_of, join_req
 
@@ -83,10 +84,10 @@ class Live:
 @pytest.fixture
 def live(tmp_path: Path, creds: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[tuple[Live, Recorder]]:
     rec = Recorder()
-    monkeypatch.setattr(service, "log", rec)
+    monkeypatch.setattr(gate, "log", rec)
     # These tests send one malformed request after another from the same clients and look at each
     # answer; the penalty box that would refuse such a client has tests of its own.
-    monkeypatch.setattr(service, "JUNK_STRIKES", 10**9)
+    monkeypatch.setattr(gate, "JUNK_STRIKES", 10**9)
     srv = Live(tmp_path, creds)
     try:
         yield srv, rec
@@ -261,7 +262,7 @@ GARBAGE = [b"\xff\xff\xff\xff", b"\x0a\xff\xff\xff\x0f", b"\x0a\x05ab", b"\x07",
 def test_undecodable_requests_refused_and_logged(live: tuple[Live, Recorder],
                                                  monkeypatch: pytest.MonkeyPatch) -> None:
     srv, rec = live
-    monkeypatch.setattr(service, "REFUSAL_BURST", 1000)  # every line, not the first few a window
+    monkeypatch.setattr(gate, "REFUSAL_BURST", 1000)  # every line, not the first few a window
     channel = srv.channel("client0")
     md = srv.sec("client0").metadata()
     n = 0
@@ -284,9 +285,9 @@ def test_undecodable_requests_refused_and_logged(live: tuple[Live, Recorder],
 def test_a_client_that_keeps_sending_junk_is_refused_unread_for_a_while(
         live: tuple[Live, Recorder], monkeypatch: pytest.MonkeyPatch) -> None:
     srv, rec = live
-    monkeypatch.setattr(service, "JUNK_STRIKES", 4)
-    monkeypatch.setattr(service, "JUNK_BOX_S", 1.5)
-    monkeypatch.setattr(service, "JUNK_HOLD_S", 0.5)
+    monkeypatch.setattr(gate, "JUNK_STRIKES", 4)
+    monkeypatch.setattr(gate, "JUNK_BOX_S", 1.5)
+    monkeypatch.setattr(gate, "JUNK_HOLD_S", 0.5)
     stub0, md0 = srv.stub("client0")
     stub1, md1 = srv.stub("client1")
     junk = srv.channel("client0").unary_unary(f"/{SERVICE_NAME}/Heartbeat")
@@ -313,9 +314,9 @@ def test_a_boxed_client_is_held_and_cannot_hold_more_than_its_calls(
     retries at once costs a held call per JUNK_HOLD_S; at most max_calls_per_peer of them are held
     (more are refused at once), and other clients are served meanwhile."""
     srv, _ = live
-    monkeypatch.setattr(service, "JUNK_STRIKES", 3)
-    monkeypatch.setattr(service, "JUNK_BOX_S", 30.0)
-    monkeypatch.setattr(service, "JUNK_HOLD_S", 2.0)
+    monkeypatch.setattr(gate, "JUNK_STRIKES", 3)
+    monkeypatch.setattr(gate, "JUNK_BOX_S", 30.0)
+    monkeypatch.setattr(gate, "JUNK_HOLD_S", 2.0)
     md0 = srv.sec("client0").metadata()
     junk = srv.channel("client0").unary_unary(f"/{SERVICE_NAME}/PushUpdate")
     for _ in range(3):
@@ -378,7 +379,7 @@ async def _hold(target: str, sec: ClientSecurity, n: int, token: bool,
 def test_stalled_and_unauthenticated_streams_while_honest_clients_finish(
         tmp_path: Path, creds: Path, grid: Grid, monkeypatch: pytest.MonkeyPatch) -> None:
     rec = Recorder()
-    monkeypatch.setattr(service, "log", rec)
+    monkeypatch.setattr(gate, "log", rec)
     srv = Live(tmp_path, creds, first_message_timeout_s=120, max_calls_per_peer=16,
                heartbeat_interval_s=0.5, liveness_timeout_s=6)
     release = threading.Event()

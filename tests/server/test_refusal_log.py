@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import pytest
 
-from fmlirl.server import service
-from fmlirl.server.service import (
+from fmlirl.server import gate
+from fmlirl.server.gate import (
     JUNK_BOX_S,
     JUNK_STRIKES,
     JUNK_WINDOW_S,
@@ -33,7 +33,7 @@ class Clock:
 @pytest.fixture
 def rec(monkeypatch: pytest.MonkeyPatch) -> Recorder:
     r = Recorder()
-    monkeypatch.setattr(service, "log", r)
+    monkeypatch.setattr(gate, "log", r)
     return r
 
 

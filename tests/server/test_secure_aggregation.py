@@ -23,17 +23,21 @@ from fmlirl.common.aggregation import Groups, aggregate
 from fmlirl.common.grpc_options import client_channel_options
 from fmlirl.common.secagg import (
     MASKED,
-    SHARE_BYTES,
-    FixedPoint,
+    Advert,
     PrivacyConfig,
     SecAggClient,
     SecAggServer,
+    Shares,
 )
-from fmlirl.common.shards import Shard, load_shard
+from fmlirl.common.secagg_maths import SHARE_BYTES, FixedPoint
+from fmlirl.common.shards import Shard, bundled_shards, load_shard
 from fmlirl.common.tensors import load_tensors
 from fmlirl.common.wire import chunk_groups
+from fmlirl.irl.config import RunSettings
+from fmlirl.irl.federation import simulate
 from fmlirl.proto.v1 import federation_pb2 as pb
 from fmlirl.proto.v1 import federation_pb2_grpc as pb_grpc
+from fmlirl.server import gate
 from fmlirl.server.coordinator import Coordinator
 from fmlirl.server.service import ServerHandle, start_server
 from tests.server.conftest import Grid
@@ -177,10 +181,6 @@ def test_run_client_over_the_network_equals_simulate(live: Callable[..., Live], 
     """fml-client's own loop (learners, 2 rounds of 2 local steps, weights by demonstration
     count): the network's reward is simulate's under secure aggregation, bit for bit (the
     masks cancel exactly), and the plain run's to the encoding's resolution."""
-    from fmlirl.common.shards import bundled_shards
-    from fmlirl.irl.config import RunSettings
-    from fmlirl.irl.federation import simulate
-
     base = {"env": grid.env, "rounds": 2, "local_steps": 2, "weighting": "demos"}
     lv = live(3, **base)
     shards = [load_shard(p, grid.space) for p in bundled_shards(grid.env)]
@@ -249,11 +249,9 @@ def test_hostile_steps_are_refused_and_the_round_stays_correct(
     """Client 0 is hostile: at each step it first sends what it must not (statuses checked),
     then plays honestly; clients 1 and 2 are honest. Client 3 advertises keys but never shares
     (so its masked update is refused). The aggregate is the plain mean of 0, 1, 2."""
-    from fmlirl.server import service
-
     # Without authentication refusals count per host, and every client here is 127.0.0.1: keep
     # the hostile one's refusals from putting the honest ones in the penalty box.
-    monkeypatch.setattr(service, "JUNK_STRIKES", 1000)
+    monkeypatch.setattr(gate, "JUNK_STRIKES", 1000)
     lv = live(4, secagg_timeout_s=6.0)
     sessions = [lv.session(i) for i in range(4)]
     bad = sessions[0]
@@ -288,8 +286,6 @@ def test_hostile_steps_are_refused_and_the_round_stays_correct(
         index=1, c_public=other.c.public, s_public=other.s.public))) == \
         grpc.StatusCode.FAILED_PRECONDITION  # its keys for the round are fixed
     sa.threshold = adv.threshold
-    from fmlirl.common.secagg import Advert
-
     adverts = {k.index: Advert(k.index, bytes(k.c_public), bytes(k.s_public)) for k in adv.neighbours}
     shares = sa.make_shares(adverts, sorted(adverts))
     cts = [pb.SecAggCiphertext(peer=j, data=d) for j, d in sorted(shares.ciphertexts.items())]
@@ -352,8 +348,6 @@ def test_a_share_forged_for_one_holder_drops_that_holder_not_the_round(
     leaves the round instead of sending an update that would make the sum undecodable, and the
     round completes with 0, 2 and 3 at its deadline, client 1's masks removed with its
     reconstructed key."""
-    from fmlirl.common.secagg import Shares
-
     lv = live(4, round_deadline_s=4.0)
 
     def forge(step: SecureStep) -> None:

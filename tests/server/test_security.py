@@ -22,6 +22,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from fmlirl.cli.main import main as fml_main
 from fmlirl.client.security import ClientSecurity, SecurityError, resolve_client_security
 from fmlirl.common.config import ConfigError
 from fmlirl.common.credentials import (
@@ -33,12 +34,14 @@ from fmlirl.common.credentials import (
     revoke_client,
 )
 from fmlirl.common.grpc_options import channel_options
-from fmlirl.irl.learner import space_spec
+from fmlirl.irl.factory import space_spec
 from fmlirl.irl.mdp import GRIDWORLD_ID as GRID
 from fmlirl.proto.v1 import federation_pb2 as pb
 from fmlirl.proto.v1 import federation_pb2_grpc as pb_grpc
+from fmlirl.server import gate
 from fmlirl.server.auth import ServerSecurity, resolve_security
 from fmlirl.server.coordinator import Coordinator
+from fmlirl.server.main import main as server_main
 from fmlirl.server.service import start_server
 from fmlirl.server.settings import ServerSettings
 from tests.server.conftest import Recorder, client_sec, code_of, join_req
@@ -106,16 +109,14 @@ def test_init_lays_out_private_files_and_is_idempotent(creds: Path, tmp_path: Pa
 
 
 def test_cli_init_revoke_show(tmp_path: Path) -> None:
-    from fmlirl.cli.main import main
-
     out = tmp_path / "d"
-    assert main(["credentials", "init", "--out", str(out), "--clients", "x,y"]) == 0
-    assert main(["credentials", "revoke", "--out", str(out), "y"]) == 0
+    assert fml_main(["credentials", "init", "--out", str(out), "--clients", "x,y"]) == 0
+    assert fml_main(["credentials", "revoke", "--out", str(out), "y"]) == 0
     reg = load_registry(out / "server" / "clients.toml")
     assert reg.clients["y"].revoked and not reg.clients["x"].revoked
-    assert main(["credentials", "revoke", "--out", str(out), "y", "--undo"]) == 0
+    assert fml_main(["credentials", "revoke", "--out", str(out), "y", "--undo"]) == 0
     assert not load_registry(out / "server" / "clients.toml").clients["y"].revoked
-    assert main(["credentials", "revoke", "--out", str(out), "nobody"]) == 2
+    assert fml_main(["credentials", "revoke", "--out", str(out), "nobody"]) == 2
 
 
 @pytest.mark.parametrize(("text", "match"), [
@@ -179,9 +180,7 @@ def test_server_refuses_plaintext_unless_asked(tmp_path: Path, creds: Path) -> N
 
 
 def test_fml_server_exits_2_without_tls_or_insecure(tmp_path: Path) -> None:
-    from fmlirl.server.main import main
-
-    assert main(["--run-dir", str(tmp_path / "run"), "--rounds", "1"]) == 2
+    assert server_main(["--run-dir", str(tmp_path / "run"), "--rounds", "1"]) == 2
     assert not (tmp_path / "run" / "port").exists()
 
 
@@ -235,10 +234,8 @@ def mtls(tmp_path: Path, creds: Path) -> Iterator[Served]:
 
 def test_mutual_tls_admits_registered_clients_only(mtls: Served, creds: Path, other_ca: Path,
                                                    monkeypatch: pytest.MonkeyPatch) -> None:
-    from fmlirl.server import service
-
     rec = Recorder()
-    monkeypatch.setattr(service, "log", rec)
+    monkeypatch.setattr(gate, "log", rec)
     ok = mtls.stub(client_sec(creds, "client0"))
     md = client_sec(creds, "client0").metadata()
     reply = ok.Join(join_req("client0"), timeout=10, metadata=md)

@@ -30,9 +30,16 @@ from typing import Any
 import pytest
 import torch
 
+import fmlirl.server.checkpoint as ck
 from fmlirl.common.shards import bundled_shards
+from fmlirl.common.wire import PROTOCOL_VERSION, chunk_groups
+from fmlirl.irl.factory import space_spec
 from fmlirl.irl.mdp import GRIDWORLD_ID as GRID
+from fmlirl.server import coordinator
 from fmlirl.server.checkpoint import STATE_FILE, load_checkpoint
+from fmlirl.server.coordinator import Coordinator
+from fmlirl.server.main import main as server_main
+from fmlirl.server.settings import ServerSettings
 
 SHARDS = bundled_shards(GRID)
 pytestmark = pytest.mark.multiprocess
@@ -297,11 +304,6 @@ class _Died(BaseException):
 
 def _one_round_run(run_dir: Path) -> tuple[Any, dict[str, Any]]:
     """An in-process coordinator with its one round closed; and its settings as flags."""
-    from fmlirl.common.wire import PROTOCOL_VERSION, chunk_groups
-    from fmlirl.irl.learner import space_spec
-    from fmlirl.server.coordinator import Coordinator
-    from fmlirl.server.settings import ServerSettings
-
     flags = {"env": GRID, "rounds": 1, "local_steps": 1, "run_dir": str(run_dir),
              "aggregate": "reward_only"}
     space = space_spec(GRID)
@@ -318,8 +320,6 @@ def test_death_after_final_state_leaves_metrics_complete(tmp_path: Path,
                                                          monkeypatch: pytest.MonkeyPatch) -> None:
     """metrics.jsonl is written before state.json: once a finished state.json is on disk (and a
     restart would only say 'already finished'), every row is too."""
-    import fmlirl.server.checkpoint as ck
-
     run_dir = tmp_path / "run"
     c, _ = _one_round_run(run_dir)
     real = ck.write_atomic
@@ -340,16 +340,13 @@ def test_death_after_final_state_leaves_metrics_complete(tmp_path: Path,
 
 def test_death_while_writing_the_outputs_is_finished_by_a_restart(tmp_path: Path,
                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
-    import fmlirl.server.checkpoint as ck
-    from fmlirl.server.main import main as server_main
-
     run_dir = tmp_path / "run"
     c, flags = _one_round_run(run_dir)
 
     def die(*args: Any) -> None:
         raise _Died
 
-    monkeypatch.setattr(ck, "write_outputs", die)
+    monkeypatch.setattr(coordinator, "write_outputs", die)
     with pytest.raises(_Died):
         c.finish()
     monkeypatch.undo()
