@@ -208,7 +208,8 @@ class GAILLearner(ContinuousLearner):
             r = logit
         return cfg.gail_reward_scale * r
 
-    def reward_step(self, a_obs: Tensor, a_act: Tensor, a_mask: Tensor) -> dict[str, float]:
+    def reward_step(self, a_obs: Tensor, a_act: Tensor, a_mask: Tensor,
+                    a_absorbing: Tensor | None = None) -> dict[str, float]:
         """``disc_steps`` discriminator updates: expert states against agent states from the
         replay buffer (``gail_agent_states="buffer"``) or from this step's trajectories."""
         cfg = self.config.irl
@@ -282,7 +283,8 @@ class FIRLLearner(ContinuousLearner):
         self.disc_steps = cfg.disc_steps or 1200
         self.disc_batch = cfg.disc_batch or 800
 
-    def reward_step(self, a_obs: Tensor, a_act: Tensor, a_mask: Tensor) -> dict[str, float]:
+    def reward_step(self, a_obs: Tensor, a_act: Tensor, a_mask: Tensor,
+                    a_absorbing: Tensor | None = None) -> dict[str, float]:
         cfg = self.config.irl
         states = a_obs[a_mask > 0]
 

@@ -82,6 +82,14 @@ class ContinuousConfig(_Frozen):
         "constant (Theorem 1 assumes sigma in (0, 1))")
     reward_weight_decay: float = Field(1e-3, ge=0, description="reward Adam weight decay (L2)")
     reward_clamp: float = Field(10.0, gt=0, description="reward output clamped to [-c, c]")
+    terminations: Literal["literal", "absorbing"] = Field(
+        "literal", description="what a real termination (a fall) is worth: literal = the "
+        "trajectory's reward sum stops there and SAC does not bootstrap past it (the reward's sign "
+        "then decides whether falling pays); absorbing = after a termination the trajectory stays "
+        "in an absorbing state whose reward r_abs is learned with the reward (a parameter of its "
+        "group): the expert and agent sums count it for the rest of the horizon, SAC bootstraps "
+        "a terminal transition with r_abs / (1 - gamma) (DAC's absorbing states, f-IRL's fixed "
+        "horizon); mlirl only, not with DP")
     discount_reward: bool = Field(
         False, description="weight reward sums by gamma^t as in eq. (10)-(11); off = the "
         "reference code's undiscounted sums")
@@ -116,6 +124,13 @@ class ContinuousConfig(_Frozen):
     bc_batch: int = Field(1000, ge=1, description="bc: expert (s, a) pairs per gradient step "
                           "(all of them if fewer)")
     bc_lr: float = Field(1e-3, gt=0, description="bc: actor Adam learning rate")
+
+    @model_validator(mode="after")
+    def _absorbing_is_mlirls(self) -> ContinuousConfig:
+        if self.terminations == "absorbing" and self.method != "mlirl":
+            raise ValueError(f"irl.terminations absorbing is an F-ML-IRL option; method is "
+                             f"{self.method!r}")
+        return self
 
     @model_validator(mode="before")
     @classmethod

@@ -35,9 +35,12 @@ EVAL_SEED = 1_000_003  # evaluation episodes use fixed env seeds, disjoint from 
 
 
 class RewardNet(nn.Module):
-    """r(s) or r(s, a) (normalised action): ReLU MLP, output clamped to [-c, c]."""
+    """r(s) or r(s, a) (normalised action): ReLU MLP, output clamped to [-c, c]; with
+    ``absorbing``, also the reward r_abs of the absorbing state after a real termination (one
+    parameter, ``absorbing`` in the state dict, starting at 0, clamped alike)."""
 
-    def __init__(self, in_dim: int, hidden: Sequence[int], clamp: float) -> None:
+    def __init__(self, in_dim: int, hidden: Sequence[int], clamp: float,
+                 absorbing: bool = False) -> None:
         super().__init__()
         layers: list[nn.Module] = []
         for i, o in itertools.pairwise([in_dim, *hidden]):
@@ -45,9 +48,15 @@ class RewardNet(nn.Module):
         layers.append(nn.Linear([in_dim, *hidden][-1], 1))
         self.net = nn.Sequential(*layers)
         self.clamp = clamp
+        self.absorbing = nn.Parameter(torch.zeros(1)) if absorbing else None
 
     def forward(self, x: Tensor) -> Tensor:
         return self.net(x).squeeze(-1).clamp(-self.clamp, self.clamp)
+
+    def absorbing_reward(self) -> Tensor:
+        """r_abs, shape (1,) (only with ``absorbing``)."""
+        assert self.absorbing is not None, "this reward has no absorbing state"
+        return self.absorbing.clamp(-self.clamp, self.clamp)
 
 
 def reward_nets_forward(nets: Sequence[RewardNet], x: Tensor) -> Tensor:
@@ -94,6 +103,11 @@ class Rollouts:
         """Whether step t is still to be taken: within the horizon and some env still running."""
         return t < self.horizon and bool(self.alive.any())
 
+    def absorbing_mask(self) -> Tensor:
+        """(K, H): 1 at the steps after a real termination, up to the horizon (where the
+        trajectory sits in the absorbing state), else 0."""
+        return torch.from_numpy((self.mask == 0) & self.terminated[:, None]).float()
+
     def step(self, learner: ContinuousLearner, t: int, actions: np.ndarray) -> None:
         """Record step t (the current observations, ``actions`` (K, act)), then step every env
         that still runs; a real termination or the time limit ends its trajectory."""
@@ -137,7 +151,11 @@ class ContinuousLearner:
         in_dim = self.obs_dim + (self.act_dim if cfg.reward_input == "sa" else 0)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(init_seed + 7919)
-            self.reward_net = RewardNet(in_dim, cfg.reward_hidden, cfg.reward_clamp)
+            self.reward_net = RewardNet(in_dim, cfg.reward_hidden, cfg.reward_clamp,
+                                        absorbing=cfg.terminations == "absorbing")
+        if cfg.terminations == "absorbing" and config.dp.enabled:
+            raise ValueError("irl.terminations absorbing is not available with differential "
+                             "privacy yet (the released expert term has no absorbing part)")
         self.reward_opt = torch.optim.Adam(self.reward_net.parameters(), lr=cfg.reward_lr,
                                            weight_decay=cfg.reward_weight_decay)
         self.current_obs = np.ravel(self.env.reset(seed=seed)[0]).astype(np.float32)
@@ -158,15 +176,23 @@ class ContinuousLearner:
         # Under DP the horizon must not come from the demonstrations: the env's time limit.
         public = limit if self.config.dp.enabled and limit else L
         self.horizon = self.config.irl.horizon or public
-        obs, act, mask = [], [], []
+        obs, act, mask, ended = [], [], [], []
         for s in shards:
             pad = ((0, 0), (0, L - s.observations.shape[1]), (0, 0))
             obs.append(np.pad(s.observations, pad))
             act.append(np.pad(self.sac.from_env(s.actions), pad))
             mask.append(np.pad(s.mask(), pad[:2]))
+            # ended in a real termination within the horizon (a shard without terminals: never)
+            last = np.clip(s.lengths - 1, 0, None)
+            fell = (s.terminals[np.arange(len(s.lengths)), last] if s.terminals is not None
+                    else np.zeros(len(s.lengths), dtype=bool))
+            ended.append(fell & (s.lengths <= self.horizon))
         self.expert_obs = torch.as_tensor(np.concatenate(obs)[:, : self.horizon], dtype=torch.float32)
         self.expert_act = torch.as_tensor(np.concatenate(act)[:, : self.horizon], dtype=torch.float32)
         self.expert_mask = torch.as_tensor(np.concatenate(mask)[:, : self.horizon], dtype=torch.float32)
+        self.expert_absorbing = (self.expert_mask == 0) & torch.from_numpy(np.concatenate(ended))[:, None]
+        """(K, H): the demonstrations' steps in the absorbing state (after a real termination)."""
+        self.expert_absorbing = self.expert_absorbing.float()
         self.num_demos = int(self.expert_obs.shape[0])
         if self.config.dp.enabled:  # irl/dp.py: the expert term is released by the Gaussian mechanism
             self.dp_generator = noise_generator()
@@ -191,7 +217,7 @@ class ContinuousLearner:
         self.train_policy(self.config.irl.env_steps)
         rollouts = self.sample_trajectories()
         diagnostics = self.diagnostics(rollouts)  # of the reward the policy was trained on
-        metrics = self.reward_step(*rollouts.tensors())
+        metrics = self.reward_step(*rollouts.tensors(), rollouts.absorbing_mask())
         self.steps += 1
         return {**diagnostics, **metrics, **self.sac.metrics()}
 
@@ -212,7 +238,10 @@ class ContinuousLearner:
                 for _ in range(cfg.updates_per_step):
                     batch = self.buffer.sample(cfg.batch_size, self.sac.generator)
                     with torch.no_grad():  # relabel with the current reward at sampling time
-                        batch = batch._replace(reward=self.policy_reward(batch.obs, batch.act))
+                        reward = self.policy_reward(batch.obs, batch.act)
+                        if (value := self.absorbing_value()) is not None:  # falls lead there
+                            reward = reward + batch.terminal * value
+                        batch = batch._replace(reward=reward)
                     self.sac.update(batch)
 
     def sample_trajectories(self) -> Rollouts:
@@ -227,9 +256,12 @@ class ContinuousLearner:
             t += 1
         return rollouts
 
-    def reward_step(self, a_obs: Tensor, a_act: Tensor, a_mask: Tensor) -> dict[str, float]:
+    def reward_step(self, a_obs: Tensor, a_act: Tensor, a_mask: Tensor,
+                    a_absorbing: Tensor | None = None) -> dict[str, float]:
         """The upper level on K agent trajectories (K, H, .), mask (K, H): one ML-IRL reward
-        step. A hook: GAIL and f-IRL (:mod:`fmlirl.irl.baselines`) replace it.
+        step. A hook: GAIL and f-IRL (:mod:`fmlirl.irl.baselines`) replace it. With
+        ``irl.terminations`` absorbing, both sums also count r_abs at each step in the absorbing
+        state (``a_absorbing`` (K, H) for the agent's, the demonstrations' own for theirs).
 
         Under DP the gradient is the agent term's minus the released expert gradient
         (:meth:`expert_gradient`), and nothing computed from the demonstrations in the clear
@@ -239,6 +271,13 @@ class ContinuousLearner:
             * self.step_weights(self.expert_mask)).sum(1).mean()
         r_agent = (self.reward_net(self.reward_input(a_obs, a_act))
                    * self.step_weights(a_mask)).sum(1).mean()
+        if self.reward_net.absorbing is not None:
+            r_abs = self.reward_net.absorbing_reward()
+            if a_absorbing is None:
+                raise ValueError("absorbing terminations need the agent's absorbing mask")
+            r_agent = r_agent + (r_abs * self.step_weights(a_absorbing)).sum(1).mean()
+            if r_expert is not None:
+                r_expert = r_expert + (r_abs * self.step_weights(self.expert_absorbing)).sum(1).mean()
         self.reward_opt.zero_grad(set_to_none=True)
         metrics: dict[str, float] = {}
         if r_expert is None:
@@ -276,6 +315,8 @@ class ContinuousLearner:
             out = {"irl/reward_agent_step": _per_step(self.reward_of(obs, act), mask),
                    "irl/reward_falling_step": float(self.reward_of(*self.falling_states).mean()),
                    "irl/agent_terminated": float(rollouts.terminated.mean())}
+            if self.reward_net.absorbing is not None:
+                out["irl/reward_absorbing"] = float(self.reward_net.absorbing_reward())
             if not self.config.dp.enabled:
                 out["irl/reward_expert_step"] = _per_step(
                     self.reward_of(self.expert_obs, self.expert_act), self.expert_mask)
@@ -301,6 +342,15 @@ class ContinuousLearner:
         net, evaluated as a batch of one (:func:`reward_nets_forward`, the bits the lockstep
         engine gives it). GAIL (:mod:`fmlirl.irl.baselines`) relabels with its discriminator."""
         return reward_nets_forward([self.reward_net], self.reward_input(obs, act).unsqueeze(0))[0]
+
+    def absorbing_value(self) -> Tensor | None:
+        """What a terminal transition bootstraps with under absorbing terminations, (1,):
+        gamma V_abs with V_abs = r_abs / (1 - gamma), the absorbing state's value (one action,
+        no entropy); None with literal terminations (a terminal transition bootstraps nothing)."""
+        if self.reward_net.absorbing is None:
+            return None
+        gamma = self.config.sac.gamma
+        return self.reward_net.absorbing_reward() * (gamma / (1.0 - gamma))
 
     def relabel_net(self) -> RewardNet | None:
         """The net `policy_reward` evaluates, which the lockstep engine evaluates for a batch of

@@ -64,7 +64,12 @@ def train_policies(learners: Sequence[ContinuousLearner], steps: int,
             rows = torch.stack([lr.buffer.sample_rows(batch_size, lr.sac.generator) for lr in active])
             batch = lead.buffer.split(rows)
             with torch.no_grad():  # relabel with the current reward at sampling time
-                batch = batch._replace(reward=relabel_rewards(active, batch.obs, batch.act))
+                reward = relabel_rewards(active, batch.obs, batch.act)
+                values = [lr.absorbing_value() for lr in active]
+                if any(v is not None for v in values):  # falls lead to the absorbing state
+                    reward = reward + batch.terminal * torch.stack(
+                        [v if v is not None else torch.zeros(1) for v in values])
+                batch = batch._replace(reward=reward)
             if len(active) == 1:
                 active[0].sac.update(Batch(*(t[0] for t in batch)))
             else:
@@ -101,7 +106,7 @@ def lockstep_local_step(learners: Sequence[ContinuousLearner],
     out = []
     for lr, rollouts in zip(learners, agent_trajectories(learners, engine), strict=True):
         diagnostics = lr.diagnostics(rollouts)
-        metrics = lr.reward_step(*rollouts.tensors())
+        metrics = lr.reward_step(*rollouts.tensors(), rollouts.absorbing_mask())
         lr.steps += 1
         out.append({**diagnostics, **metrics, **lr.sac.metrics()})
     return out

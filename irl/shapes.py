@@ -75,7 +75,8 @@ def _continuous(env_id: str, config: LearnerConfig) -> GroupShapes:
             reward_net = Discriminator(obs_dim, irl.disc_hidden, False)
         else:  # mlirl and f-IRL: the reward MLP on s or (s, a)
             in_dim = obs_dim + (act_dim if irl.reward_input == "sa" else 0)
-            reward_net = RewardNet(in_dim, irl.reward_hidden, irl.reward_clamp)
+            reward_net = RewardNet(in_dim, irl.reward_hidden, irl.reward_clamp,
+                                   absorbing=irl.terminations == "absorbing")
         reward = _named(reward_net.state_dict().items())
     return {"reward": reward, "critic": critic, "actor": actor}
 

@@ -132,15 +132,17 @@ def _state(lr: ContinuousLearner) -> list[torch.Tensor]:
             *(s for st in lr.reward_opt.state_dict()["state"].values() for s in st.values())]
 
 
-@pytest.mark.parametrize(("env_id", "dims", "method"), [
-    ("Pendulum-v1", (3, 1), "mlirl"), ("Hopper-v5", (11, 3), "mlirl"), ("Hopper-v5", (11, 3), "gail")])
+@pytest.mark.parametrize(("env_id", "dims", "method", "terminations"), [
+    ("Pendulum-v1", (3, 1), "mlirl", "literal"), ("Hopper-v5", (11, 3), "mlirl", "literal"),
+    ("Hopper-v5", (11, 3), "gail", "literal"), ("Hopper-v5", (11, 3), "mlirl", "absorbing")])
 def test_one_learners_local_step_is_a_lockstep_batch_of_one_bit_for_bit(
-        env_id: str, dims: tuple[int, int], method: str) -> None:
+        env_id: str, dims: tuple[int, int], method: str, terminations: str) -> None:
     """The daemon runs `ContinuousLearner.local_step` (written for one client, top to bottom);
     `fml simulate` runs irl/lockstep.py. For one learner the two are the same bits, exactly: warm-up
     actions, policy actions, relabelled rewards, updates and agent trajectories alike."""
     config = LearnerConfig(
-        irl=ContinuousConfig(env_steps=70, agent_trajectories=3, eval_episodes=1, method=method),
+        irl=ContinuousConfig(env_steps=70, agent_trajectories=3, eval_episodes=1, method=method,
+                             terminations=terminations),
         sac=SACConfig(hidden=(32, 32), batch_size=32, start_steps=60))
     shard = _shard(env_id, *dims, 0, [45, 30])
     alone = federated_learner(env_id, [shard], config, 5, 1)

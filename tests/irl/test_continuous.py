@@ -154,6 +154,37 @@ def test_diagnostics_say_what_the_reward_pays_on_expert_agent_and_falling_states
     assert summary["diagnostics_per_client"][1]["irl/reward_gap"] == last["irl/reward_gap"]
 
 
+def test_absorbing_terminations_learn_that_a_fall_costs() -> None:
+    """irl.terminations = absorbing: a fall leads to an absorbing state whose reward r_abs is a
+    parameter of the reward group. Demonstrations that never fall against an agent that does
+    (a barely trained Hopper) push r_abs down, so falling stops paying whatever the sign of the
+    rest of the reward; SAC's terminal transitions bootstrap with gamma r_abs / (1 - gamma)."""
+    rng = np.random.default_rng(0)
+    standing = Shard(rng.normal(size=(2, 40, 11)).astype(np.float32),
+                     rng.uniform(-1, 1, size=(2, 40, 3)).astype(np.float32),
+                     np.array([40, 40]), {"env_id": "Hopper-v5"})
+    config = TINY.model_copy(update={"irl": TINY.irl.model_copy(
+        update={"terminations": "absorbing", "horizon": 40, "reward_lr": 1e-2})})
+    lr = ContinuousLearner("Hopper-v5", [standing], config, seed=0)
+    assert "absorbing" in lr.get_groups()["reward"] and lr.expert_absorbing.sum() == 0
+    values = [lr.local_step()["irl/reward_absorbing"] for _ in range(3)]
+    assert values[0] == 0.0 and values[0] > values[1] > values[2]  # down, step by step
+    value = lr.absorbing_value()
+    assert value is not None
+    torch.testing.assert_close(value, lr.reward_net.absorbing_reward() * 0.99 / 0.01)
+    # the literal default has no absorbing parameter, and a demonstration that ends in a real
+    # termination within the horizon sits in the absorbing state for the rest of it
+    assert "absorbing" not in ContinuousLearner("Hopper-v5", [standing], TINY, seed=0).get_groups()["reward"]
+    terminals = np.zeros((2, 40), dtype=bool)
+    terminals[1, 24] = True
+    fell = Shard(standing.observations, standing.actions, np.array([40, 25]), {"env_id": "Hopper-v5"},
+                 terminals)
+    lr = ContinuousLearner("Hopper-v5", [fell], config, seed=0)
+    assert lr.expert_absorbing[0].sum() == 0 and lr.expert_absorbing[1].tolist() == [0.0] * 25 + [1.0] * 15
+    with pytest.raises(ValueError, match="F-ML-IRL option"):
+        ContinuousConfig(method="gail", terminations="absorbing")
+
+
 def test_decaying_reward_step_follows_eq_12() -> None:
     """irl.reward_lr_decay = sigma: the k-th reward step of a learner's life runs at
     reward_lr / k^sigma (eq. 12, Theorem 1's sigma in (0, 1)); sigma = 0 is the constant step."""

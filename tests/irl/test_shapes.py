@@ -37,6 +37,7 @@ def computed(env_id: str, config: LearnerConfig) -> dict[str, Any]:
 @pytest.mark.parametrize("irl", [
     {"method": "mlirl"},
     {"method": "mlirl", "reward_input": "s", "reward_hidden": [7]},
+    {"method": "mlirl", "terminations": "absorbing"},
     {"method": "gail", "disc_hidden": 9},
     {"method": "fkl"},
     {"method": "rkl", "reward_input": "sa"},
