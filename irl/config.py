@@ -81,6 +81,12 @@ class ContinuousConfig(_Frozen):
         "step of a learner's life (k = mT + t + 1) has learning rate reward_lr / k^sigma; 0 = "
         "constant (Theorem 1 assumes sigma in (0, 1))")
     reward_weight_decay: float = Field(1e-3, ge=0, description="reward Adam weight decay (L2)")
+    reward_optimizer: Literal["adam", "sgd"] = Field(
+        "adam", description="the reward step's optimiser: adam (the reference code's: every "
+        "client's step is normalised by its own moments, so a client whose gap is small moves the "
+        "reward as far as one whose gap is large) or sgd (plain gradient ascent, eq. 12: a step "
+        "proportional to the likelihood gradient, so the average of the clients' steps is the "
+        "step of their pooled gradient, and it shrinks as the agent matches the experts)")
     reward_clamp: float = Field(10.0, gt=0, description="reward output clamped to [-c, c]")
     terminations: Literal["literal", "absorbing"] = Field(
         "literal", description="what a real termination (a fall) is worth: literal = the "

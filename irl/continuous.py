@@ -156,8 +156,12 @@ class ContinuousLearner:
         if cfg.terminations == "absorbing" and config.dp.enabled:
             raise ValueError("irl.terminations absorbing is not available with differential "
                              "privacy yet (the released expert term has no absorbing part)")
-        self.reward_opt = torch.optim.Adam(self.reward_net.parameters(), lr=cfg.reward_lr,
-                                           weight_decay=cfg.reward_weight_decay)
+        self.reward_opt: torch.optim.Optimizer = (
+            torch.optim.Adam(self.reward_net.parameters(), lr=cfg.reward_lr,
+                             weight_decay=cfg.reward_weight_decay)
+            if cfg.reward_optimizer == "adam" else
+            torch.optim.SGD(self.reward_net.parameters(), lr=cfg.reward_lr,
+                            weight_decay=cfg.reward_weight_decay))
         self.current_obs = np.ravel(self.env.reset(seed=seed)[0]).astype(np.float32)
         self.sample_envs = [gym.make(env_id) for _ in range(cfg.agent_trajectories)]
         self.sample_resets = 0

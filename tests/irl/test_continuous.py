@@ -185,6 +185,22 @@ def test_absorbing_terminations_learn_that_a_fall_costs() -> None:
         ContinuousConfig(method="gail", terminations="absorbing")
 
 
+def test_the_sgd_reward_step_is_the_likelihood_gradient_times_the_rate() -> None:
+    """irl.reward_optimizer = sgd: theta <- theta + lr grad (E_expert[R] - E_agent[R]), eq. (12)
+    without Adam's per-client normalisation (so averaged client steps are the pooled gradient's)."""
+    config = TINY.model_copy(update={"irl": TINY.irl.model_copy(
+        update={"reward_optimizer": "sgd", "reward_lr": 1e-3, "reward_weight_decay": 0.0})})
+    lr = ContinuousLearner("Pendulum-v1", [fake_shard(0)], config, seed=1)
+    obs, act, mask = torch.randn(3, 50, 3), torch.rand(3, 50, 1) * 2 - 1, torch.ones(3, 50)
+    before = [p.detach().clone() for p in lr.reward_net.parameters()]
+    gap = (lr.reward_net(lr.reward_input(lr.expert_obs, lr.expert_act)) * lr.expert_mask).sum(1).mean() \
+        - (lr.reward_net(lr.reward_input(obs, act)) * mask).sum(1).mean()
+    grads = torch.autograd.grad(gap, list(lr.reward_net.parameters()))
+    lr.reward_step(obs, act, mask)
+    for p, p0, g in zip(lr.reward_net.parameters(), before, grads, strict=True):
+        torch.testing.assert_close(p.detach(), p0 + 1e-3 * g)
+
+
 def test_decaying_reward_step_follows_eq_12() -> None:
     """irl.reward_lr_decay = sigma: the k-th reward step of a learner's life runs at
     reward_lr / k^sigma (eq. 12, Theorem 1's sigma in (0, 1)); sigma = 0 is the constant step."""
