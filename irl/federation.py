@@ -32,7 +32,6 @@ from fmlirl.common.compression import roundtrip_groups
 from fmlirl.common.config import ConfigError
 from fmlirl.common.secagg import secure_mean
 from fmlirl.common.shards import Shard
-from fmlirl.common.tensors import save_tensors
 from fmlirl.irl import soft
 from fmlirl.irl.config import RunSettings
 from fmlirl.irl.continuous import ContinuousLearner
@@ -41,6 +40,7 @@ from fmlirl.irl.finite import FiniteLearner
 from fmlirl.irl.learner import Learner, run_local_steps
 from fmlirl.irl.lockstep import LOCKSTEP_MAX_WIDTH, lockstep_local_steps
 from fmlirl.irl.records import add_evaluations, privacy_ledger, round_row, run_summary
+from fmlirl.irl.reward_file import model_of, save_reward
 
 
 class UpdateTransform(Protocol):
@@ -273,10 +273,11 @@ def simulate(settings: RunSettings, shards: Sequence[Shard], out: Path | None = 
     if transforms:
         summary["update_transforms"] = [t.describe() for t in transforms]
     if out is not None:
-        save_tensors(out / "reward.safetensors", learners[0].reward_state(),
-                     {"env_id": settings.env, "aggregate": settings.aggregate.value})
+        save_reward(out / "reward.safetensors", learners[0].reward_state(), settings,
+                    round_=settings.rounds, model=model_of(settings, len(learners)))
         for i, learner in enumerate(learners[1:], start=1):
             if settings.aggregate not in (AggregateMode.DUAL, AggregateMode.REWARD_ONLY):
-                save_tensors(out / f"reward_client{i}.safetensors", learner.reward_state())
+                save_reward(out / f"reward_client{i}.safetensors", learner.reward_state(),
+                            settings, round_=settings.rounds, model=f"client {i}")
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return RunResult(summary, history)

@@ -19,7 +19,10 @@ import torch
 
 from fmlirl.common.aggregation import Groups
 from fmlirl.common.files import temp_pattern, write_atomic
+from fmlirl.common.shards import SpaceSpec
 from fmlirl.common.tensors import load_tensors, save_tensors
+from fmlirl.irl.config import RunSettings
+from fmlirl.irl.reward_file import save_reward
 
 STATE_FILE = "state.json"
 _SEP = "/"
@@ -125,8 +128,11 @@ def load_checkpoint(run_dir: Path) -> tuple[RunState, Groups] | None:
 
 
 def write_outputs(run_dir: Path, summary: dict[str, Any], reward: dict[str, torch.Tensor] | None,
-                  metadata: dict[str, str]) -> None:
-    """summary.json and, when the run aggregates the reward, reward.safetensors."""
+                  settings: RunSettings, round_: int, space: SpaceSpec | None = None) -> None:
+    """summary.json and, when the run aggregates the reward, reward.safetensors: the global
+    reward after round ``round_``, self-describing (:func:`fmlirl.irl.reward_file.save_reward`,
+    the writer ``fml simulate`` uses too)."""
     if reward is not None:
-        save_tensors(run_dir / "reward.safetensors", reward, metadata)
+        save_reward(run_dir / "reward.safetensors", reward, settings, round_=round_,
+                    model="global", space=space)
     write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")

@@ -338,8 +338,8 @@ class Coordinator:
             self.state.finished = True
             summary = summary_of(self.settings, self.state)
             reward = self.global_groups.get("reward")
-            write_outputs(self.run_dir, summary, reward,
-                          {"env_id": self.settings.env, "aggregate": self.settings.aggregate.value})
+            write_outputs(self.run_dir, summary, reward, self.settings, self.state.round_done,
+                          self.space)
             self._checkpoint()
             log.info("run finished", true_return_mean=summary["true_return_mean"])
             self._changed(rounds=True)
