@@ -31,6 +31,9 @@ from fmlirl.common.tensors import save_tensors
 from fmlirl.irl.baselines import DISC_CLAMP, Discriminator
 from fmlirl.irl.config import RunSettings
 from fmlirl.irl.continuous import RewardNet
+from fmlirl.irl.factory import space_spec
+from fmlirl.irl.finite import default_gamma, default_reward
+from fmlirl.irl.mdp import make_mdp
 
 METADATA_KEY = "fmlirl"
 FORMAT = "fmlirl.reward"
@@ -74,8 +77,6 @@ def reward_metadata(settings: RunSettings, space: SpaceSpec, *, round_: int, mod
     doc: dict[str, Any] = {"format": FORMAT, "version": VERSION, "kind": space.kind,
                            "env_id": space.env_id}
     if space.kind == "finite":
-        from fmlirl.irl.finite import default_gamma, default_reward
-        from fmlirl.irl.mdp import make_mdp
         kind = default_reward(space.env_id) if cfg.finite.reward == "auto" else cfg.finite.reward
         phi = make_mdp(space.env_id).reward_features(kind)
         doc.update({
@@ -115,7 +116,6 @@ def save_reward(path: str | Path, reward: Mapping[str, Tensor], settings: RunSet
     :func:`reward_metadata`; the one writer of every reward file. ``space`` defaults to the
     env's (:func:`fmlirl.irl.factory.space_spec`). Returns the metadata document."""
     if space is None:
-        from fmlirl.irl.factory import space_spec
         space = space_spec(settings.env)
     doc = reward_metadata(settings, space, round_=round_, model=model, run_id=run_id)
     # env_id and aggregate as plain keys too: what files before format 1 had
@@ -212,7 +212,6 @@ class LearnedReward:
         elif kind == "state":
             phi = np.repeat(np.eye(S)[:, None, :], A, axis=1)
         elif kind == "linear":  # the env's own features, rebuilt and checked against the hash
-            from fmlirl.irl.mdp import make_mdp
             phi = make_mdp(self.env_id).reward_features("linear")
         else:
             raise RewardFileError(f"{self.path}: unknown finite reward {kind!r}")

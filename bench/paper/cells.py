@@ -20,6 +20,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from tqdm import tqdm
 
 from fmlirl.bench.paper.tiers import (
     CELL_VERSION,
@@ -34,8 +36,14 @@ from fmlirl.bench.provenance import code_state
 from fmlirl.common.aggregation import AggregateMode
 from fmlirl.common.config import ConfigError
 from fmlirl.common.files import write_atomic
-from fmlirl.common.shards import Shard, load_shard
-from fmlirl.irl.factory import space_spec
+from fmlirl.common.shards import Shard, ShardError, load_shard
+from fmlirl.common.tensors import load_tensors
+from fmlirl.irl.config import RunSettings
+from fmlirl.irl.continuous import EVAL_SEED, ContinuousLearner
+from fmlirl.irl.factory import client_seed, make_learner, space_spec
+from fmlirl.irl.federation import simulate
+from fmlirl.irl.records import DIAGNOSTIC_KEYS
+from fmlirl.irl.sac import evaluate_rollouts, train_sac
 
 
 # -- data -------------------------------------------------------------------------------------
@@ -116,11 +124,6 @@ def _common(tier: Tier, cell: Cell, command: str, t0: float) -> dict[str, Any]:
 def run_cell(tier: Tier, cell: Cell, cells_dir: Path, command: str,
              progress: bool = False) -> dict[str, Any]:
     """Run one federation cell and return its record (not yet written)."""
-    from fmlirl.irl.config import RunSettings
-    from fmlirl.irl.factory import client_seed
-    from fmlirl.irl.federation import simulate
-    from fmlirl.irl.records import DIAGNOSTIC_KEYS
-
     t0 = time.perf_counter()
     budget = tier.task(cell.task)
     shards = client_shards(tier, cell.task, cell.clients, cell.length)
@@ -179,13 +182,6 @@ def run_transfer(tier: Tier, cell: Cell, cells_dir: Path, command: str,
                  source: dict[str, Any] | None) -> dict[str, Any]:
     """A fresh SAC trained only on the learned reward of ``source`` (or, for ``true_reward``,
     on the true reward), for the task's ``transfer_steps``, evaluated on the true reward."""
-    import torch
-
-    from fmlirl.common.tensors import load_tensors
-    from fmlirl.irl.continuous import EVAL_SEED, ContinuousLearner
-    from fmlirl.irl.factory import make_learner
-    from fmlirl.irl.sac import evaluate_rollouts, train_sac
-
     t0 = time.perf_counter()
     budget = tier.task(cell.task)
     if budget.transfer_steps < 1 or is_finite(cell.task):
@@ -226,8 +222,6 @@ def run_cells(tier: Tier, cells: Sequence[Cell], cells_dir: Path, command: str,
               progress: bool = True,
               on_cell: Callable[[Cell, dict[str, Any]], None] | None = None) -> dict[str, int]:
     """Run every missing cell (finished ones are skipped); returns how many ran and were kept."""
-    from tqdm import tqdm
-
     code_state()  # the commit of the code this process runs, before any cell
     ran = kept = 0
     for cell in tqdm(cells, desc=f"cells ({tier.name})", unit="cell", disable=not progress):
@@ -249,8 +243,6 @@ def run_cells(tier: Tier, cells: Sequence[Cell], cells_dir: Path, command: str,
 
 def data_status(tier: Tier, env_id: str, clients: int, length: int) -> str:
     """Whether the task's pools hold ``clients`` clients' trajectories of ``length`` steps."""
-    from fmlirl.common.shards import ShardError
-
     try:
         pools = level_pools(tier, env_id)
         for i in range(clients):

@@ -18,6 +18,8 @@ import sys
 import time
 from pathlib import Path
 
+import torch
+
 from fmlirl.bench.paper.cells import data_status, run_cells
 from fmlirl.bench.paper.cost import dry_run
 from fmlirl.bench.paper.report import write_reports
@@ -86,7 +88,6 @@ def main(argv: list[str] | None = None) -> int:
         print("\n".join(dry_run(tier, exps, args.tasks, args.seeds, cells_dir, args.methods,
                                   args.clients, args.lengths)))
         return 0
-    import torch
 
     def chosen(exp: str) -> list[Cell]:
         return exp_cells(tier, exp, args.tasks, args.seeds, args.methods, args.clients, args.lengths)
@@ -107,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     if (args.address or args.ray_cpus) and args.executor != "ray":
         raise ConfigError("--address and --ray-cpus go with --executor ray")
     if args.executor == "ray" and not args.report_only:
-        from fmlirl.bench.paper.ray_executor import run_cells_ray
+        from fmlirl.bench.paper.ray_executor import run_cells_ray  # optional extra: ray
 
         # Every experiment's cells at once (a transfer waits for its source run).
         counts = run_cells_ray(args.tier, args.overrides, args.extra_methods, every, cells_dir,

@@ -7,6 +7,8 @@ import functools
 from collections.abc import Sequence
 from pathlib import Path
 
+import gymnasium as gym
+
 from fmlirl.bench.paper.cells import data_status, read_cell
 from fmlirl.bench.paper.tiers import METHODS, Cell, Tier, exp_cells, is_finite, method_config
 from fmlirl.irl.lockstep import LOCKSTEP_MAX_WIDTH
@@ -49,8 +51,6 @@ def lockstep_gain(learners: int) -> float:
 @functools.cache
 def episode_length(env_id: str) -> int:
     """The task's time limit (its registered max_episode_steps), 1000 if none."""
-    import gymnasium as gym
-
     spec = gym.spec(env_id)
     return int(spec.max_episode_steps or 1000)
 

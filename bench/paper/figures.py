@@ -13,10 +13,10 @@ from fmlirl.bench.paper.tiers import LABELS, Cell, Tier
 
 
 def _plt() -> Any:
-    import matplotlib
+    import matplotlib  # start-up: the backend is chosen before pyplot loads, on first plot
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # after the backend (above)
 
     return plt
 

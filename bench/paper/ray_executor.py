@@ -57,10 +57,10 @@ def execute_cell(tier_name: str, overrides: Sequence[str], extra_methods: Sequen
     JSON text and the run files it wrote, relative to the cells directory. ``inputs`` are files
     to place there first (a transfer's source reward); ``commit`` is the driver's code state,
     recorded as the cell's (the worker runs the driver's checkout)."""
-    import torch
+    import torch  # in the Ray worker: a task imports what it needs where it runs
 
-    from fmlirl.bench.paper.cells import run_cell, run_transfer
-    from fmlirl.bench.paper.tiers import resolve_tier
+    from fmlirl.bench.paper.cells import run_cell, run_transfer  # (the same)
+    from fmlirl.bench.paper.tiers import resolve_tier  # (the same)
 
     torch.set_num_threads(1)  # as the local executor: one core per cell, the same numerics
     if os.path.isdir(cwd):
@@ -94,11 +94,11 @@ def run_cells_ray(tier_name: str, overrides: Sequence[str], extra_methods: Seque
     Starts a local Ray (``num_cpus`` CPUs, default all) unless ``address`` names a cluster, and
     shuts down what it started."""
     try:
-        import ray
+        import ray  # optional extra: ray
     except ImportError as e:
         raise ConfigError(f"--executor ray needs Ray ({e}); install the extra: "
                           "pip install 'fmlirl[ray]'") from None
-    from tqdm import tqdm
+    from tqdm import tqdm  # beside ray's import: this function alone needs it
 
     commit = code_state()
     ran = kept = 0
