@@ -7,7 +7,7 @@ One cell per (task, codec, seed): ``fml simulate``'s federation (dual aggregatio
 preset, the bundled 3-client shards) with every group's updates under the codec
 (:mod:`fmlirl.common.compression`; the in-process run aggregates exactly the bits a networked
 server decodes, tests/client/test_network_equivalence.py). A cell is a JSON file under
-``DOCS/results/compression/cells/``, written when it finishes and skipped when present, so runs
+``RESULTS/compression/cells/``, written when it finishes and skipped when present, so runs
 resume and several processes can share the cells (one per core, disjoint ``--tasks`` or
 ``--seeds``). Every run then rewrites the compression section of ``DOCS/communication.md``
 (between :data:`BEGIN` and :data:`END`; appended when absent) and ``DOCS/compression.png`` (the
@@ -80,8 +80,8 @@ def update_bytes(settings: RunSettings, shards: Sequence[Any]) -> dict[str, int]
     return {g: len(serialize_groups({g: ts})) for g, ts in coded.items()}
 
 
-def cell_path(docs: Path, task: str, codec: str, seed: int) -> Path:
-    return docs / "results" / "compression" / "cells" / f"{task}-{codec}-s{seed}.json"
+def cell_path(results: Path, task: str, codec: str, seed: int) -> Path:
+    return results / "compression" / "cells" / f"{task}-{codec}-s{seed}.json"
 
 
 def run_cell(task: str, codec: Codec, seed: int, path: Path) -> dict[str, Any]:
@@ -112,9 +112,9 @@ def normalised(cell: dict[str, Any]) -> float:
     return (cell["true_return_mean"] - cell["random_return"]) / (best - cell["random_return"])
 
 
-def load_cells(docs: Path) -> dict[tuple[str, str], list[dict[str, Any]]]:
+def load_cells(results: Path) -> dict[tuple[str, str], list[dict[str, Any]]]:
     out: dict[tuple[str, str], list[dict[str, Any]]] = {}
-    for p in sorted((docs / "results" / "compression" / "cells").glob("*.json")):
+    for p in sorted((results / "compression" / "cells").glob("*.json")):
         c = json.loads(p.read_text())
         out.setdefault((c["task"], c["codec"]), []).append(c)
     return out
@@ -160,14 +160,15 @@ def table(cells: dict[tuple[str, str], list[dict[str, Any]]]) -> tuple[list[str]
     return lines, points
 
 
-def report_lines(docs: Path) -> list[str]:
-    """The table of every cell under ``docs`` (nothing written)."""
-    return table(load_cells(docs))[0]
+def report_lines(results: Path) -> list[str]:
+    """The table of every cell under ``results`` (nothing written)."""
+    return table(load_cells(results))[0]
 
 
-def report(docs: Path, command: str) -> list[str]:
-    """The section (header, table, plot link) of every cell present; writes the plot."""
-    cells = load_cells(docs)
+def report(docs: Path, results: Path, command: str) -> list[str]:
+    """The section (header, table, plot link) of every cell under ``results``; writes the plot
+    into ``docs``."""
+    cells = load_cells(results)
     lines, points = table(cells)
     _plot(points, docs / "compression.png")
     commits = sorted({c["commit"][:7] + ("+dirty" if c["dirty"] else "")
@@ -214,18 +215,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tasks", nargs="+", choices=list(TASKS), default=list(TASKS))
     p.add_argument("--codecs", nargs="+", choices=list(CODECS), default=list(CODECS))
     p.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
-    p.add_argument("--docs", default="docs", help="where the cells, table and plot go")
+    p.add_argument("--docs", default="docs", help="where the table and plot go")
+    p.add_argument("--results", default="results", help="where the cells go")
     p.add_argument("--report-only", action="store_true", help="rewrite the table and plot only")
     args = p.parse_args(argv)
     torch.set_num_threads(1)  # small nets: one thread is fastest, and it avoids oversubscription
     code_state()  # the code this process imported: asked now, before edits made while it runs
-    docs = Path(args.docs)
+    docs, results = Path(args.docs), Path(args.results)
     command = "fml bench compression " + " ".join(argv or [])
     if not args.report_only:
         todo = [(t, c, s) for t in args.tasks for c in args.codecs
                 for s in (args.seeds[:1] if t in DETERMINISTIC else args.seeds)]
         for k, (task, codec, seed) in enumerate(todo, 1):
-            path = cell_path(docs, task, codec, seed)
+            path = cell_path(results, task, codec, seed)
             if path.is_file():
                 print(f"[{k}/{len(todo)}] {task} {codec} seed {seed}: done before", flush=True)
                 continue
@@ -234,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{cell['true_return_mean']:.4g} ({normalised(cell):.4f} normalised), "
                   f"{sum(cell['bytes_per_update'].values()):,} bytes per update, "
                   f"{cell['wall_seconds']:.0f} s", flush=True)
-    lines = report(docs, command.strip())
+    lines = report(docs, results, command.strip())
     out = docs / "communication.md"
     write_section(out, lines)
     print("\n".join(lines))

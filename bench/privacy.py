@@ -8,7 +8,7 @@ aggregation, the task's ``cpu`` preset) with ``--privacy.dp-epsilon E --privacy.
 (epsilon ``inf``: no DP), on shards larger than the bundled ones (DP's noise is over the number
 of trajectories: :data:`TRAJECTORIES` per client, drawn here from the bundled experts' policies,
 the same levels). Its final true return, normalised between the random policy (0) and the best
-client's expert (1). A cell is a JSON file under ``DOCS/results/privacy/cells/``, skipped when
+client's expert (1). A cell is a JSON file under ``RESULTS/privacy/cells/``, skipped when
 present (runs resume; one process per core on disjoint ``--tasks`` or ``--seeds``).
 
 ``cost``: secure aggregation against plain aggregation over loopback gRPC, N clients in this
@@ -146,8 +146,8 @@ def utility_settings(task: str, eps: float, seed: int) -> Any:
     return RunSettings.model_validate({**spec, **privacy, "seed": seed, "aggregate": "dual"})
 
 
-def utility_cell(docs: Path, task: str, eps: float, seed: int) -> Path:
-    return docs / "results" / "privacy" / "cells" / f"{task}-eps{_eps_name(eps)}-s{seed}.json"
+def utility_cell(results: Path, task: str, eps: float, seed: int) -> Path:
+    return results / "privacy" / "cells" / f"{task}-eps{_eps_name(eps)}-s{seed}.json"
 
 
 def run_utility_cell(task: str, eps: float, seed: int, path: Path, cache: Path) -> dict[str, Any]:
@@ -183,9 +183,9 @@ def normalised(cell: dict[str, Any]) -> float:
     return (cell["true_return_mean"] - cell["random_return"]) / (best - cell["random_return"])
 
 
-def utility_table(docs: Path) -> tuple[list[str], dict[str, list[tuple[float, float, float]]]]:
+def utility_table(results: Path) -> tuple[list[str], dict[str, list[tuple[float, float, float]]]]:
     cells: dict[tuple[str, str], list[dict[str, Any]]] = {}
-    for p in sorted((docs / "results" / "privacy" / "cells").glob("*.json")):
+    for p in sorted((results / "privacy" / "cells").glob("*.json")):
         c = json.loads(p.read_text())
         cells.setdefault((c["task"], c["epsilon"]), []).append(c)
     lines = ["| task | epsilon (delta 1e-5) | noise multiplier | epsilon spent | true return "
@@ -382,12 +382,12 @@ def cost_round(n: int, secure: bool, run_dir: Path, drops: dict[int, str] | None
         torch.set_num_threads(1)
 
 
-def cost_path(docs: Path, name: str) -> Path:
-    return docs / "results" / "privacy" / f"{name}.json"
+def cost_path(results: Path, name: str) -> Path:
+    return results / "privacy" / f"{name}.json"
 
 
-def cost_table(docs: Path) -> list[str]:
-    p = cost_path(docs, "cost")
+def cost_table(results: Path) -> list[str]:
+    p = cost_path(results, "cost")
     if not p.is_file():
         return []
     doc = json.loads(p.read_text())
@@ -417,8 +417,8 @@ def cost_table(docs: Path) -> list[str]:
     return lines
 
 
-def dropout_table(docs: Path) -> list[str]:
-    p = cost_path(docs, "dropout")
+def dropout_table(results: Path) -> list[str]:
+    p = cost_path(results, "dropout")
     if not p.is_file():
         return []
     doc = json.loads(p.read_text())
@@ -440,12 +440,13 @@ def dropout_table(docs: Path) -> list[str]:
 
 # ---------------------------------------------------------------------------------------------
 
-def report(docs: Path, command: str, plot: bool = True) -> list[str]:
-    """The section of every result under ``docs``; with ``plot``, writes the utility plot."""
-    lines, points = utility_table(docs)
+def report(docs: Path, results: Path, command: str, plot: bool = True) -> list[str]:
+    """The section of every result under ``results``; with ``plot``, writes the utility plot
+    into ``docs``."""
+    lines, points = utility_table(results)
     if plot:
         plot_utility(points, docs / "privacy-utility.png")
-    cells = sorted((docs / "results" / "privacy" / "cells").glob("*.json"))
+    cells = sorted((results / "privacy" / "cells").glob("*.json"))
     commits = sorted({(lambda c: c["commit"][:7] + ("+dirty" if c["dirty"] else ""))(
         json.loads(p.read_text())) for p in cells})
     out = ["## Measured: utility against privacy, and secure aggregation's cost", ""]
@@ -460,7 +461,7 @@ def report(docs: Path, command: str, plot: bool = True) -> list[str]:
                             for t, v in TASKS.items())
                 + "), the noise multiplier calibrated by RDP to the run's rounds x local steps.",
                 "", *lines, "", "![utility against privacy](privacy-utility.png)", ""]
-    for part in (cost_table(docs), dropout_table(docs)):
+    for part in (cost_table(results), dropout_table(results)):
         if part:
             out += [*part, ""]
     return out
@@ -474,19 +475,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--epsilons", nargs="+", type=float, default=list(EPSILONS))
     p.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
     p.add_argument("--clients", type=int, nargs="+", default=list(CLIENTS))
-    p.add_argument("--docs", default="docs", help="where the results, table and plot go")
+    p.add_argument("--docs", default="docs", help="where the table and plot go")
+    p.add_argument("--results", default="results", help="where the cells and rounds' JSON go")
     p.add_argument("--cache", default="runs/privacy-shards", help="the utility cells' shards")
     p.add_argument("--report-only", action="store_true", help="rewrite the section only")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     code_state()
-    docs = Path(args.docs)
+    docs, results = Path(args.docs), Path(args.results)
     command = ("fml bench privacy " + " ".join(argv or [])).strip()
     if not args.report_only:
         if "utility" in args.part:
             todo = [(t, e, s) for t in args.tasks for e in args.epsilons for s in args.seeds]
             for k, (task, eps, seed) in enumerate(todo, 1):
-                path = utility_cell(docs, task, eps, seed)
+                path = utility_cell(results, task, eps, seed)
                 if path.is_file():
                     print(f"[{k}/{len(todo)}] {task} eps {_eps_name(eps)} seed {seed}: done "
                           "before", flush=True)
@@ -512,13 +514,13 @@ def main(argv: list[str] | None = None) -> int:
                       f"bytes/client, round {r['round_seconds']} s, server CPU "
                       f"{r['server_cpu_s']:.3f} s, client CPU {r['client_cpu_s']:.4f} s, "
                       f"error {r['max_abs_error']:.3g}", flush=True)
-            _write(cost_path(docs, part), {"command": command, "commit": short_commit(),
+            _write(cost_path(results, part), {"command": command, "commit": short_commit(),
                                            "dirty": code_state()["dirty"], "rows": rows})
-    lines = report(docs, command)
+    lines = report(docs, results, command)
     write_section(docs / "privacy.md", lines, BEGIN, END)
     print("\n".join(lines))
-    errs = [r["max_abs_error"] for r in json.loads(cost_path(docs, "dropout").read_text())["rows"]] \
-        if cost_path(docs, "dropout").is_file() else []
+    errs = [r["max_abs_error"] for r in json.loads(cost_path(results, "dropout").read_text())["rows"]] \
+        if cost_path(results, "dropout").is_file() else []
     if errs:
         print(f"dropout_max_error={max(errs):.3g}")
     return 0
