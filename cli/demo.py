@@ -63,6 +63,27 @@ def _table(summary: dict[str, Any], shards: list[Path]) -> list[str]:
     return lines
 
 
+MARKER = ".fml-demo"
+"""The file that says a directory holds a previous ``fml demo`` run (the only kind it empties)."""
+
+
+def prepare_run_dir(run_dir: Path) -> None:
+    """Make ``run_dir`` ready for a fresh demo: create it, reuse it empty, or empty it when it
+    holds a previous demo (its `MARKER`); anything else is refused (ValueError naming the
+    directory), so no file the demo did not make is deleted."""
+    if run_dir.exists():
+        if not run_dir.is_dir():
+            raise ValueError(f"{run_dir} exists and is not a directory")
+        if any(run_dir.iterdir()):
+            if not (run_dir / MARKER).is_file():
+                raise ValueError(f"{run_dir} is not empty and holds no previous fml demo run "
+                                 f"(no {MARKER} file): nothing was deleted; pass another "
+                                 "--run-dir or empty it yourself")
+            shutil.rmtree(run_dir)  # a previous demo's, as its marker says
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / MARKER).write_text("a run directory of fml demo: the next demo here replaces it\n")
+
+
 def run_demo(env_id: str, run_dir: Path, rounds: int | None, local_steps: int | None,
              timeout_s: float) -> int:
     """The server's cpu preset sizes the run (minutes on 2 cores); ``rounds`` and
@@ -74,9 +95,11 @@ def run_demo(env_id: str, run_dir: Path, rounds: int | None, local_steps: int | 
     given = {k: v for k, v in (("rounds", rounds), ("local_steps", local_steps)) if v}
     settings = RunSettings.model_validate({"env": env_id, **given})
     rounds, local_steps = settings.rounds, settings.local_steps
-    if run_dir.exists():  # a demo starts afresh (a real server would resume from it)
-        shutil.rmtree(run_dir)
-    run_dir.mkdir(parents=True)
+    try:  # a demo starts afresh (a real server would resume from its run dir)
+        prepare_run_dir(run_dir)
+    except ValueError as e:
+        print(f"fml demo: {e}", file=sys.stderr)
+        return 2
     creds = run_dir / "credentials"
     init_deployment(creds, [f"client{i}" for i in range(len(shards))], ["127.0.0.1", "localhost"])
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
