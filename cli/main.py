@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 import torch
+from gymnasium import error as gym_error
 from pydantic import BaseModel, ConfigDict, Field
 
 from fmlirl.bench.attacks import AttackConfig, Poisoner
@@ -146,7 +147,13 @@ def _experts(args: argparse.Namespace) -> int:
 def _inspect(args: argparse.Namespace) -> int:
     shard = load_shard(args.file)
     if args.check_env:
-        load_shard(args.file, space_spec(shard.meta["env_id"]))
+        env_id = shard.meta["env_id"]
+        try:
+            space = space_spec(env_id)
+        except (gym_error.Error, ValueError) as e:  # as fml-client says it: one line, exit 2
+            raise ShardError(args.file, "meta", f"env_id {env_id!r} is not a known environment "
+                             f"({e})") from None
+        load_shard(args.file, space)
     print(summary(shard))
     return 0
 

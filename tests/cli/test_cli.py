@@ -56,3 +56,18 @@ def test_settings_precedence_and_unknown_keys(tmp_path: Path) -> None:
         load_settings(SimulateSettings, None, toml, environ={})
     with pytest.raises(ConfigError, match="FMLIRL_NOPE"):
         load_settings(SimulateSettings, None, None, environ={"FMLIRL_NOPE": "1"})
+
+
+def test_inspect_check_env_names_an_unknown_env_in_one_line(tmp_path: Path,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """A shard whose env id gymnasium does not know: one line naming the file and the field,
+    exit 2 (as fml-client), no traceback."""
+    raw = dict(np.load(bundled_shards("Pendulum-v1")[0], allow_pickle=False))
+    meta = json.loads(str(raw["meta"]))
+    raw["meta"] = np.array(json.dumps({**meta, "env_id": "NoSuchEnv-v9"}))
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, **raw)
+    assert main(["inspect", str(bad), "--check-env"]) == 2
+    err = capsys.readouterr().err
+    assert "NoSuchEnv-v9" in err and str(bad) in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
