@@ -162,6 +162,18 @@ def _expert_states(learner: ContinuousLearner) -> Tensor:
     return learner.expert_obs[learner.expert_mask > 0]
 
 
+def gail_reward(logit: Tensor, form: str, scale: float) -> Tensor:
+    """GAIL's SAC reward from the discriminator's logit: ``scale`` times -log(1 - D), log D or
+    the logit itself (``irl.gail_reward``), D = sigmoid(logit)."""
+    if form == "-log(1-D)":
+        r = -F.logsigmoid(-logit)
+    elif form == "log D":
+        r = F.logsigmoid(logit)
+    else:
+        r = logit
+    return scale * r
+
+
 class GAILLearner(ContinuousLearner):
     """GAIL with SAC as the generator; SAC's reward is ``gail_reward_scale`` times a form of D(s)
     (``irl.gail_reward``: -log(1 - D) by default).
@@ -199,14 +211,7 @@ class GAILLearner(ContinuousLearner):
         """``gail_reward_scale`` times -log(1 - D(s)), log D(s) or the logit of D(s)
         (``irl.gail_reward``), with D = sigmoid(logit)."""
         cfg = self.config.irl
-        logit = self.discriminator(obs)
-        if cfg.gail_reward == "-log(1-D)":
-            r = -F.logsigmoid(-logit)
-        elif cfg.gail_reward == "log D":
-            r = F.logsigmoid(logit)
-        else:
-            r = logit
-        return cfg.gail_reward_scale * r
+        return gail_reward(self.discriminator(obs), cfg.gail_reward, cfg.gail_reward_scale)
 
     def reward_step(self, a_obs: Tensor, a_act: Tensor, a_mask: Tensor,
                     a_absorbing: Tensor | None = None) -> dict[str, float]:

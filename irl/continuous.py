@@ -194,9 +194,9 @@ class ContinuousLearner:
         self.expert_obs = torch.as_tensor(np.concatenate(obs)[:, : self.horizon], dtype=torch.float32)
         self.expert_act = torch.as_tensor(np.concatenate(act)[:, : self.horizon], dtype=torch.float32)
         self.expert_mask = torch.as_tensor(np.concatenate(mask)[:, : self.horizon], dtype=torch.float32)
-        self.expert_absorbing = (self.expert_mask == 0) & torch.from_numpy(np.concatenate(ended))[:, None]
+        fell_within = torch.from_numpy(np.concatenate(ended))[:, None]
+        self.expert_absorbing = ((self.expert_mask == 0) & fell_within).float()
         """(K, H): the demonstrations' steps in the absorbing state (after a real termination)."""
-        self.expert_absorbing = self.expert_absorbing.float()
         self.num_demos = int(self.expert_obs.shape[0])
         if self.config.dp.enabled:  # irl/dp.py: the expert term is released by the Gaussian mechanism
             self.dp_generator = noise_generator()

@@ -20,7 +20,6 @@ from typing import Any, SupportsFloat
 import gymnasium as gym
 import numpy as np
 import torch
-import torch.nn.functional as F
 from safetensors import safe_open
 from safetensors.torch import load_file
 from torch import Tensor
@@ -28,12 +27,13 @@ from torch import Tensor
 from fmlirl.common.aggregation import AggregateMode, groups_for_mode
 from fmlirl.common.shards import SpaceSpec
 from fmlirl.common.tensors import save_tensors
-from fmlirl.irl.baselines import DISC_CLAMP, Discriminator
+from fmlirl.irl.baselines import DISC_CLAMP, Discriminator, gail_reward
 from fmlirl.irl.config import RunSettings
 from fmlirl.irl.continuous import RewardNet
 from fmlirl.irl.factory import space_spec
 from fmlirl.irl.finite import default_gamma, default_reward
 from fmlirl.irl.mdp import make_mdp
+from fmlirl.irl.sac import normalise_action
 
 METADATA_KEY = "fmlirl"
 FORMAT = "fmlirl.reward"
@@ -207,14 +207,10 @@ class LearnedReward:
         S, A, d = int(md["n_states"]), int(md["n_actions"]), int(md["features_dim"])
         self._expect(tensors, {"theta": (d,)})
         kind = md["reward"]
-        if kind == "tabular":
-            phi = np.eye(S * A).reshape(S, A, S * A)
-        elif kind == "state":
-            phi = np.repeat(np.eye(S)[:, None, :], A, axis=1)
-        elif kind == "linear":  # the env's own features, rebuilt and checked against the hash
-            phi = make_mdp(self.env_id).reward_features("linear")
-        else:
-            raise RewardFileError(f"{self.path}: unknown finite reward {kind!r}")
+        try:  # rebuilt from the env id, and checked against the hash below
+            phi = make_mdp(self.env_id).reward_features(kind)
+        except ValueError as e:
+            raise RewardFileError(f"{self.path}: unknown finite reward {kind!r} ({e})") from None
         if phi.shape != (S, A, d) or _features_hash(phi) != md["features_sha256"]:
             raise RewardFileError(f"{self.path}: the features of {self.env_id} ({kind}, "
                                   f"{phi.shape}) are not the ones this reward was learned on")
@@ -263,8 +259,7 @@ class LearnedReward:
 
     def normalise_action(self, act: np.ndarray) -> np.ndarray:
         """a in the env's units -> the learner's normalised action in [-1, 1]."""
-        scaled = 2.0 * (np.asarray(act, dtype=np.float64) - self.low) / (self.high - self.low)
-        return np.clip(scaled - 1.0, -1.0, 1.0)
+        return normalise_action(np.asarray(act, dtype=np.float64), self.low, self.high)
 
     def reward(self, obs: Any, act: Any = None) -> Any:
         """r(s, a) of a batch; the type of ``obs`` (numpy or torch) is the type returned."""
@@ -307,14 +302,7 @@ class LearnedReward:
 
     def _gail(self, x: Tensor) -> Tensor:
         net = self.metadata["network"]
-        logit = self.module(x)
-        if net["output"] == "-log(1-D)":
-            r = -F.logsigmoid(-logit)
-        elif net["output"] == "log D":
-            r = F.logsigmoid(logit)
-        else:
-            r = logit
-        return float(net["scale"]) * r
+        return gail_reward(self.module(x), net["output"], float(net["scale"]))
 
     def reward_fn(self, state: np.ndarray, action: np.ndarray, next_state: np.ndarray,
                   done: np.ndarray) -> np.ndarray:

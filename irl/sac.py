@@ -129,6 +129,13 @@ def _split_seed(seed: int) -> tuple[int, int]:
     return int(init_seed), int(sample_seed)
 
 
+def normalise_action(action: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """An action in the env's bounds [low, high] as the learners see it, in [-1, 1] (clipped):
+    what the reward net and SAC read (`SAC.from_env`; a loaded reward, irl/reward_file.py)."""
+    scaled = 2.0 * (np.asarray(action) - low) / (high - low)
+    return np.clip(scaled - 1.0, -1.0, 1.0)
+
+
 class SAC:
     """SAC agent: twin Q with min-of-targets, fixed alpha, polyak-averaged target critic.
 
@@ -200,8 +207,7 @@ class SAC:
 
     def from_env(self, action: np.ndarray) -> np.ndarray:
         """Map an env-bounded action to [-1, 1] (clipped), the inverse of `to_env`."""
-        scaled = 2.0 * (np.asarray(action) - self.action_low) / (self.action_high - self.action_low)
-        return np.clip(scaled - 1.0, -1.0, 1.0)
+        return normalise_action(action, self.action_low, self.action_high)
 
     def update(self, batch: Batch) -> None:
         """One SAC gradient step (critic, then actor on the updated critic, then polyak), using
