@@ -13,10 +13,11 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from fmlirl.common.aggregation import AggregateMode, RobustConfig, Weighting
+from fmlirl.common.aggregation import AggregateMode, RobustConfig, Weighting, groups_for_mode
 from fmlirl.common.compression import CompressionConfig
 from fmlirl.common.config import merge_trees
 from fmlirl.common.secagg import PrivacyConfig
+from fmlirl.common.server_opt import ServerOptConfig
 from fmlirl.irl.dp import DPConfig, calibrate, spent
 from fmlirl.irl.mdp import GRIDWORLD_ID
 from fmlirl.irl.presets import DEFAULT_PRESET, PRESETS, Preset, preset_values
@@ -155,6 +156,11 @@ class LearnerConfig(_Frozen):
     sac: SACConfig = SACConfig()
     dp: DPConfig = Field(DPConfig(), description="DP-SGD on the expert term of every reward step "
                          "(irl/dp.py); calibrated from privacy.dp_epsilon")
+    # Applied by whoever aggregates (fml simulate, fml-server), not by a client's learner; it
+    # sits with the learner sections so that a tier variant can set it (--set server_opt.kind=adam).
+    server_opt: ServerOptConfig = Field(ServerOptConfig(), description="the server's optimiser "
+                                        "on the aggregated groups (common/server_opt.py): none "
+                                        "(the paper's mean), avgm (FedAvgM) or adam (FedAdam)")
 
 
 DEFAULT_ENV = GRIDWORLD_ID
@@ -224,6 +230,17 @@ class RunSettings(LearnerConfig):
         k = self.privacy.secagg_neighbours
         if k and (k < 2 or k % 2):
             raise ValueError(f"privacy.secagg_neighbours must be 0 or even and >= 2, got {k}")
+        return self
+
+    @model_validator(mode="after")
+    def _server_opt_steps_an_aggregated_group(self) -> RunSettings:
+        if not self.server_opt.active():
+            return self
+        aggregated = groups_for_mode(self.aggregate, ("reward", "critic", "actor"))
+        if not set(self.server_opt.groups) & set(aggregated):
+            raise ValueError(f"server_opt.groups {list(self.server_opt.groups)}: aggregate="
+                             f"{self.aggregate.value} aggregates {list(aggregated) or 'nothing'}, "
+                             "so the server optimiser would step nothing")
         return self
 
     @model_validator(mode="after")

@@ -31,6 +31,7 @@ from fmlirl.common.aggregation import (
 from fmlirl.common.compression import roundtrip_groups
 from fmlirl.common.config import ConfigError
 from fmlirl.common.secagg import secure_mean
+from fmlirl.common.server_opt import ServerOptimizer
 from fmlirl.common.shards import Shard
 from fmlirl.irl import soft
 from fmlirl.irl.config import RunSettings
@@ -99,14 +100,15 @@ def run_clients_local_steps(learners: Sequence[Learner], steps: int) -> list[dic
 def run_round(learners: Sequence[Learner], settings: RunSettings, reference: Groups | None = None,
               round_: int = 1, transforms: Sequence[UpdateTransform] = (),
               before_aggregation: Callable[[Sequence[Learner]], None] | None = None,
-              ) -> list[dict[str, float]]:
+              server_opt: ServerOptimizer | None = None) -> list[dict[str, float]]:
     """T local steps on every client, then the mode's aggregation; per-client mean metrics.
 
     ``reference`` is the previous round's global model (None in round 1), against which robust
     aggregation clips updates. ``transforms`` change their clients' updates before aggregation,
     in order.
     ``before_aggregation`` sees the learners after their local steps and before any
-    synchronisation (every mode, also when nothing is aggregated).
+    synchronisation (every mode, also when nothing is aggregated). ``server_opt`` steps the
+    global model from ``reference`` by the aggregate (FedAvgM / FedAdam; None: the aggregate).
     """
     names = groups_for_mode(settings.aggregate, learners[0].group_names)
     federated = bool(names) and len(learners) > 1
@@ -129,6 +131,8 @@ def run_round(learners: Sequence[Learner], settings: RunSettings, reference: Gro
                                  settings.robust.clip_norm)
         else:
             merged = aggregate(updates, weights, names, settings.robust, reference)
+        if server_opt is not None:
+            merged = server_opt.step(merged, reference)
         for learner in learners:
             learner.set_groups(merged)
     return means
@@ -242,11 +246,12 @@ def simulate(settings: RunSettings, shards: Sequence[Shard], out: Path | None = 
                disable=not progress, unit="round")
     names = groups_for_mode(settings.aggregate, learners[0].group_names)
     reference: Groups | None = None
+    server_opt = ServerOptimizer(settings.server_opt)
     for m in bar:
         r = m + 1
         evaluated = r % settings.eval_every == 0 or r == settings.rounds
         hook = diagnostics.before_aggregation if diagnostics is not None and evaluated else None
-        training = run_round(learners, settings, reference, r, transforms, hook)
+        training = run_round(learners, settings, reference, r, transforms, hook, server_opt)
         if names and len(learners) > 1:
             reference = learners[0].get_groups(names)  # the global model every client now holds
         row = round_row(r, settings.local_steps, dict(enumerate(training)))

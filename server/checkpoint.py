@@ -11,6 +11,7 @@ Temporary files that a killed server left behind are removed at the next checkpo
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -74,8 +75,15 @@ def _flatten(groups: Groups) -> dict[str, torch.Tensor]:
     return {f"{g}{_SEP}{n}": t for g, ts in groups.items() for n, t in ts.items()}
 
 
-def save_checkpoint(run_dir: Path, state: RunState, global_groups: Groups) -> None:
-    """Persist ``state``, the global groups and metrics.jsonl.
+OPT_PREFIX = "~server_opt" + _SEP
+"""Where the server optimiser's state (:mod:`fmlirl.common.server_opt`) sits in the global
+model's safetensors file: beside the groups, so that one atomic file holds both."""
+
+
+def save_checkpoint(run_dir: Path, state: RunState, global_groups: Groups,
+                    server_opt: Mapping[str, torch.Tensor] | None = None) -> None:
+    """Persist ``state``, the global groups (and the server optimiser's state, if any) and
+    metrics.jsonl.
 
     Order: the safetensors file (complete and fsynced), metrics.jsonl, state.json naming the
     safetensors file (atomic), and
@@ -85,7 +93,9 @@ def save_checkpoint(run_dir: Path, state: RunState, global_groups: Groups) -> No
     run_dir.mkdir(parents=True, exist_ok=True)
     remove_stale_temps(run_dir)
     name = f"global-r{state.round_done:04d}.safetensors"
-    save_tensors(run_dir / name, _flatten(global_groups))  # durable, as every atomic write
+    flat = _flatten(global_groups)
+    flat.update({OPT_PREFIX + k: t for k, t in (server_opt or {}).items()})
+    save_tensors(run_dir / name, flat)  # durable, as every atomic write
     # metrics.jsonl first: it is derived from the history, so a crash after it and before
     # state.json only means the resumed run rewrites it, while a crash after a final
     # (finished) state.json must not leave the last rows out.
@@ -114,8 +124,10 @@ def read_state(run_dir: str | Path) -> RunState | None:
     return RunState(**doc)
 
 
-def load_checkpoint(run_dir: Path) -> tuple[RunState, Groups] | None:
-    """The last checkpoint under ``run_dir`` (state and global groups in spec order), or None."""
+def load_checkpoint(run_dir: Path
+                    ) -> tuple[RunState, Groups, dict[str, torch.Tensor]] | None:
+    """The last checkpoint under ``run_dir`` (state, global groups in spec order and the
+    server optimiser's state, empty without one), or None."""
     state = read_state(run_dir)
     if state is None:
         return None
@@ -124,7 +136,8 @@ def load_checkpoint(run_dir: Path) -> tuple[RunState, Groups] | None:
     for g, tensors in (state.spec or {}).items():
         if any(f"{g}{_SEP}{n}" in flat for n, _, _ in tensors):
             groups[g] = {n: flat[f"{g}{_SEP}{n}"] for n, _, _ in tensors}
-    return state, groups
+    opt = {k.removeprefix(OPT_PREFIX): t for k, t in flat.items() if k.startswith(OPT_PREFIX)}
+    return state, groups, opt
 
 
 def write_outputs(run_dir: Path, summary: dict[str, Any], reward: dict[str, torch.Tensor] | None,

@@ -1,7 +1,6 @@
 """The rounds of a networked run, without gRPC: joins, round state, validated streaming aggregation.
 
-A thin composition, thread-safe under one lock (``cond``), of plain parts that import no
-protobuf:
+A thin composition, thread-safe under one lock (``cond``), of plain parts without protobuf:
 
 - :class:`~fmlirl.server.registry.ClientRegistry`: the roster and the live sessions;
 - :class:`~fmlirl.server.spec.UpdateSpec`: what every update must look like, from the settings;
@@ -9,8 +8,9 @@ protobuf:
   running aggregates of eq. 13-15, the deadline), its
   :class:`~fmlirl.server.uploads.Uploads` being reassembled from bytes and, under secure
   aggregation, its :class:`~fmlirl.server.secround.SecureRound`;
-- :func:`~fmlirl.server.opsview.ops_snapshot`: the operators' view; checkpoints and the run's
-  outputs in :mod:`fmlirl.server.checkpoint`, its rows in :mod:`fmlirl.server.report`.
+- :func:`~fmlirl.server.opsview.ops_snapshot`: the operators' view; checkpoints and outputs in
+  :mod:`~fmlirl.server.checkpoint`, rows in :mod:`~fmlirl.server.report`; the server optimiser
+  (FedAvgM / FedAdam) of :mod:`fmlirl.common.server_opt`.
 
 Every refusal raises :class:`RefusedError` with a :class:`Code`; the gRPC servicer turns it into the
 status of the same name (``NOT_FOUND``: unknown session, join again; ``FAILED_PRECONDITION``: the
@@ -30,6 +30,7 @@ from typing import Any
 
 from fmlirl.common.aggregation import AggregateMode, Groups, aggregation_weights
 from fmlirl.common.logs import get_logger
+from fmlirl.common.server_opt import ServerOptimizer
 from fmlirl.common.shards import SpaceSpec
 from fmlirl.common.wire_chunks import Chunk, ChunkLike, cut_payload
 from fmlirl.common.wire_limits import WireError, WireLimits
@@ -94,11 +95,13 @@ class Coordinator:
         self.started = clock()
         loaded = load_checkpoint(self.run_dir)
         identity = run_identity(settings)
+        self.server_opt = ServerOptimizer(settings.server_opt)  # FedAvgM / FedAdam, or none
         if loaded is None:
             self.state = RunState(identity=identity)
             self.global_groups: Groups = {}
         else:
-            self.state, self.global_groups = loaded
+            self.state, self.global_groups, opt_state = loaded
+            self.server_opt.load_state_tensors(opt_state)
             if self.state.identity != identity:
                 diff = sorted(k for k in identity if self.state.identity.get(k) != identity[k])
                 raise ValueError(f"{self.run_dir} holds a different run: its {', '.join(diff)} "
@@ -133,10 +136,6 @@ class Coordinator:
     @property
     def limits(self) -> WireLimits:
         return self.expect.limits
-
-    @property
-    def raw_bytes(self) -> dict[str, int]:
-        return self.expect.raw_bytes
 
     @property
     def sessions(self) -> dict[str, Session]:
@@ -282,14 +281,14 @@ class Coordinator:
                 raise RuntimeError("no round is open")
             new, arrived = rnd.result(self.expect.template, self.settings.privacy)
             if new is not None:
-                self.global_groups = new
+                self.global_groups = self.server_opt.step(new, self.global_groups)
             missing = [i for i in rnd.selected if i not in arrived]
             blog = log.bind(round=rnd.number)
             if missing:
                 blog.warning("round closed with missing updates", missing=missing,
                              arrived=sorted(arrived))
             row = rnd.row(self.settings.local_steps, arrived, missing, self.clock(),
-                          self.raw_bytes)
+                          self.expect.raw_bytes)
             ledger = privacy_ledger(self.settings, rnd.number)
             row.update(ledger)
             self.state.privacy = ledger
@@ -324,7 +323,8 @@ class Coordinator:
     def _checkpoint(self) -> None:
         elapsed = self._elapsed()
         self.state.elapsed_s, self.started = elapsed, self.clock()
-        save_checkpoint(self.run_dir, self.state, self.global_groups)
+        opt = self.server_opt.state_tensors() if self.server_opt.config.active() else None
+        save_checkpoint(self.run_dir, self.state, self.global_groups, opt)
 
     def finish(self) -> dict[str, Any]:
         """Write the last row with its evaluations, summary.json and reward.safetensors.

@@ -17,7 +17,7 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from fmlirl.common.aggregation import AggregateMode
+from fmlirl.common.aggregation import AggregateMode, groups_for_mode
 from fmlirl.common.config import ConfigError
 from fmlirl.irl.config import LearnerConfig
 from fmlirl.irl.factory import is_finite as _is_finite
@@ -331,10 +331,15 @@ def exp_cells(tier: Tier, exp: str, tasks: Sequence[str] | None = None,
 def method_config(budget: TaskBudget, method: str, clients: int = 1) -> LearnerConfig:
     """The task's learner with ``irl.method`` of ``method`` (validated afresh, so f-IRL gets its
     state-only reward unless the tier sets reward_input); centralized ML-IRL of a task with
-    ``centralized_total`` gets ``clients`` times the env steps and agent trajectories."""
+    ``centralized_total`` gets ``clients`` times the env steps and agent trajectories. A
+    variant's server optimiser (``--set server_opt.kind=adam``) goes only to the methods that
+    aggregate the groups it steps; the others have no server."""
     data = budget.learner.model_dump(mode="json", exclude_unset=True)
     irl = data.setdefault("irl", {})
     irl["method"] = METHODS[method][0]
+    opt = budget.learner.server_opt
+    if opt.active() and not set(opt.groups) & set(groups_for_mode(METHODS[method][1], opt.groups)):
+        data.pop("server_opt", None)
     if method == "centralized" and budget.centralized_total and not is_finite(budget.env_id):
         full = budget.learner.irl
         irl["env_steps"] = full.env_steps * clients

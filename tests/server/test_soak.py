@@ -183,7 +183,7 @@ def check_checkpoint(run_dir: Path) -> int:
         if path.read_bytes() != before:
             continue  # a newer checkpoint landed between the two reads; compare like with like
         assert loaded is not None
-        state, groups = loaded
+        state, groups, _ = loaded
         doc = json.loads(before)
         assert doc["global_file"] == f"global-r{state.round_done:04d}.safetensors"
         if state.round_done >= 1:
