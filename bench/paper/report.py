@@ -312,7 +312,9 @@ def write_reports(tier: Tier, exps: Sequence[str], cells_dir: Path, out: Path,
             lines = [*_header(tier, "Table I: F-ML-IRL against the baselines", recs),
                      "Final true return of the recovered policies, mean over clients, then mean ± "
                      "std over seeds; the best of each row in **bold**. Baselines and ML-IRL (alone) "
-                     "train per client without communication (as in the paper). Finite MDPs have "
+                     "train per client without communication (as in the paper); FedAvg BC and "
+                     "FedAvg GAIL average their networks every T local steps as F-ML-IRL does "
+                     "(the policy; GAIL's discriminator, critic and policy). Finite MDPs have "
                      "only the ML-IRL family.", "", *table1_rows(tier, recs), "",
                      *_reference_lines(tier, recs), "",
                      "## Table II: F-ML-IRL against centralized ML-IRL (all trajectories pooled)", "",

@@ -27,7 +27,9 @@ CELL_VERSION = 1
 is_finite: Callable[[str], bool] = functools.cache(_is_finite)  # it builds the env to look
 TRANSFER_SEED = 500_000  # fresh SAC of a transfer: seed TRANSFER_SEED + run seed, apart from learning's
 
-# method -> (irl.method, aggregation); baselines are trained per client without communication.
+# method -> (irl.method, aggregation); baselines are trained per client without communication,
+# except the naive federated baselines: FedAvg of behaviour cloning (the policy averaged every T
+# local steps) and FedAvg of GAIL (discriminator, SAC critic and policy averaged).
 METHODS: dict[str, tuple[str, AggregateMode]] = {
     "fmlirl": ("mlirl", AggregateMode.DUAL),
     "mlirl_alone": ("mlirl", AggregateMode.NONE),
@@ -39,10 +41,13 @@ METHODS: dict[str, tuple[str, AggregateMode]] = {
     "firl_js": ("js", AggregateMode.NONE),
     "q_only": ("mlirl", AggregateMode.Q_ONLY),
     "reward_only": ("mlirl", AggregateMode.REWARD_ONLY),
+    "fedavg_bc": ("bc", AggregateMode.DUAL),
+    "fedavg_gail": ("gail", AggregateMode.DUAL),
 }
 LABELS = {"fmlirl": "F-ML-IRL", "mlirl_alone": "ML-IRL (alone)", "centralized": "Centralized ML-IRL",
           "bc": "BC", "gail": "GAIL", "firl_fkl": "f-IRL (FKL)", "firl_rkl": "f-IRL (RKL)",
           "firl_js": "f-IRL (JS)", "q_only": "q_only", "reward_only": "reward_only",
+          "fedavg_bc": "FedAvg BC", "fedavg_gail": "FedAvg GAIL",
           "true_reward": "SAC on the true reward"}
 EXPERIMENTS = ("table1", "fig2", "fig3", "fig4", "transfer")
 
@@ -131,6 +136,7 @@ an episode)."""
 
 _FINITE = LearnerConfig()  # exact gradient (10), the finite learner's defaults
 BASELINES = ("fmlirl", "mlirl_alone", "centralized", "bc", "gail", "firl_fkl")
+FEDERATED_BASELINES = ("fedavg_bc", "fedavg_gail")  # the naive federations (mujoco tier)
 # Every tier's f-IRL resamples expert trajectories into its covariance (the presets' setting).
 _FIRL_NOTE = (f"f-IRL pools {FIRL_EXPERT_RESAMPLE} resampled expert trajectories into its covariance, "
               "as the reference code does")
@@ -208,8 +214,9 @@ TIERS: dict[str, Tier] = {
             {"hidden": (64, 64), "batch_size": 100, "start_steps": 5000}),
             short=200, long=1000, eval_every=2, transfer_steps=200_000, centralized_total=True)
             for env in ("Hopper-v5", "Walker2d-v5")),
-        seeds=(0, 1, 2), clients=(3,), methods=BASELINES,
-        fig2_task="Hopper-v5", fig2_clients=(3, 5, 10), fig2_methods=("fmlirl", "centralized", "mlirl_alone"),
+        seeds=(0, 1, 2), clients=(3,), methods=(*BASELINES, *FEDERATED_BASELINES),
+        fig2_task="Hopper-v5", fig2_clients=(3, 5, 10),
+        fig2_methods=("fmlirl", "centralized", "mlirl_alone", *FEDERATED_BASELINES),
         fig3_length_task="Hopper-v5", fig3_lengths=(200, 1000),
         fig3_t_task="Hopper-v5", fig3_ts=(5,),
         fig4_tasks=("Hopper-v5",), transfer_tasks=("Hopper-v5",),

@@ -400,7 +400,8 @@ def test_mujoco_tier_centralized_spends_the_federations_budget() -> None:
     reacher = cpu.task("Reacher-v5")
     assert method_config(reacher, "centralized", 3).irl.env_steps == reacher.learner.irl.env_steps
     fig2 = exp_cells(mujoco, "fig2")
-    assert {c.method for c in fig2} == {"fmlirl", "centralized", "mlirl_alone"}
+    assert {c.method for c in fig2} == {"fmlirl", "centralized", "mlirl_alone", "fedavg_bc",
+                                        "fedavg_gail"}
     assert {c.clients for c in fig2} == {3, 5, 10}
     assert {(c.task, c.length) for c in exp_cells(mujoco, "table1")} == {
         ("Hopper-v5", 200), ("Hopper-v5", 1000), ("Walker2d-v5", 200), ("Walker2d-v5", 1000)}
@@ -427,4 +428,4 @@ def test_fig2_draws_every_method_the_tier_runs(monkeypatch: pytest.MonkeyPatch, 
     monkeypatch.setattr(figures, "_curve_panels",
                         lambda recs, panels, series, path: drawn.append(tuple(m for m, _ in series)))
     assert figures.fig2(mujoco, recs, tmp_path / "fig2.png")
-    assert drawn == [("fmlirl", "centralized", "mlirl_alone")]
+    assert drawn == [("fmlirl", "centralized", "mlirl_alone", "fedavg_bc", "fedavg_gail")]

@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from pydantic import ValidationError
 
-from fmlirl.common.aggregation import AggregateMode
+from fmlirl.common.aggregation import AggregateMode, aggregate, groups_for_mode
 from fmlirl.common.shards import Shard, bundled_shards, load_shard
 from fmlirl.irl.baselines import (
     BCLearner,
@@ -29,7 +29,7 @@ from fmlirl.irl.baselines import (
 from fmlirl.irl.config import ContinuousConfig, LearnerConfig, RunSettings
 from fmlirl.irl.continuous import ContinuousLearner
 from fmlirl.irl.factory import make_learner
-from fmlirl.irl.federation import simulate
+from fmlirl.irl.federation import build_learners, run_round, simulate
 from fmlirl.irl.sac import Actor, SACConfig
 
 ENV = "Pendulum-v1"
@@ -282,3 +282,24 @@ def test_firl_reward_step_favours_the_expert_like_trajectory(expert: Shard, meth
     m = lr.reward_step(a_obs, a_act, a_mask)
     assert m["irl/disc_accuracy"] > 0.6
     assert gap() > before
+
+
+@pytest.mark.parametrize("method", ["gail", "bc"])
+def test_fedavg_baselines_average_their_networks(method: str) -> None:
+    """The naive federated baselines (the tier's fedavg_bc, fedavg_gail): after a round every
+    client holds the mean of the clients' networks, the policy and for GAIL the discriminator and
+    critic too; without aggregation they stay apart."""
+    shards = [load_shard(p) for p in bundled_shards(ENV)[:2]]
+    cfg = tiny(method, disc_steps=5, disc_batch=64, bc_steps=5)
+    settings = RunSettings.of(cfg, env=ENV, rounds=1, local_steps=1, aggregate=AggregateMode.DUAL)
+    learners = build_learners(settings, shards)
+    names = groups_for_mode(AggregateMode.DUAL, learners[0].group_names)
+    assert names == (("reward", "critic", "actor") if method == "gail" else ("actor",))
+    seen: list[dict[str, dict[str, torch.Tensor]]] = []
+    run_round(learners, settings, None, 1, (),
+              lambda ls: seen.extend(lr.get_groups(names) for lr in ls))
+    assert any(not torch.equal(seen[0][g][n], seen[1][g][n]) for g in names for n in seen[0][g])
+    mean = aggregate(seen, [1.0, 1.0], names)
+    for lr in learners:
+        got = lr.get_groups(names)
+        assert all(torch.equal(got[g][n], mean[g][n]) for g in names for n in got[g])
