@@ -153,8 +153,10 @@ def run_cell(tier: Tier, cell: Cell, cells_dir: Path, command: str,
         "eval_episodes": 0 if finite else learner.irl.eval_episodes,
         "return_kind": "exact discounted return of the Boltzmann policy" if finite else
                        "undiscounted true return, deterministic (mean) action, fixed eval seeds",
+        # statistics of each client's demonstrations: not released by a run under DP
         "expert_return_per_client": summary["expert_return_per_client"],
-        "demo_return_per_client": [s.meta.get("demo_return") for s in shards],
+        "demo_return_per_client": [None if settings.dp.enabled else s.meta.get("demo_return")
+                                   for s in shards],
         "expert_best_return": expert_best, "random_return": rand,
         "normalised_return": (summary["true_return_mean"] - rand) / (expert_best - rand)
         if expert_best != rand else None,

@@ -166,3 +166,33 @@ def fig4(tier: Tier, recs: dict[Cell, dict[str, Any]], path: Path) -> bool:
     _curve_panels(recs, [(t, {"task": t}) for t in tasks],
                   [("fmlirl", "dual"), ("q_only", "q_only"), ("reward_only", "reward_only")], path)
     return True
+
+
+def transfer_by_clients(tier: Tier, recs: dict[Cell, dict[str, Any]], path: Path) -> bool:
+    """Reward transfer against N (Figure 2's sweep of client counts), one line per source of the
+    reward (F-ML-IRL, centralized), where transfers at two or more N exist."""
+    series = {m: _final_by(recs, "clients", method=m, kind="transfer")
+              for m in ("fmlirl", "centralized")}
+    series = {m: d for m, d in series.items() if len(d) >= 2}
+    if not series:
+        return False
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5.2, 3.6))
+    for m, data in series.items():
+        xs = list(data)
+        ax.errorbar(xs, [np.mean(v) for v in data.values()], [np.std(v) for v in data.values()],
+                    marker="o", capsize=3, label=f"reward of {LABELS[m]}")
+        for x, v in data.items():
+            ax.scatter([x] * len(v), v, s=10, color="gray")
+    truth = [r["result"]["true_return_mean"] for c, r in recs.items()
+             if c.method == "true_reward" and c.kind == "transfer"]
+    if truth:
+        ax.axhline(float(np.mean(truth)), color="gray", ls="--", lw=0.8, label="SAC on the true reward")
+    ax.set_xlabel("clients N")
+    ax.set_ylabel("fresh SAC's true return")
+    ax.set_title(f"{', '.join(tier.transfer_tasks)}: reward transfer")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True

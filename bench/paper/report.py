@@ -13,7 +13,7 @@ import numpy as np
 
 from fmlirl.bench.paper.cells import read_cell
 from fmlirl.bench.paper.cost import estimate, hms
-from fmlirl.bench.paper.figures import fig2, fig3, fig3_data, fig4, table1_curves
+from fmlirl.bench.paper.figures import fig2, fig3, fig3_data, fig4, table1_curves, transfer_by_clients
 from fmlirl.bench.paper.tiers import EXPERIMENTS, LABELS, TIERS, Cell, Tier, exp_cells, is_finite
 from fmlirl.common.files import write_atomic
 
@@ -155,18 +155,22 @@ def _reference_lines(tier: Tier, recs: dict[Cell, dict[str, Any]]) -> list[str]:
 
 
 def transfer_rows(tier: Tier, recs: dict[Cell, dict[str, Any]]) -> list[str]:
-    lines = ["| task | reward the fresh SAC learns from | fresh SAC's true return | the source run's own "
-             "policy | SAC steps | eval episodes |", "|---|---|---|---|---|---|"]
+    lines = ["| task | N | reward the fresh SAC learns from | fresh SAC's true return | the source "
+             "run's own policy | SAC steps | eval episodes |", "|---|---|---|---|---|---|---|"]
     for task in tier.transfer_tasks:
-        for src in tier.transfer_sources:
-            rs = [r for c, r in recs.items() if c.task == task and c.method == src and c.kind == "transfer"]
-            if not rs:
-                continue
-            own = [r["result"]["source_true_return_mean"] for r in rs
-                   if r["result"]["source_true_return_mean"] is not None]
-            lines.append(f"| {task} | {LABELS[src]} | {fmt([r['result']['true_return_mean'] for r in rs])} | "
-                         f"{fmt(own) if own else '-'} | {rs[0]['result']['sac_steps']:,d} | "
-                         f"{rs[0]['result']['eval_episodes']} |")
+        ns = sorted({c.clients for c in recs if c.task == task and c.kind == "transfer"})
+        for n in ns:
+            for src in tier.transfer_sources:
+                rs = [r for c, r in recs.items() if c.task == task and c.method == src
+                      and c.kind == "transfer" and c.clients == n]
+                if not rs:
+                    continue
+                own = [r["result"]["source_true_return_mean"] for r in rs
+                       if r["result"]["source_true_return_mean"] is not None]
+                lines.append(f"| {task} | {n} | {LABELS[src]} | "
+                             f"{fmt([r['result']['true_return_mean'] for r in rs])} | "
+                             f"{fmt(own) if own else '-'} | {rs[0]['result']['sac_steps']:,d} | "
+                             f"{rs[0]['result']['eval_episodes']} |")
     return lines
 
 
@@ -346,6 +350,12 @@ def write_reports(tier: Tier, exps: Sequence[str], cells_dir: Path, out: Path,
                      f"for GAIL its discriminator's {_gail_reward(tier)}), evaluated on the true reward; "
                      "the last row trains on the true reward with the same budget.", "",
                      *transfer_rows(tier, recs), ""]
+            png = out / "transfer.png"
+            if transfer_by_clients(tier, recs, png):
+                lines += ["The fresh SAC's true return against the number of clients whose "
+                          "demonstrations made the reward (mean ± std over seeds):", "",
+                          "![transfer](transfer.png)", ""]
+                written.append(png)
             path = out / "transfer.md"
             write_atomic(path, "\n".join(lines))
         else:

@@ -94,6 +94,9 @@ class Tier:
     fig4_tasks: tuple[str, ...]
     transfer_tasks: tuple[str, ...]
     transfer_sources: tuple[str, ...] = ("fmlirl", "centralized", "mlirl_alone", "gail", "true_reward")
+    transfer_clients: tuple[int, ...] = ()
+    """Further client counts N whose F-ML-IRL and centralized rewards are transferred too (at
+    the long length; every source is transferred at Table I's first N)."""
     note: str = ""
     fig2_methods: tuple[str, ...] = ("fmlirl", "mlirl_alone")
 
@@ -170,7 +173,9 @@ TIERS: dict[str, Tier] = {
     "cpu": Tier(
         name="cpu", data_root="data/paper",
         tasks=(
-            from_preset("cpu", "Pendulum-v1", short=50, long=200, transfer_steps=40_000),
+            # the constant step its committed cells ran (the cpu preset now decays it, σ = 0.5)
+            from_preset("cpu", "Pendulum-v1", {"reward_lr_decay": 0.0}, short=50, long=200,
+                        transfer_steps=40_000),
             from_preset("cpu", "Reacher-v5", short=20, long=50, transfer_steps=16_000),
             from_preset("cpu", "HalfCheetah-v5", short=200, long=1000, transfer_steps=40_000,
                         seeds=(0, 1)),
@@ -219,7 +224,7 @@ TIERS: dict[str, Tier] = {
         fig2_methods=("fmlirl", "centralized", "mlirl_alone", *FEDERATED_BASELINES),
         fig3_length_task="Hopper-v5", fig3_lengths=(200, 1000),
         fig3_t_task="Hopper-v5", fig3_ts=(5,),
-        fig4_tasks=("Hopper-v5",), transfer_tasks=("Hopper-v5",),
+        fig4_tasks=("Hopper-v5",), transfer_tasks=("Hopper-v5",), transfer_clients=(3, 5, 10),
         note="M = 8, T = 5, 5,000 env steps per local step (200k per client, the paper's 5M / 25), "
              "5 agent trajectories (the paper: 10), 64x64 SAC, batch 100, 5,000 random start steps "
              "(the paper: 256x256, 10,000), 64x64 reward at Adam's constant lr 1e-3 (σ = 0: no "
@@ -323,12 +328,15 @@ def exp_cells(tier: Tier, exp: str, tasks: Sequence[str] | None = None,
             if not wanted(env_id):
                 continue
             t = tier.task(env_id)
-            for src in tier.transfer_sources:
-                for s in seeds_for(env_id):
-                    run = Cell(env_id, tier.clients[0], t.long, src, s, t.rounds, t.local_steps)
-                    if src != "true_reward":  # the run whose learned reward is transferred
-                        cells.append(run)
-                    cells.append(replace(run, kind="transfer"))
+            for n in (tier.clients[0], *(k for k in tier.transfer_clients if k != tier.clients[0])):
+                sources = tier.transfer_sources if n == tier.clients[0] else \
+                    [m for m in ("fmlirl", "centralized") if m in tier.transfer_sources]
+                for src in sources:
+                    for s in seeds_for(env_id):
+                        run = Cell(env_id, n, t.long, src, s, t.rounds, t.local_steps)
+                        if src != "true_reward":  # the run whose learned reward is transferred
+                            cells.append(run)
+                        cells.append(replace(run, kind="transfer"))
     elif exp not in EXPERIMENTS:
         raise ConfigError(f"unknown experiment {exp!r}; choose from {EXPERIMENTS} or all")
     return [c for c in cells if (not methods or c.method in methods)

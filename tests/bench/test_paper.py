@@ -405,6 +405,11 @@ def test_mujoco_tier_centralized_spends_the_federations_budget() -> None:
     assert {c.clients for c in fig2} == {3, 5, 10}
     assert {(c.task, c.length) for c in exp_cells(mujoco, "table1")} == {
         ("Hopper-v5", 200), ("Hopper-v5", 1000), ("Walker2d-v5", 200), ("Walker2d-v5", 1000)}
+    # Reward transfer at every N of Figure 2 for F-ML-IRL and centralized (issue 34, item 5);
+    # every source at Table I's N.
+    transfers = {(c.clients, c.method) for c in exp_cells(mujoco, "transfer") if c.kind == "transfer"}
+    assert {(n, m) for n in (5, 10) for m in ("fmlirl", "centralized")} <= transfers
+    assert (3, "gail") in transfers and (5, "gail") not in transfers and (5, "true_reward") not in transfers
     assert method_config(hopper, "gail").irl.gail_reward == "-log(1-D)"
     assert method_config(reacher, "gail").irl.gail_reward == "log D"  # what its cells ran
 
