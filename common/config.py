@@ -54,9 +54,36 @@ def _parse_text(text: str) -> Any:
         return text
 
 
+HELP_ALL = "--help-all"
+
+
+class _HelpAll(argparse.Action):
+    """``--help-all``: the help with the flags :func:`add_flags` left out of ``--help``."""
+
+    def __init__(self, option_strings: list[str], dest: str, hidden: list[tuple[argparse.Action, str]],
+                 **kw: Any) -> None:
+        super().__init__(option_strings, dest, nargs=0, **kw)
+        self.hidden = hidden
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: Any, option_string: str | None = None) -> None:
+        for action, text in self.hidden:
+            action.help = text
+        parser.print_help()
+        parser.exit()
+
+
 def add_flags(parser: argparse.ArgumentParser, model: type[BaseModel],
-              skip: tuple[str, ...] = ()) -> None:
-    """Add one flag per leaf field of ``model`` (default None = not given)."""
+              skip: tuple[str, ...] = (), preset_paths: frozenset[tuple[str, ...]] = frozenset(),
+              advanced: tuple[str, ...] = ()) -> None:
+    """Add one flag per leaf field of ``model`` (default None = not given), a section's flags
+    under its own heading.
+
+    A field in ``preset_paths`` is filled in by the run's preset when not given, so its help
+    says so instead of showing the field's own default (which only ``--preset none`` keeps).
+    The flags of the sections in ``advanced`` are listed by ``--help-all`` only."""
+    groups: dict[str, Any] = {}
+    hidden: list[tuple[argparse.Action, str]] = []
     for path, info in leaf_fields(model):
         if path[0] in skip:
             continue
@@ -67,16 +94,29 @@ def add_flags(parser: argparse.ArgumentParser, model: type[BaseModel],
         if origin is typing.Literal:
             choices = list(typing.get_args(tp))
         default = info.default if not callable(info.default_factory) else "..."
-        help_text = f"{info.description or ''} (default: {default})"
+        default_text = (f"default: the preset's; {default} with --preset none" if path in preset_paths
+                        else f"default: {default}")
+        help_text = f"{info.description or ''} ({default_text})"
+        target: Any = parser
+        if len(path) > 1:
+            if path[0] not in groups:
+                groups[path[0]] = parser.add_argument_group(f"{path[0]} settings")
+            target = groups[path[0]]
         if tp is bool:
-            parser.add_argument(flag, dest=".".join(path), default=None,
-                                action=argparse.BooleanOptionalAction, help=help_text)
+            action = target.add_argument(flag, dest=".".join(path), default=None,
+                                         action=argparse.BooleanOptionalAction, help=help_text)
         elif choices:
-            parser.add_argument(flag, dest=".".join(path), default=None, choices=choices,
-                                help=help_text)
+            action = target.add_argument(flag, dest=".".join(path), default=None, choices=choices,
+                                         help=help_text)
         else:
-            parser.add_argument(flag, dest=".".join(path), default=None,
-                                metavar=path[-1].upper(), help=help_text)
+            action = target.add_argument(flag, dest=".".join(path), default=None,
+                                         metavar=path[-1].upper(), help=help_text)
+        if path[0] in advanced:
+            action.help = argparse.SUPPRESS
+            hidden.append((action, help_text))
+    if hidden:
+        parser.add_argument(HELP_ALL, action=_HelpAll, hidden=hidden, default=argparse.SUPPRESS,
+                            help=f"show every flag, the {', '.join(advanced)} settings too")
 
 
 def _set(tree: dict[str, Any], path: tuple[str, ...], value: Any) -> None:

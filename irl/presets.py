@@ -47,9 +47,12 @@ CPU: dict[str, PresetValues] = {
     "FrozenLake8x8-v1": {"rounds": 25, "local_steps": 5},
     # 500 SAC steps and 5 agent trajectories per local step; small nets learn this task fastest
     # here, and the reward moves at lr 1e-3 (the reference's 1e-4 is sized for hundreds of
-    # reward steps; this run has 80).
+    # reward steps; this run has 80), decaying as eq. (12) says: the k-th step at 1e-3 / k^0.5.
+    # At a constant step the reward keeps moving once the agent imitates and seed 2 collapsed
+    # late (0.18); with the decay all of seeds 0-9 end at 0.93-0.96 (docs/pendulum-seeds.md).
     "Pendulum-v1": _continuous(16, 5, 2, {
-        "env_steps": 500, "agent_trajectories": 5, "reward_lr": 1e-3, "eval_episodes": 5,
+        "env_steps": 500, "agent_trajectories": 5, "reward_lr": 1e-3, "reward_lr_decay": 0.5,
+        "eval_episodes": 5,
         "disc_steps": 30, "firl_expert_resample": FIRL_EXPERT_RESAMPLE, "gail_reward": _LOG_D},
         {**_SMALL_SAC, "start_steps": 1000}),
     "Reacher-v5": _continuous(8, 5, 2, {
@@ -102,6 +105,19 @@ def preset_values(name: str, env_id: str) -> PresetValues:
     return {k: dict(v) if isinstance(v, dict) else v for k, v in values.items()}
 
 
+@functools.cache
+def preset_paths() -> frozenset[tuple[str, ...]]:
+    """Every setting some preset fills in (``("rounds",)``, ``("irl", "env_steps")``, ...): their
+    ``--help`` says the preset sets them."""
+    every = [*CPU.values(), CPU_FINITE, CPU_CONTINUOUS, PAPER_CONTINUOUS]
+    return frozenset((k, *((f,) if isinstance(v, dict) else ())) for values in every
+                     for k, v in values.items() for f in (v if isinstance(v, dict) else [""]))
+
+
+LEARNER_SECTIONS = ("finite", "irl", "sac", "dp", "server_opt", "robust", "compression")
+"""The sections whose flags ``--help`` leaves to ``--help-all`` (fml simulate, fml-server)."""
+
+
 def describe() -> list[str]:
     """Every preset, one line per task it names, for ``--help``."""
     lines = [f"cpu, {task}: {_flat(values)}" for task, values in CPU.items()]
@@ -114,7 +130,10 @@ def describe() -> list[str]:
 def epilog() -> str:
     """The presets as the epilog of ``fml simulate --help`` and ``fml-server --help``."""
     return (f"presets (--preset, default {DEFAULT_PRESET}) set every setting not given, per task:\n"
-            + "\n".join(f"  {line}" for line in describe()))
+            + "\n".join(f"  {line}" for line in describe())
+            + "\n\nthe learner and aggregation settings ("
+            + ", ".join("--" + s.replace("_", "-") + ".*" for s in LEARNER_SECTIONS)
+            + ") are listed by --help-all")
 
 
 def _flat(values: PresetValues) -> str:

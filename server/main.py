@@ -23,7 +23,7 @@ from pathlib import Path
 
 from fmlirl.common.config import ConfigError, add_flags, load_settings
 from fmlirl.common.logs import configure_logging, get_logger
-from fmlirl.irl.presets import epilog
+from fmlirl.irl.presets import LEARNER_SECTIONS, epilog, preset_paths
 from fmlirl.server.settings import ServerSettings
 
 LINGER_S = 1.0
@@ -34,7 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fml-server", description="F-ML-IRL federation server",
                                      epilog=epilog(), formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", help="TOML file with the same keys as the flags")
-    add_flags(parser, ServerSettings)
+    add_flags(parser, ServerSettings, preset_paths=preset_paths(), advanced=LEARNER_SECTIONS)
     return parser
 
 

@@ -72,7 +72,11 @@ def test_the_benchmark_tiers_are_the_presets() -> None:
     for t in TIERS["cpu"].tasks:
         v = CPU[t.env_id]
         assert (t.rounds, t.local_steps, t.eval_every) == (v["rounds"], v["local_steps"], v["eval_every"])
-        assert t.learner == LearnerConfig.model_validate({"irl": v["irl"], "sac": v["sac"]})
+        # Pendulum's cells keep the constant reward step they ran; the preset decays it since.
+        pinned = {"reward_lr_decay": 0.0} if t.env_id == "Pendulum-v1" else {}
+        assert t.learner == LearnerConfig.model_validate({"irl": {**v["irl"], **pinned},
+                                                          "sac": v["sac"]})
+    assert CPU["Pendulum-v1"]["irl"]["reward_lr_decay"] == 0.5
     for t in TIERS["paper"].tasks:
         assert t.rounds == PAPER_CONTINUOUS["rounds"] and t.learner.sac.hidden == (256, 256)
     # The network and the simulation give a run the same settings from the same inputs.
@@ -80,3 +84,28 @@ def test_the_benchmark_tiers_are_the_presets() -> None:
 
     server = ServerSettings.model_validate({"env": "Reacher-v5"})
     assert server.learner() == RunSettings(env="Reacher-v5").learner()
+
+
+def test_help_says_what_the_preset_sets_and_leaves_the_learner_to_help_all(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """``--help`` once showed defaults that the preset overrides (40 rounds, where the cpu preset
+    runs 16 on Pendulum) and ran to 396 lines; the learner's flags are listed by ``--help-all``
+    and still work."""
+    from fmlirl.cli.main import build_parser
+    from fmlirl.cli.main import main as fml
+    from fmlirl.server.main import main as server
+
+    for run in (lambda a: fml(["simulate", a]), lambda a: server([a])):
+        with pytest.raises(SystemExit):
+            run("--help")
+        short = capsys.readouterr().out
+        assert "communication rounds M (default: the preset's; 40 with" in " ".join(short.split())
+        assert "--sac.hidden HIDDEN" not in short and "--help-all" in short
+        assert "(default: 40)" not in short
+        with pytest.raises(SystemExit):
+            run("--help-all")
+        full = capsys.readouterr().out
+        assert "--sac.hidden HIDDEN" in full and "--irl.reward-lr-decay REWARD_LR_DECAY" in full
+        assert len(short.splitlines()) < 250 < len(full.splitlines())
+    args = build_parser().parse_args(["simulate", "--sac.hidden", "32,32"])
+    assert getattr(args, "sac.hidden") == "32,32"
