@@ -32,6 +32,7 @@ from fmlirl.irl.config import RunSettings
 from fmlirl.irl.experts import continuous_expert_shards, finite_expert_shards, paper_expert_shards
 from fmlirl.irl.factory import is_finite, space_spec
 from fmlirl.irl.federation import simulate
+from fmlirl.irl.presets import LEARNER_SECTIONS, preset_paths
 from fmlirl.irl.presets import epilog as presets_epilog
 from fmlirl.irl.sac import SACConfig
 
@@ -173,7 +174,8 @@ def build_parser() -> argparse.ArgumentParser:
                          formatter_class=argparse.RawDescriptionHelpFormatter)
     sim.add_argument("--config", help="TOML file with the same keys as the flags")
     sim.add_argument("--shards", nargs="+", help="client shards (one client each)")
-    add_flags(sim, SimulateSettings, skip=("shards",))
+    add_flags(sim, SimulateSettings, skip=("shards",), preset_paths=preset_paths(),
+              advanced=LEARNER_SECTIONS)
     sim.set_defaults(func=_simulate)
 
     ex = sub.add_parser("experts", help="make demonstration shards at several expertise levels")
