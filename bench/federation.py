@@ -22,6 +22,7 @@ import matplotlib.pyplot as plt
 
 from fmlirl.bench.plots import convergence_plot
 from fmlirl.bench.provenance import short_commit
+from fmlirl.common.files import write_atomic
 from fmlirl.common.shards import bundled_shards, load_shard
 from fmlirl.irl.config import FiniteConfig, LearnerConfig, RunSettings
 from fmlirl.irl.factory import space_spec
@@ -32,8 +33,8 @@ SIGMA_NOTE = {
     "finite": "Reward step: α₀ = 2 (× (1 − γ)) and σ = `finite.step_decay` = 0, a constant step "
               "(Theorem 1 assumes σ ∈ (0, 1); docs/theorem1.md measures σ > 0 at these "
               "settings: none does better here).",
-    "pendulum": "Reward step: Adam at a constant learning rate (`irl.reward_lr`); Theorem 1's "
-                "decaying step σ (`finite.step_decay`) belongs to the finite learner only.",
+    "pendulum": "Reward step: Adam at `irl.reward_lr` / k^σ for the k-th step, σ = "
+                "`irl.reward_lr_decay` (the cpu preset: 1e-3 and σ = 0.5, eq. 12's decaying step).",
 }
 """How each benchmark's reward step is sized, against Theorem 1's alpha_0 / (mT + k)^sigma."""
 
@@ -41,7 +42,8 @@ SIGMA_NOTE = {
 def run_modes(settings: RunSettings, modes: Sequence[str], seeds: Sequence[int],
               out: Path) -> dict[str, list[dict[str, Any]]]:
     """Every mode and seed of ``settings`` on the env's bundled shards; each summary with its
-    ``history``."""
+    ``history``. Resumable: a run folder whose ``run.json`` holds these exact settings and whose
+    summary is written is read back instead of run again."""
     spec_env = space_spec(settings.env)
     shards = [load_shard(p, spec_env) for p in bundled_shards(settings.env)]
     results: dict[str, list[dict[str, Any]]] = {}
@@ -49,10 +51,52 @@ def run_modes(settings: RunSettings, modes: Sequence[str], seeds: Sequence[int],
         for seed in seeds:
             run = RunSettings.model_validate({**settings.model_dump(), "aggregate": mode, "seed": seed})
             run_dir = out / f"{settings.env.replace('/', '_')}-{mode}-s{seed}"
+            done = _finished(run_dir, run)
+            if done is not None:
+                results.setdefault(mode, []).append(done)
+                continue
             summary, history = simulate(run, shards, run_dir, progress=True)
             convergence_plot(history, summary, run_dir / "convergence.png")
+            write_atomic(run_dir / "run.json", json.dumps(
+                {"settings": run.model_dump(mode="json"), "commit": short_commit()}) + "\n")
             results.setdefault(mode, []).append({**summary, "history": history})
     return results
+
+
+def _finished(run_dir: Path, run: RunSettings) -> dict[str, Any] | None:
+    """The summary and history of a finished run of exactly ``run`` in ``run_dir``, else None."""
+    try:
+        meta = json.loads((run_dir / "run.json").read_text())
+        summary = json.loads((run_dir / "summary.json").read_text())
+        history = [json.loads(line) for line in
+                   (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    except (OSError, ValueError):
+        return None
+    if meta.get("settings") != run.model_dump(mode="json") or len(history) != run.rounds:
+        return None
+    return {**summary, "history": history}
+
+
+def seed_rows(results: list[dict[str, Any]], goal: float = 0.9, floor: float = 0.7) -> list[str]:
+    """One row per seed (its final return, normalised, and its curve), then the seed goal's
+    verdict: >= ``goal`` at all seeds but one, >= ``floor`` at all."""
+    first = results[0]
+    rand = first["random_return"]
+    best = max(e for e in first["expert_return_per_client"] if e is not None)
+    lines = ["| seed | final true return | normalised | curve (every evaluation) |", "|---|---|---|---|"]
+    scores = []
+    for r in results:
+        score = normalised(r["true_return_mean"], rand, best)
+        scores.append(score)
+        curve = " / ".join(f"{h['true_return_mean']:,.0f}" for h in r["history"]
+                           if "true_return_mean" in h)
+        lines.append(f"| {r['seed']} | {r['true_return_mean']:,.0f} | {score:.3f} | {curve} |")
+    above = sum(s >= goal for s in scores)
+    met = above >= len(scores) - 1 and min(scores) >= floor
+    lines += ["", f"**{above} of {len(scores)} seeds reach {goal} normalised, the lowest "
+              f"{min(scores):.3f}: the seed goal (>= {goal} at all seeds but one, >= {floor} at "
+              f"all) is {'met' if met else 'MISSED'}.**"]
+    return lines
 
 
 def normalised(value: float, random: float, reference: float) -> float:
@@ -109,9 +153,14 @@ def curves(results: dict[str, list[dict[str, Any]]], path: Path, title: str) -> 
 
 def main(argv: list[str] | None = None, which: str = "finite") -> int:
     p = argparse.ArgumentParser(prog=f"fml bench {which}")
-    p.add_argument("--out", default="runs/bench", help="run directories")
+    p.add_argument("--out", default="runs/bench", help="run directories (a finished run of the "
+                   "same settings is read back, not run again)")
     p.add_argument("--docs", default="docs", help="where the Markdown and PNG go")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2] if which == "finite" else [0])
+    if which == "pendulum":
+        p.add_argument("--modes", nargs="+", choices=MODES, default=["dual", "centralized", "none"])
+        p.add_argument("--doc", default="pendulum-results.md", help="the report's file name "
+                       "under --docs (its plot: the same name, .png)")
     p.add_argument("--rounds", type=int, default=None)
     args = p.parse_args(argv)
     torch.set_num_threads(1)  # small nets: one thread is fastest, and it avoids oversubscription
@@ -139,20 +188,24 @@ def main(argv: list[str] | None = None, which: str = "finite") -> int:
         # The cpu preset of `fml simulate --env Pendulum-v1` (irl/presets.py).
         settings = RunSettings(env="Pendulum-v1", preset="cpu",
                                **({"rounds": args.rounds} if args.rounds else {}))
-        res = run_modes(settings, ("dual", "centralized", "none"), args.seeds, Path(args.out))
+        res = run_modes(settings, args.modes, args.seeds, Path(args.out))
+        plot = Path(args.doc).with_suffix(".png").name
         lines += [*table("Pendulum-v1", res), ""]
-        curves(res, docs / "pendulum.png", "Pendulum-v1, 3 clients")
-        lines += ["![Pendulum-v1](pendulum.png)", "",
+        if len(args.seeds) > 1 and "dual" in res:
+            lines += ["Each seed of `dual`:", "", *seed_rows(res["dual"]), ""]
+        curves(res, docs / plot, "Pendulum-v1, 3 clients")
+        lines += [f"![Pendulum-v1]({plot})", "",
                   f"Settings: the `cpu` preset, M = {settings.rounds}, T = {settings.local_steps}, "
                   f"evaluated every {settings.eval_every} rounds; learner `"
                   + json.dumps(settings.learner().model_dump(mode="json")) + "`", ""]
-        dual = np.mean([r["true_return_mean"] for r in res["dual"]])
-        first = res["dual"][0]
-        best = max(e for e in first["expert_return_per_client"] if e is not None)
-        score = normalised(dual, first["random_return"], best)
-        lines += [f"**dual reaches {score:.3f} of the best client's expert return, normalised "
-                  f"against a random policy (goal: >= 0.90).**", ""]
-        doc = docs / "pendulum-results.md"
+        if "dual" in res:
+            dual = np.mean([r["true_return_mean"] for r in res["dual"]])
+            first = res["dual"][0]
+            best = max(e for e in first["expert_return_per_client"] if e is not None)
+            score = normalised(dual, first["random_return"], best)
+            lines += [f"**dual reaches {score:.3f} of the best client's expert return, normalised "
+                      f"against a random policy (goal: >= 0.90).**", ""]
+        doc = docs / args.doc
     header = [f"# {which} federation benchmark", "",
               f"Measured {time.strftime('%Y-%m-%d')} at commit `{short_commit()}` by `{command.strip()}` "
               f"on 2 CPU cores; {time.perf_counter() - t0:.0f} s in all.", "", SIGMA_NOTE[which], ""]
