@@ -1,10 +1,13 @@
-"""``fml``: simulate, experts, inspect, demo, credentials, bench.
+"""``fml``: simulate, experts, inspect, import, export, reward, demo, credentials, bench.
 
     fml simulate [--env ENV] [--preset cpu|paper|none] [--shards A.npz B.npz ...] [--rounds M]
                  [--local-steps T] [--aggregate dual|q_only|reward_only|none|centralized]
                  [--seed S] [--out DIR]
     fml experts --env ENV [--out DIR] [--levels N --trajectories P --length T]
     fml inspect FILE [--check-env]
+    fml import minari DATASET | imitation PATH | arrays EPISODES.npz [--env ENV] [--out SHARD.npz]
+    fml export minari SHARD --out DIR
+    fml reward eval REWARD [--env ENV] [--shards ...] [--transfer STEPS] [--out DIR]
     fml demo [--env Pendulum-v1]
     fml credentials init|revoke|show --out DIR
     fml bench sac-speed | finite | pendulum | poison | paper | theorem1 | load | compression | throughput
@@ -24,7 +27,7 @@ from gymnasium import error as gym_error
 from pydantic import BaseModel, ConfigDict, Field
 
 from fmlirl.bench.attacks import AttackConfig, Poisoner
-from fmlirl.cli import credentials, demo
+from fmlirl.cli import credentials, data_cmd, demo, reward_cmd
 from fmlirl.common.config import ConfigError, add_flags, load_settings
 from fmlirl.common.shards import ShardError, bundled_shards, load_shard, summary
 from fmlirl.common.tensorboard import TensorBoardSink
@@ -209,6 +212,17 @@ def build_parser() -> argparse.ArgumentParser:
     ins.add_argument("--check-env", action="store_true",
                      help="also check it against its environment's spaces")
     ins.set_defaults(func=_inspect)
+
+    imp = sub.add_parser("import", help="demonstrations from Minari, imitation or npz arrays "
+                         "into a shard (checked against its env; docs/data.md)")
+    data_cmd.add_import_arguments(imp)
+
+    exp = sub.add_parser("export", help="a shard as a Minari dataset")
+    data_cmd.add_export_arguments(exp)
+
+    rew = sub.add_parser("reward", help="a learned reward: score it on demonstrations, random and "
+                         "falling policies, and a fresh SAC (docs/reward.md)")
+    reward_cmd.add_arguments(rew)
 
     d = sub.add_parser("demo", help="server + one client process per bundled shard, over gRPC")
     demo.add_arguments(d)
