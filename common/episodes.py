@@ -199,7 +199,7 @@ def read_arrays(path: str | Path) -> tuple[list[Episode], str | None]:
     (K, L, ...) with ``lengths`` (K,); ``terminations`` then (K, L). ``rewards`` optional, same
     layout. An episode is terminated where ``terminations`` is true at its last step."""
     path = Path(path)
-    arrays = _npz(path, set().union(*ARRAY_FIELDS.values()))
+    arrays = read_npz(path, set().union(*ARRAY_FIELDS.values()))
     got: dict[str, np.ndarray] = {}
     for field_name, names in ARRAY_FIELDS.items():
         present = [n for n in names if n in arrays]
@@ -301,7 +301,7 @@ def _flags(path: Path, got: dict[str, np.ndarray], name: str, n: int) -> np.ndar
     return f.astype(bool)
 
 
-def _npz(path: Path, wanted: set[str], skip: Iterable[str] = ()) -> dict[str, np.ndarray]:
+def read_npz(path: Path, wanted: set[str], skip: Iterable[str] = ()) -> dict[str, np.ndarray]:
     """The arrays of an npz file (the names in ``wanted``; others are listed as present but
     not read), never unpickled: an object array among them is refused naming it."""
     if not path.is_file():

@@ -29,9 +29,9 @@ from fmlirl.common.episodes import (
     Episode,
     ImportDataError,
     MissingExtraError,
-    _npz,
     episodes_to_shard,
     read_arrays,
+    read_npz,
     write_shard,
 )
 from fmlirl.common.shards import Shard
@@ -157,7 +157,7 @@ def _arrow_array(scalar: Any, path: Path, k: int, name: str) -> np.ndarray:
 
 
 def _imitation_npz(path: Path) -> list[ImitationRow]:
-    a = _npz(path, {"obs", "acts", "indices", "terminal", "rews"}, skip=("infos",))
+    a = read_npz(path, {"obs", "acts", "indices", "terminal", "rews"}, skip=("infos",))
     for required in ("obs", "acts", "indices", "terminal"):
         if required not in a:
             raise ImportDataError(path, None, required, "missing: not an npz that "
