@@ -159,7 +159,8 @@ def run_utility_cell(task: str, eps: float, seed: int, path: Path, cache: Path) 
     cell = {"task": task, "epsilon": _eps_name(eps), "seed": seed, "env": settings.env,
             "true_return_mean": summary["true_return_mean"],
             "random_return": summary["random_return"],
-            "expert_return_per_client": summary["expert_return_per_client"],
+            # the harness's own view of the shards: a private run does not release these
+            "expert_return_per_client": [s.meta.get("mean_return") for s in shards],
             "privacy_epsilon": summary.get("privacy_epsilon"),
             "noise_multiplier": settings.dp.noise_multiplier,
             "dp": settings.dp.model_dump(), "trajectories": [s.num_trajectories for s in shards],

@@ -15,16 +15,28 @@ shard's ``meta.env_id``. The server assigns every client_id a stable index i (th
 one, or ``--index``) and the client seeds its learner with ``client_seed(seed, i)``, exactly as
 client i of ``fml simulate``; a client that rejoins (after its own or the server's restart)
 keeps its index. The run seed and every learner setting come from the server (``--seed`` only
-checks it). Exit status: 0 when the run finished, 1 when the server refused us or stayed
-unreachable, 2 for a bad shard or flags.
+checks it).
+
+``--max-epsilon E`` gives the client a privacy budget of its own, whatever the server says: a
+ledger (``--privacy-ledger FILE``, default ``DATA.privacy-ledger.json`` beside the shard; strict
+JSON, tied to the shard by its SHA-256) counts every noisy reward step its demonstrations went
+through, in this run and earlier ones, with the mechanism of each (noise multiplier, sample rate,
+clip), and epsilon at ``--dp-delta`` (1e-5) by this client's ``--dp-accountant`` (pld) for
+replace-one neighbours (irl/dp.py). The client refuses a run without DP, one whose declared
+target is beyond E, or whose first round would spend beyond E, and leaves the run before any
+round that would. Exit status: 0 when the run finished, 1 when the server refused us or stayed
+unreachable, or this client's budget refused the run or its next round, 2 for a bad shard,
+ledger or flags.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import os
 import socket
 import sys
+from pathlib import Path
 
 LOG_LEVELS = ("debug", "info", "warning", "error")
 
@@ -52,6 +64,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--token-file", help="file holding this client's bearer token")
     p.add_argument("--tls-server-name", help="name the server's certificate must carry, when it "
                    "differs from the host in --server")
+    p.add_argument("--max-epsilon", type=float, help="this client's own privacy budget: refuse "
+                   "any run or round that would take its demonstrations' epsilon beyond it")
+    p.add_argument("--dp-delta", type=float, default=1e-5,
+                   help="the delta of --max-epsilon (default 1e-5)")
+    p.add_argument("--dp-accountant", choices=("pld", "rdp"), default="pld",
+                   help="how this client computes its epsilon (default pld, the tighter)")
+    p.add_argument("--privacy-ledger", metavar="FILE", help="this client's privacy ledger "
+                   "(default: DATA.privacy-ledger.json beside the shard)")
     return p
 
 
@@ -68,6 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     from fmlirl.common.logs import configure_logging
     from fmlirl.common.shards import ShardError, load_shard
     from fmlirl.common.wire import WireError
+    from fmlirl.irl.dp import LedgerError, PrivacyBudget
     from fmlirl.irl.factory import space_spec
 
     torch.set_num_threads(args.threads)
@@ -97,11 +118,25 @@ def main(argv: list[str] | None = None) -> int:
     if security.insecure:
         print("fml-client: warning: plaintext gRPC (--insecure): the models and the token travel "
               "unencrypted", file=sys.stderr)
+    budget = None
+    if args.max_epsilon is not None or args.privacy_ledger:
+        if args.max_epsilon is None or not args.max_epsilon > 0 or not 0 < args.dp_delta < 1:
+            print("fml-client: error: --max-epsilon must be given and positive with "
+                  "--privacy-ledger, and 0 < --dp-delta < 1", file=sys.stderr)
+            return 2
+        data = Path(args.data)
+        ledger = Path(args.privacy_ledger or data.with_name(data.name + ".privacy-ledger.json"))
+        try:
+            budget = PrivacyBudget(ledger, args.max_epsilon, args.dp_delta, args.dp_accountant,
+                                   hashlib.sha256(data.read_bytes()).hexdigest())
+        except LedgerError as e:
+            print(f"fml-client: error: {e}", file=sys.stderr)
+            return 2
     client_id = args.client_id or security.client_id or f"{socket.gethostname()}-{os.getpid()}"
     session = Session(args.server, client_id, shard, space, args.index,
                       Backoff(give_up_s=args.give_up_s), security=security)
     try:
-        return run_client(session, env_id, args.seed)
+        return run_client(session, env_id, args.seed, budget)
     except (ClientError, WireError, grpc.RpcError) as e:
         if isinstance(e, grpc.RpcError):
             code = e.code()

@@ -16,7 +16,8 @@ import random
 import threading
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import partial
 from typing import TypeVar
@@ -29,6 +30,12 @@ from pydantic import BaseModel
 from fmlirl.client.security import ClientSecurity
 from fmlirl.common.aggregation import Groups
 from fmlirl.common.compression import CodecError, CompressionConfig, encode_groups_for_wire
+from fmlirl.common.credentials import (
+    CredentialsError,
+    sign_as_site,
+    site_certificate,
+    verify_site_signature,
+)
 from fmlirl.common.grpc_options import client_channel_options
 from fmlirl.common.logs import get_logger
 from fmlirl.common.secagg import (
@@ -40,6 +47,7 @@ from fmlirl.common.secagg import (
     SecAggError,
     encode_update,
     split,
+    threshold_of,
 )
 from fmlirl.common.shards import Shard, SpaceSpec
 from fmlirl.common.wire import (
@@ -52,6 +60,7 @@ from fmlirl.common.wire import (
     group_spec,
 )
 from fmlirl.irl.config import LearnerConfig
+from fmlirl.irl.dp import BudgetSpentError, DPConfig, PrivacyBudget
 from fmlirl.irl.factory import federated_learner
 from fmlirl.irl.learner import Learner, run_local_steps
 from fmlirl.proto.v1 import federation_pb2 as pb
@@ -98,6 +107,41 @@ def _run_setting(model: type[M], text: str, what: str) -> M:
     except ValueError as e:  # pydantic's ValidationError is a ValueError
         raise ClientError(f"the server's {what} setting is not one this client knows "
                           f"({text[:200]!r}): {e}") from None
+
+
+class NoisySteps:
+    """The noisy reward steps this client's demonstrations have been through (under DP every
+    local step of ML-IRL is one), counted as they are taken, whatever the round number: a round
+    retried after a rejoin or a server's resume is counted again, since its steps live on in the
+    learner (its optimiser state, its replay buffer). With a :class:`PrivacyBudget` (``fml-client
+    --max-epsilon``) a round's steps are charged to it before they are taken (what a crash
+    leaves counted is never less than what was taken) and refused beyond it."""
+
+    def __init__(self, dp: DPConfig | None = None, budget: PrivacyBudget | None = None) -> None:
+        self.dp, self.budget = dp or DPConfig(), budget
+        self.taken = 0
+
+    def admit(self, steps: int) -> None:
+        """:class:`BudgetSpentError` if ``steps`` more steps would go beyond the budget."""
+        if self.budget is not None:
+            self.budget.check(self.dp, steps)
+
+    @contextmanager
+    def count(self, learner: Learner, steps: int) -> Iterator[None]:
+        """Around ``steps`` local steps of ``learner``: charge them, then count those taken."""
+        if not self.dp.enabled:
+            yield
+            return
+        if self.budget is not None:
+            self.budget.charge(self.dp, steps)
+        before = learner.steps
+        try:
+            yield
+        finally:
+            taken = learner.steps - before
+            self.taken += taken
+            if self.budget is not None and taken != steps:
+                self.budget.charge(self.dp, taken - steps)
 
 
 class RejoinError(Exception):
@@ -147,6 +191,8 @@ class Session:
         self.compression = CompressionConfig()
         self.privacy = PrivacyConfig()
         self.clip_norm = 0.0
+        self.noisy = NoisySteps()
+        """The noisy steps taken (and the client's own budget, if it has one): run_client."""
         self.last_answer = time.monotonic()
         """When the server last answered a call of ours (any call renews the session's liveness:
         the :class:`Pacemaker` beats only after ``heartbeat_interval_s`` of silence)."""
@@ -332,16 +378,50 @@ class Pacemaker:
         self._thread.join()
 
 
-def run_client(session: Session, env_id: str, seed: int | None = None) -> int:
+def run_client(session: Session, env_id: str, seed: int | None = None,
+               budget: PrivacyBudget | None = None) -> int:
     """Join and take part in rounds until the run is finished; returns the exit status.
 
     ``seed``, when given, must equal the server's run seed (a guard, never an override).
+    ``budget`` is this client's own (``--max-epsilon``): a run whose settings would spend more
+    (no DP, a declared target beyond it, a round that does not fit) is refused at join, and the
+    client leaves the run before the round that would go beyond it (:class:`ClientError`).
     """
     reply = session.join()
     if seed is not None and seed != reply.seed:
         raise ClientError(f"the server's run seed is {reply.seed}, not {seed}")
     index = reply.client_index
     config = LearnerConfig.model_validate_json(reply.learner_config_json)
+    session.noisy = NoisySteps(config.dp, budget)
+    try:
+        if budget is not None:
+            _admit_run(session, budget, config.dp, reply.local_steps)
+        return _rounds(session, env_id, config, reply, index)
+    except BudgetSpentError as e:
+        session.leave()
+        raise ClientError(f"this client's privacy budget: {e}") from None
+    finally:
+        if config.dp.enabled:
+            log.info("noisy reward steps taken", steps=session.noisy.taken,
+                     ledger=None if budget is None else str(budget.path))
+
+
+def _admit_run(session: Session, budget: PrivacyBudget, dp: DPConfig, local_steps: int) -> None:
+    """Refuse (:class:`BudgetSpentError`) a run that cannot keep within this client's budget:
+    no noise, a target the server declares beyond it, or not even one round that fits."""
+    target = session.privacy.dp_epsilon
+    if target > budget.state.max_epsilon:
+        raise BudgetSpentError(f"the run declares a target of epsilon {target:g} (delta "
+                               f"{session.privacy.dp_delta:g}), beyond --max-epsilon "
+                               f"{budget.state.max_epsilon:g}")
+    eps = budget.check(dp, max(local_steps, 1))
+    log.info("privacy budget", spent=round(budget.epsilon(), 4), after_a_round=round(eps, 4),
+             max_epsilon=budget.state.max_epsilon, delta=budget.state.delta)
+
+
+def _rounds(session: Session, env_id: str, config: LearnerConfig, reply: pb.JoinReply,
+            index: int) -> int:
+    """The rounds of :func:`run_client`, rejoining when the server asks."""
     # Client `index` of `fml simulate`: own env/noise seed, the run's common initialisation.
     learner = federated_learner(env_id, [session.shard], config, int(reply.seed), index)
     names = list(reply.groups)
@@ -390,6 +470,7 @@ def _one_round(session: Session, learner: Learner, names: list[str],
         return -1
     if not head.selected:
         return r + 1
+    session.noisy.admit(head.local_steps)  # before any step of the round (secure ones included)
     if session.privacy.secure_aggregation:
         _secure_round(session, learner, names, head, groups)
         return r + 1
@@ -404,7 +485,9 @@ def _train(session: Session, learner: Learner, r: int, steps: int) -> dict[str, 
     """The round's T local steps, with a progress heartbeat after each but the last (the push
     follows it at once, and counts as one); the steps' mean metrics."""
     log.info("training", round=r, client_id=session.client_id, local_steps=steps)
-    with Pacemaker(session, r, steps, session.join_reply.heartbeat_interval_s) as pace:
+    noisy = getattr(session, "noisy", None) or NoisySteps()  # (a test's stand-in session)
+    with noisy.count(learner, steps), \
+            Pacemaker(session, r, steps, session.join_reply.heartbeat_interval_s) as pace:
         def progress(k: int) -> None:
             pace.progress = (k, learner.env_steps)
             if k < steps:
@@ -434,19 +517,55 @@ class SecureStep:
         self.log.warning("secure aggregation goes on without us", step=step, reason=reason)
         return False
 
+    def advert(self) -> pb.SecAggKeys:
+        """This site's keys for the round, signed with its long-term credential (its TLS client
+        certificate's key) when it has one."""
+        sa, sec = self.sa, self.session.security
+        mine = Advert(self.me, sa.c.public, sa.s.public, self.session.client_id)
+        keys = pb.SecAggKeys(index=mine.index, c_public=mine.c_public, s_public=mine.s_public,
+                             client_id=mine.client_id)
+        if sec.cert_chain is not None and sec.private_key is not None:
+            try:
+                keys.certificate = site_certificate(sec.cert_chain)
+                keys.signature = sign_as_site(sec.private_key, mine.message(sa.context))
+            except CredentialsError as e:
+                raise ClientError(f"secure aggregation: cannot sign this site's keys: {e}") from None
+        return keys
+
+    def check_adverts(self, adverts: dict[int, Advert]) -> None:
+        """Refuse the neighbours' keys unless each is usable and, when signed (always, for a site
+        that signs its own), signed by a certificate the run's CA issued to the site it names,
+        no site twice (:class:`SecAggError` or :class:`CredentialsError` naming the site)."""
+        sec, seen = self.session.security, {self.session.client_id}
+        signs = sec.cert_chain is not None and sec.private_key is not None
+        for j, a in sorted(adverts.items()):
+            a.check_keys()
+            if not (signs or a.signature or a.certificate):
+                continue  # a run without client certificates: nothing to check them against
+            verify_site_signature(a.certificate, a.signature, a.message(self.sa.context),
+                                  a.client_id, sec.root_ca)
+            if a.client_id in seen:
+                raise SecAggError(f"site {a.client_id!r} (id {j}) is in the round twice")
+            seen.add(a.client_id)
+
     def share(self) -> bool:
         r, sa = self.round, self.sa
-        keys = pb.SecAggKeys(index=self.me, c_public=sa.c.public, s_public=sa.s.public)
-        adv = self.session.secagg(pb.SecAggRequest(round=r, step=pb.SECAGG_ADVERTISE, keys=keys))
+        adv = self.session.secagg(pb.SecAggRequest(round=r, step=pb.SECAGG_ADVERTISE,
+                                                   keys=self.advert()))
         if adv.abandoned:
             return self._lost("advertise", adv.reason)
         sa.threshold, self.weight = adv.threshold, int(adv.weight)
-        adverts = {k.index: Advert(k.index, bytes(k.c_public), bytes(k.s_public))
+        adverts = {k.index: Advert(k.index, bytes(k.c_public), bytes(k.s_public), k.client_id,
+                                   bytes(k.certificate), bytes(k.signature))
                    for k in adv.neighbours}
+        least = threshold_of(self.session.privacy, len(adverts) + 1)
         try:
+            if sa.threshold < least:
+                raise SecAggError(f"a threshold of {sa.threshold}, the run's is {least}")
+            self.check_adverts(adverts)
             shares = sa.make_shares(adverts, sorted(adverts))
-        except SecAggError as e:
-            return self._lost("share", f"the server's keys cannot be shared over: {e}")
+        except (SecAggError, CredentialsError) as e:
+            return self._lost("advertise", f"the server's keys for the round are refused: {e}")
         sh = self.session.secagg(pb.SecAggRequest(
             round=r, step=pb.SECAGG_SHARE,
             ciphertexts=[pb.SecAggCiphertext(peer=j, data=d)

@@ -22,6 +22,10 @@ The registry is TOML::
     revoked = false
 
 Only token digests are stored on the server; a token is 32 random bytes (URL-safe base64).
+
+A site's certificate key is also its long-term signing key: under secure aggregation it signs
+its round keys (:func:`sign_as_site`), and the other sites (and the server) accept them only
+under a certificate the run's CA issued to the site they name (:func:`verify_site_signature`).
 """
 
 from __future__ import annotations
@@ -38,8 +42,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from cryptography import x509
+from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import hashes, serialization
-from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.hazmat.primitives.asymmetric import ec, ed25519
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from fmlirl.common.files import write_atomic
@@ -343,3 +348,74 @@ def certificate_cn(pem: bytes) -> str:
     cert = x509.load_pem_x509_certificate(pem)
     attrs = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
     return str(attrs[0].value) if attrs else ""
+
+
+# -- signing with a site's credential (secure aggregation's adverts) ------------------------
+MAX_CERT_BYTES = 8192
+"""The largest site certificate (DER) an advert may carry."""
+
+
+def site_certificate(cert_pem: bytes) -> bytes:
+    """The DER of the first (leaf) certificate of a PEM chain: what an advert carries."""
+    try:
+        return x509.load_pem_x509_certificate(cert_pem).public_bytes(serialization.Encoding.DER)
+    except ValueError as e:
+        raise CredentialsError(f"the client certificate cannot be read: {e}") from None
+
+
+def sign_as_site(key_pem: bytes, message: bytes) -> bytes:
+    """``message`` signed with a site's private key (PEM): ECDSA-SHA256 for EC keys (what
+    ``fml credentials init`` makes), Ed25519 as is."""
+    try:
+        key = serialization.load_pem_private_key(key_pem, password=None)
+    except (ValueError, TypeError) as e:
+        raise CredentialsError(f"the client private key cannot be read: {e}") from None
+    if isinstance(key, ec.EllipticCurvePrivateKey):
+        return key.sign(message, ec.ECDSA(hashes.SHA256()))
+    if isinstance(key, ed25519.Ed25519PrivateKey):
+        return key.sign(message)
+    raise CredentialsError(f"a {type(key).__name__} cannot sign adverts (EC or Ed25519 keys only)")
+
+
+def verify_site_signature(cert_der: bytes, signature: bytes, message: bytes, client_id: str,
+                          ca_pem: bytes | None) -> None:
+    """Refuse (:class:`CredentialsError` naming ``client_id``) a signature of ``message`` unless
+    it verifies under a certificate that the run's CA (``ca_pem``; None: the chain is not
+    checked) issued, now valid, for TLS clients, to exactly ``client_id``, a site's id (not the
+    server's or the health probe's)."""
+    who = f"site {client_id[:40]!r}"
+    if not cert_der or not signature:
+        raise CredentialsError(f"{who}: the advert is not signed")
+    if len(cert_der) > MAX_CERT_BYTES or len(signature) > 512:
+        raise CredentialsError(f"{who}: a certificate of {len(cert_der)} bytes or a signature of "
+                               f"{len(signature)} (at most {MAX_CERT_BYTES} and 512)")
+    try:
+        cert = x509.load_der_x509_certificate(cert_der)
+        cns = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+        eku = cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
+        ca = cert.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
+    except (ValueError, x509.ExtensionNotFound) as e:
+        raise CredentialsError(f"{who}: not a site certificate: {e}") from None
+    cn = str(cns[0].value) if cns else ""
+    if cn != client_id or cn in ("server", HEALTH_CN):
+        raise CredentialsError(f"{who}: the certificate is {cn[:40]!r}'s")
+    if ca or ExtendedKeyUsageOID.CLIENT_AUTH not in eku:
+        raise CredentialsError(f"{who}: the certificate is not a TLS client's")
+    now = dt.datetime.now(dt.UTC)
+    if not cert.not_valid_before_utc <= now <= cert.not_valid_after_utc:
+        raise CredentialsError(f"{who}: the certificate is not valid now")
+    try:
+        if ca_pem is not None:
+            cert.verify_directly_issued_by(x509.load_pem_x509_certificate(ca_pem))
+        key = cert.public_key()
+        if isinstance(key, ec.EllipticCurvePublicKey):
+            key.verify(signature, message, ec.ECDSA(hashes.SHA256()))
+        elif isinstance(key, ed25519.Ed25519PublicKey):
+            key.verify(signature, message)
+        else:
+            raise CredentialsError(f"{who}: a {type(key).__name__} cannot sign adverts")
+    except InvalidSignature:
+        raise CredentialsError(f"{who}: the signature does not verify (keys substituted, or a "
+                               "certificate the run's CA did not issue)") from None
+    except (ValueError, TypeError) as e:
+        raise CredentialsError(f"{who}: the certificate's issuer is not the run's CA: {e}") from None

@@ -1,4 +1,5 @@
-"""Atomic file writes: a crash leaves either the old file or the whole new one, never a part.
+"""Atomic file writes: a crash leaves either the old file or the whole new one, never a part;
+and strict JSON (:func:`finite_json`): no NaN or Infinity in any file or page we write.
 
 Every writer of the project that replaces a file (the server's checkpoint and outputs, tensor
 maps, benchmark cells and reports) goes through :func:`replaced_atomically`: the new contents
@@ -9,11 +10,18 @@ flushed too. On any error the temporary file is removed and ``path`` is untouche
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import secrets
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
+
+from fmlirl.common.logs import get_logger
+
+log = get_logger("fmlirl.files")
 
 
 def fsync_file(path: str | Path) -> None:
@@ -75,3 +83,52 @@ def write_atomic(path: str | Path, data: str | bytes, mode: int = 0o666) -> None
             tmp.write_text(data, encoding="utf-8")
         else:
             tmp.write_bytes(data)
+
+
+_DROP = object()
+
+
+def finite_only(obj: Any, what: str) -> Any:
+    """``obj`` (JSON-like: dicts, lists, numbers, strings) without its non-finite floats: a key
+    whose value is NaN or +-inf is dropped, such a list item becomes None; each is logged with
+    its path under ``what``. Returns ``obj`` itself when it has none (found at the speed of
+    one ``json.dumps``)."""
+    try:
+        json.dumps(obj, allow_nan=False)
+        return obj
+    except (ValueError, TypeError):
+        pass
+    bad: list[str] = []
+
+    def walk(x: Any, path: str) -> Any:
+        if isinstance(x, float):
+            if math.isfinite(x):
+                return x
+            bad.append(path)
+            return _DROP
+        if isinstance(x, dict):
+            out = {}
+            for k, v in x.items():
+                c = walk(v, f"{path}.{k}")
+                if c is not _DROP:
+                    out[k] = c
+            return out
+        if isinstance(x, list | tuple):
+            return [None if c is _DROP else c for c in (walk(v, f"{path}[{i}]")
+                                                        for i, v in enumerate(x))]
+        return x
+
+    out = walk(obj, what)
+    if not bad:
+        return obj
+    log.warning("non-finite values not written", where=what, paths=bad[:10], count=len(bad))
+    return None if out is _DROP else out
+
+
+def finite_json(obj: Any, what: str, indent: int | None = None) -> str:
+    """``obj`` as strict JSON (``allow_nan=False``): as is when every number in it is finite
+    (the cost of one ``json.dumps``), else :func:`finite_only` of it, logged."""
+    try:
+        return json.dumps(obj, indent=indent, allow_nan=False)
+    except ValueError:
+        return json.dumps(finite_only(obj, what), indent=indent, allow_nan=False)

@@ -41,7 +41,10 @@ from fmlirl.common.secagg_maths import (
     FixedPoint,
     KeyPair,
     SecAggError,
+    advert_message,
+    check_public_key,
     check_share,
+    check_weights,
     mask,
     neighbours,
     new_seed,
@@ -51,16 +54,17 @@ from fmlirl.common.secagg_maths import (
     share,
     share_digest,
     share_key,
+    split,
     unmask,
 )
 
 __all__ = [
     "MASKED", "PRIME", "SEED_BYTES", "SHARE_BYTES", "WORD_BITS", "Advert", "FixedPoint", "KeyPair",
     "PrivacyConfig", "Reveal", "SecAggClient", "SecAggError", "SecAggServer", "Shares",
-    "Template", "check_share", "check_weights", "decode_mean", "encode_update", "float_count",
-    "mask", "neighbours", "new_seed", "pair_seed", "prg", "reconstruct", "run_in_memory",
-    "secure_mean", "secure_weighted_sum", "share", "share_digest", "share_key", "split",
-    "template_of", "threshold_of", "unmask",
+    "Template", "advert_message", "check_public_key", "check_share", "check_weights",
+    "decode_mean", "encode_update", "float_count", "mask", "neighbours", "new_seed", "pair_seed",
+    "prg", "reconstruct", "run_in_memory", "secure_mean", "secure_weighted_sum", "share",
+    "share_digest", "share_key", "split", "template_of", "threshold_of", "unmask",
 ]
 
 # ---------------------------------------------------------------------------------------------
@@ -72,11 +76,24 @@ def _aad(context: bytes, owner: int, holder: int) -> bytes:
 
 @dataclass(frozen=True)
 class Advert:
-    """Round 0, client -> server: its public keys for this round."""
+    """Round 0, client -> server: its public keys for this round; over the network also who
+    it is and its signature of them (:func:`advert_message`) with its long-term credential."""
 
     index: int
     c_public: bytes
     s_public: bytes
+    client_id: str = ""
+    certificate: bytes = b""
+    """The site's certificate (DER), whose key made ``signature``; empty: not signed."""
+    signature: bytes = b""
+
+    def message(self, context: bytes) -> bytes:
+        return advert_message(context, self.index, self.client_id, self.c_public, self.s_public)
+
+    def check_keys(self) -> None:
+        """:func:`check_public_key` of both keys, naming this client."""
+        check_public_key(self.c_public, f"client {self.index}'s c key")
+        check_public_key(self.s_public, f"client {self.index}'s s key")
 
 
 @dataclass(frozen=True)
@@ -123,6 +140,10 @@ class SecAggClient:
         Once per round: shares drawn again would not match those already handed out."""
         if self.adverts:
             raise SecAggError("this client has already made its shares for the round")
+        for j in neighbours:
+            if j == self.index or j not in adverts:
+                raise SecAggError(f"neighbour {j}: itself, or no keys for it")
+            adverts[j].check_keys()
         self.adverts = {j: adverts[j] for j in neighbours}
         holders = sorted({*neighbours, self.index})
         if len(holders) < self.threshold:
@@ -193,8 +214,7 @@ class SecAggServer:
     def add_advert(self, a: Advert) -> None:
         if a.index in self.adverts:
             raise SecAggError(f"client {a.index} advertised twice")
-        if len(a.c_public) != 32 or len(a.s_public) != 32:
-            raise SecAggError(f"client {a.index}: public keys must have 32 bytes")
+        a.check_keys()
         self.adverts[a.index] = a
 
     def neighbours(self) -> dict[int, list[int]]:
@@ -377,30 +397,9 @@ def template_of(groups: Mapping[str, Mapping[str, torch.Tensor]],
     return {g: {n: (t.dtype, tuple(t.shape)) for n, t in groups[g].items()} for g in names}
 
 
-def split(vector: np.ndarray, sizes: Mapping[str, int]) -> dict[str, np.ndarray]:
-    """``vector`` cut into consecutive pieces of ``sizes`` (in their order): the groups of one
-    client's input, or of the unmasked sum, which travel and are summed as one vector."""
-    out: dict[str, np.ndarray] = {}
-    offset = 0
-    for g, n in sizes.items():
-        out[g] = vector[offset:offset + n]
-        offset += n
-    return out
-
-
 def float_count(template: Template, group: str) -> int:
     """Coordinates of ``group`` that secure aggregation sums: its floating tensors'."""
     return sum(math.prod(sh) for d, sh in template[group].values() if d.is_floating_point)
-
-
-def check_weights(weights: Sequence[float], fp: FixedPoint) -> list[int]:
-    """The weights as integers (secure aggregation sums integer multiples), their total within
-    the encoding's capacity."""
-    ws = [int(w) for w in weights]
-    if [float(w) for w in ws] != [float(w) for w in weights] or (ws and min(ws) < 1):
-        raise SecAggError(f"secure aggregation needs positive integer weights, got {list(weights)}")
-    fp.check(sum(ws))
-    return ws
 
 
 def encode_update(groups: Mapping[str, Mapping[str, torch.Tensor]], names: Sequence[str],

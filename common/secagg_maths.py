@@ -99,6 +99,27 @@ class FixedPoint:
             / float(1 << self.frac_bits)
 
 
+def check_weights(weights: Sequence[float], fp: FixedPoint) -> list[int]:
+    """The weights as integers (secure aggregation sums integer multiples), their total within
+    the encoding's capacity."""
+    ws = [int(w) for w in weights]
+    if [float(w) for w in ws] != [float(w) for w in weights] or (ws and min(ws) < 1):
+        raise SecAggError(f"secure aggregation needs positive integer weights, got {list(weights)}")
+    fp.check(sum(ws))
+    return ws
+
+
+def split(vector: np.ndarray, sizes: Mapping[str, int]) -> dict[str, np.ndarray]:
+    """``vector`` cut into consecutive pieces of ``sizes`` (in their order): the groups of one
+    client's input, or of the unmasked sum, which travel and are summed as one vector."""
+    out: dict[str, np.ndarray] = {}
+    offset = 0
+    for g, n in sizes.items():
+        out[g] = vector[offset:offset + n]
+        offset += n
+    return out
+
+
 # ---------------------------------------------------------------------------------------------
 # Keys, seeds and the PRG.
 
@@ -129,12 +150,33 @@ class KeyPair:
         return KeyPair.of(X25519PrivateKey.from_private_bytes(raw))
 
 
+def check_public_key(raw: bytes, what: str) -> None:
+    """Refuse (:class:`SecAggError` naming ``what``, e.g. "client 3's c key") an X25519 public
+    key that cannot be agreed with: not 32 bytes, or a point of small order (0, 1, the order-8
+    points, p - 1, their non-canonical encodings, with or without the high bit), with which every
+    agreement is the all-zero secret that anyone can compute. Clamped X25519 scalars are
+    multiples of 8, so one agreement with a fresh key finds exactly those points."""
+    if len(raw) != 32:
+        raise SecAggError(f"{what}: an X25519 public key has 32 bytes, got {len(raw)}")
+    try:
+        X25519PrivateKey.generate().exchange(X25519PublicKey.from_public_bytes(bytes(raw)))
+    except ValueError:
+        raise SecAggError(f"{what} is a point of small order: every key agreement with it is "
+                          "the all-zero secret (a forged or broken key)") from None
+
+
 def _agree(own: KeyPair, peer_public: bytes, label: bytes, context: bytes, i: int, j: int) -> bytes:
     """32 bytes that clients i and j derive alike: X25519 of their keys, then HKDF-SHA256 over
-    ``label``, the round's ``context`` and the unordered pair."""
+    ``label``, the round's ``context`` and the unordered pair. A key that cannot be agreed with
+    raises :class:`SecAggError` naming the pair, never the library's error."""
     if len(peer_public) != 32:
-        raise SecAggError(f"an X25519 public key has 32 bytes, got {len(peer_public)}")
-    shared = own.private.exchange(X25519PublicKey.from_public_bytes(peer_public))
+        raise SecAggError(f"clients {i} and {j}: an X25519 public key has 32 bytes, got "
+                          f"{len(peer_public)}")
+    try:
+        shared = own.private.exchange(X25519PublicKey.from_public_bytes(bytes(peer_public)))
+    except ValueError:
+        raise SecAggError(f"the key agreement of clients {i} and {j} failed: a public key of "
+                          "small order (the all-zero secret)") from None
     lo, hi = sorted((i, j))
     info = label + b"|" + context + b"|" + lo.to_bytes(4, "big") + hi.to_bytes(4, "big")
     return HKDF(hashes.SHA256(), 32, salt=None, info=info).derive(shared)
@@ -163,6 +205,17 @@ def prg(seed: bytes, n: int) -> np.ndarray:
 
 def new_seed() -> bytes:
     return secrets.token_bytes(SEED_BYTES)
+
+
+def advert_message(context: bytes, index: int, client_id: str, c_public: bytes,
+                   s_public: bytes) -> bytes:
+    """What a site signs with its long-term credential when it advertises its round keys: the
+    round's context, its protocol id, its client id and both public keys, each field
+    length-prefixed, so a signature holds for exactly this advert of this site in this round."""
+    out = [b"fmlirl-secagg-advert-v1"]
+    for f in (context, index.to_bytes(4, "big"), client_id.encode(), c_public, s_public):
+        out += [len(f).to_bytes(4, "big"), bytes(f)]
+    return b"".join(out)
 
 
 # ---------------------------------------------------------------------------------------------

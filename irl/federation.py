@@ -11,13 +11,13 @@ before aggregation (the core knows no experiment; a benchmark's attack is one).
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable, Collection, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
 from fmlirl.common.aggregation import (
@@ -30,6 +30,8 @@ from fmlirl.common.aggregation import (
 )
 from fmlirl.common.compression import roundtrip_groups
 from fmlirl.common.config import ConfigError
+from fmlirl.common.files import finite_json
+from fmlirl.common.logs import get_logger
 from fmlirl.common.secagg import secure_mean
 from fmlirl.common.server_opt import ServerOptimizer
 from fmlirl.common.shards import Shard
@@ -42,6 +44,8 @@ from fmlirl.irl.learner import Learner, run_local_steps
 from fmlirl.irl.lockstep import LOCKSTEP_MAX_WIDTH, lockstep_local_steps
 from fmlirl.irl.records import add_evaluations, privacy_ledger, round_row, run_summary
 from fmlirl.irl.reward_file import model_of, save_reward
+
+log = get_logger("fmlirl.federation")
 
 
 class UpdateTransform(Protocol):
@@ -133,8 +137,15 @@ def run_round(learners: Sequence[Learner], settings: RunSettings, reference: Gro
             merged = aggregate(updates, weights, names, settings.robust, reference)
         if server_opt is not None:
             merged = server_opt.step(merged, reference)
-        for learner in learners:
-            learner.set_groups(merged)
+        bad = [f"{g}/{n}" for g, ts in merged.items() for n, t in ts.items()
+               if t.is_floating_point() and not bool(torch.isfinite(t).all())]
+        synced: Groups | None = merged
+        if bad:  # a mean of finite updates can overflow: as the server, the model stays
+            log.warning("aggregate not finite: the global model stays", round=round_, tensors=bad[:4])
+            synced = reference  # None in round 1: every client keeps its own
+        if synced is not None:
+            for learner in learners:
+                learner.set_groups(synced)
     return means
 
 
@@ -255,7 +266,8 @@ def simulate(settings: RunSettings, shards: Sequence[Shard], out: Path | None = 
         if names and len(learners) > 1:
             reference = learners[0].get_groups(names)  # the global model every client now holds
         row = round_row(r, settings.local_steps, dict(enumerate(training)))
-        row.update(privacy_ledger(settings, r))
+        # under DP every local step of ML-IRL is one noisy reward step: count those taken
+        row.update(privacy_ledger(settings, r, steps=max(lr.steps for lr in learners)))
         if evaluated:
             add_evaluations(row, {i: lr.evaluate() for i, lr in enumerate(learners)})
             if diagnostics is not None:
@@ -264,7 +276,7 @@ def simulate(settings: RunSettings, shards: Sequence[Shard], out: Path | None = 
         history.append(row)
         if out is not None:
             with (out / "metrics.jsonl").open("a") as f:
-                f.write(json.dumps(row) + "\n")
+                f.write(finite_json(row, "metrics.jsonl") + "\n")
         if on_round is not None:
             on_round(row)
         if "true_return_mean" in row:
@@ -284,5 +296,5 @@ def simulate(settings: RunSettings, shards: Sequence[Shard], out: Path | None = 
             if settings.aggregate not in (AggregateMode.DUAL, AggregateMode.REWARD_ONLY):
                 save_reward(out / f"reward_client{i}.safetensors", learner.reward_state(),
                             settings, round_=settings.rounds, model=f"client {i}")
-        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        (out / "summary.json").write_text(finite_json(summary, "summary.json", indent=2) + "\n")
     return RunResult(summary, history)

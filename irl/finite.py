@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import gymnasium as gym
 import numpy as np
 import torch
 
@@ -19,7 +20,13 @@ from fmlirl.common.shards import Shard, SpaceSpec
 from fmlirl.irl import soft
 from fmlirl.irl.config import FiniteConfig
 from fmlirl.irl.dp import DPConfig, noise_generator, poisson_sample, release
-from fmlirl.irl.mdp import FiniteMDP, is_gridworld, make_mdp
+from fmlirl.irl.mdp import (
+    GRIDWORLD_ID,
+    TINY_GRIDWORLD_ID,
+    FiniteMDP,
+    is_gridworld,
+    make_mdp,
+)
 
 
 def default_gamma(env_id: str) -> float:
@@ -32,6 +39,23 @@ def default_reward(env_id: str) -> str:
 
 def finite_spec(mdp: FiniteMDP) -> SpaceSpec:
     return SpaceSpec(mdp.env_id, "finite", mdp.n_states, mdp.n_actions)
+
+
+PUBLIC_HORIZONS = {GRIDWORLD_ID: 60, TINY_GRIDWORLD_ID: 60, "FrozenLake8x8-v1": 600}
+"""The horizon of each of the project's finite tasks under DP: the length of the demonstrations
+``fml experts`` writes for it (irl/experts.py's ``FINITE_LENGTH``, which a test checks)."""
+
+
+def public_horizon(env_id: str) -> int:
+    """The trajectory horizon of a finite task that no demonstration decides: the project's
+    (:data:`PUBLIC_HORIZONS`), else gymnasium's time limit of the env."""
+    if env_id in PUBLIC_HORIZONS:
+        return PUBLIC_HORIZONS[env_id]
+    limit = gym.spec(env_id).max_episode_steps
+    if not limit:
+        raise ValueError(f"{env_id} has no time limit: under differential privacy the finite "
+                         "learner needs a public horizon, and the demonstrations' length is not one")
+    return int(limit)
 
 
 class FiniteLearner:
@@ -47,14 +71,21 @@ class FiniteLearner:
         kind = default_reward(env_id) if config.reward == "auto" else config.reward
         self.phi = self.mdp.reward_features(kind)  # (S, A, d)
         self.rng = np.random.default_rng(seed)
+        self.dp = dp or DPConfig()
         self.states, self.actions, self.lengths = _pool(shards)
         self.horizon = int(self.states.shape[1])
+        if self.dp.enabled:
+            # Under DP nothing may come from the demonstrations but the release: the horizon is
+            # public (not the padded width, i.e. the longest demonstration), and each
+            # trajectory is cut or padded to it.
+            self.horizon = public_horizon(env_id)
+            self.states, self.actions, self.lengths = _fit(
+                self.states, self.actions, self.lengths, self.horizon)
         # h(tau) per demonstration; their mean is the expert term of eq. (10).
         self.expert_h = soft.discounted_feature_sums(
             self.phi, self.states, self.actions, self.lengths, self.gamma)
         self.expert_features = self.expert_h.mean(axis=0)
         self.num_demos = int(self.lengths.shape[0])
-        self.dp = dp or DPConfig()
         if self.dp.enabled:  # irl/dp.py: the expert term is released by the Gaussian mechanism
             self.dp_generator = noise_generator()
             self.dp_units = torch.from_numpy(
@@ -192,3 +223,11 @@ def _pool(shards: Sequence[Shard]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         actions.append(np.pad(s.actions, pad))
     lengths = np.concatenate([s.lengths for s in shards])
     return np.concatenate(states), np.concatenate(actions), lengths
+
+
+def _fit(states: np.ndarray, actions: np.ndarray, lengths: np.ndarray,
+         horizon: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The trajectories cut or padded to exactly ``horizon`` steps, lengths capped at it."""
+    pad = ((0, 0), (0, max(horizon - states.shape[1], 0)))
+    return (np.pad(states, pad)[:, :horizon], np.pad(actions, pad)[:, :horizon],
+            np.minimum(lengths, horizon))

@@ -3,7 +3,9 @@
 ``state.json`` names the safetensors file of the global groups (``global-rNNNN.safetensors``,
 written and fsynced first), so a crash between the two writes leaves the previous checkpoint
 intact; older safetensors files are removed only after state.json points to the new one.
-``metrics.jsonl`` is rewritten from the checkpoint's history each time (temporary file, fsync,
+Every JSON file is strict (:func:`~fmlirl.common.files.finite_json`: a non-finite number is
+dropped and logged, never written as NaN or Infinity). ``metrics.jsonl`` is rewritten from the
+checkpoint's history each time (temporary file, fsync,
 then ``os.replace``, before state.json), so a resumed run never duplicates or loses a line.
 Temporary files that a killed server left behind are removed at the next checkpoint.
 """
@@ -19,7 +21,7 @@ from typing import Any
 import torch
 
 from fmlirl.common.aggregation import Groups
-from fmlirl.common.files import temp_pattern, write_atomic
+from fmlirl.common.files import finite_json, temp_pattern, write_atomic
 from fmlirl.common.shards import SpaceSpec
 from fmlirl.common.tensors import load_tensors, save_tensors
 from fmlirl.irl.config import RunSettings
@@ -58,6 +60,9 @@ class RunState:
     """Wall seconds of the run up to this checkpoint, over all server starts."""
     global_file: str = ""
     """The safetensors file of the global groups at this checkpoint (in the run directory)."""
+    dp_steps: dict[str, int] = field(default_factory=dict)
+    """Under DP: client index (as str) -> the noisy reward steps of every round it was handed,
+    retried rounds included (what the ledger counts)."""
     privacy: dict[str, Any] = field(default_factory=dict)
     """Differential privacy's ledger at this checkpoint (irl.records.privacy_ledger; empty
     without DP): a resumed run goes on from it."""
@@ -101,7 +106,7 @@ def save_checkpoint(run_dir: Path, state: RunState, global_groups: Groups,
     # (finished) state.json must not leave the last rows out.
     write_metrics(run_dir, state.history)
     state.global_file = name
-    write_atomic(run_dir / STATE_FILE, json.dumps(asdict(state)) + "\n")
+    write_atomic(run_dir / STATE_FILE, finite_json(asdict(state), STATE_FILE) + "\n")
     for old in run_dir.glob("global-r*.safetensors"):
         if old.name != name:
             old.unlink(missing_ok=True)
@@ -109,7 +114,8 @@ def save_checkpoint(run_dir: Path, state: RunState, global_groups: Groups,
 
 def write_metrics(run_dir: Path, history: list[dict[str, Any]]) -> None:
     """metrics.jsonl: one line per completed round, like ``fml simulate``'s."""
-    write_atomic(run_dir / "metrics.jsonl", "".join(json.dumps(row) + "\n" for row in history))
+    write_atomic(run_dir / "metrics.jsonl", "".join(
+        finite_json(row, f"metrics.jsonl round {row.get('round')}") + "\n" for row in history))
 
 
 def read_state(run_dir: str | Path) -> RunState | None:
@@ -148,4 +154,4 @@ def write_outputs(run_dir: Path, summary: dict[str, Any], reward: dict[str, torc
     if reward is not None:
         save_reward(run_dir / "reward.safetensors", reward, settings, round_=round_,
                     model="global", space=space)
-    write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+    write_atomic(run_dir / "summary.json", finite_json(summary, "summary.json", indent=2) + "\n")

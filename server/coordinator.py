@@ -39,7 +39,7 @@ from fmlirl.irl.records import privacy_ledger
 from fmlirl.server.checkpoint import RunState, load_checkpoint, save_checkpoint, write_outputs
 from fmlirl.server.opsview import ops_snapshot
 from fmlirl.server.refusals import Code, RefusedError
-from fmlirl.server.registry import ClientRegistry, Session, check_join
+from fmlirl.server.registry import ClientRegistry, JoinBounds, Session, check_join
 from fmlirl.server.report import finalize_row, summary_of
 from fmlirl.server.rounds import OpenRound, PushResult, RoundView, check_metrics
 from fmlirl.server.secround import SecureRound, StepReply, StepRequest
@@ -70,25 +70,20 @@ class Coordinator:
 
     def __init__(self, settings: ServerSettings, space: SpaceSpec, limits: WireLimits | None = None,
                  clock: Callable[[], float] = time.monotonic) -> None:
-        if settings.aggregate is AggregateMode.CENTRALIZED:
-            raise ValueError("aggregate=centralized pools every shard in one learner: it is not a "
-                             "federation; run it with `fml simulate --aggregate centralized`")
+        if settings.aggregate is AggregateMode.CENTRALIZED:  # one learner on every shard pooled
+            raise ValueError("aggregate=centralized is not a federation: use fml simulate")
         self.settings, self.space, self.clock = settings, space, clock
         self.secure = settings.privacy.secure_aggregation
         self.expect = UpdateSpec.of(settings, limits)
         self.run_dir = Path(settings.run_dir)
         self.cond = threading.Condition()
-        self._pushing = threading.Lock()
-        """Held by the push being taken: uploads are reassembled, checked and folded one at a
-        time, the heavy part outside ``cond``."""
+        self._pushing = threading.Lock()  # one push at a time is folded (heavy part outside cond)
+        # called (from any thread) when a round opens or closes and when the run finishes: the
+        # asyncio servicer wakes its waiting long polls with it
         self.listeners: list[Callable[[], None]] = []
-        """Called (from whichever thread made the change) when a round opens or closes and when
-        the run finishes; the asyncio servicer wakes its waiting long polls with it."""
+        # called with each round's finished row as it goes into metrics.jsonl (TensorBoard, ...)
         self.row_listeners: list[Callable[[dict[str, Any]], None]] = []
-        """Called with each round's finished row (its evaluations in), as it goes into
-        metrics.jsonl, under the lock: sinks such as TensorBoard."""
-        self.updates_accepted = 0
-        """Updates counted since this process started."""
+        self.updates_accepted = 0  # updates counted since this process started
         self.evals: dict[int, dict[int, dict[str, float]]] = {}
         self.round: OpenRound | None = None
         self._final_chunks: list[Chunk] | None = None
@@ -109,7 +104,8 @@ class Coordinator:
         if self.state.spec is None:
             self.state.spec = self.expect.state_spec()
         self.training_done = self.state.round_done >= settings.rounds
-        self.registry = ClientRegistry(self.state.roster, clock, settings.liveness_timeout_s)
+        self.registry = ClientRegistry(self.state.roster, clock, settings.liveness_timeout_s,
+                                       JoinBounds.of(settings))
         self.epoch = self.registry.epoch
 
     # -- what updates look like (UpdateSpec's) ----------------------------------------------
@@ -236,6 +232,10 @@ class Coordinator:
                 self.round.secure = SecureRound.open(self.epoch, r, active, w, s.privacy,
                                                      s.secagg_timeout_s,
                                                      now + s.round_deadline_s, now)
+            if s.dp.enabled:  # every round handed out counts, a retried one too (checkpointed now)
+                for i in active:
+                    self.state.dp_steps[str(i)] = self.state.dp_steps.get(str(i), 0) + s.local_steps
+                self._checkpoint()
             log.info("round open", round=r, selected=active)
             self._changed(rounds=True)
             return r
@@ -289,7 +289,8 @@ class Coordinator:
                              arrived=sorted(arrived))
             row = rnd.row(self.settings.local_steps, arrived, missing, self.clock(),
                           self.expect.raw_bytes)
-            ledger = privacy_ledger(self.settings, rnd.number)
+            ledger = privacy_ledger(self.settings, rnd.number,
+                                    max(self.state.dp_steps.values(), default=0) or None)
             row.update(ledger)
             self.state.privacy = ledger
             if self.state.pending is not None:

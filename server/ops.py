@@ -20,7 +20,6 @@ coordinator's (held only to copy the snapshot).
 from __future__ import annotations
 
 import html
-import json
 import threading
 from collections.abc import Callable, Iterator, Mapping
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -30,6 +29,7 @@ from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from prometheus_client.registry import Collector
 
+from fmlirl.common.files import finite_json
 from fmlirl.common.logs import get_logger
 
 SITE_STATES = ("waiting", "training", "pushed", "silent", "left", "offline")
@@ -129,15 +129,17 @@ def _curve_svg(history: list[dict[str, Any]], experts: list[float], width: int =
     ys = [p[1] for p in pts] + experts
     x0, x1 = min(xs), max(max(xs), min(xs) + 1)
     y0, y1 = min(ys), max(ys)
-    if y1 - y0 < 1e-9:
+    if y1 / 2 - y0 / 2 < 5e-10:
         y0, y1 = y0 - 1, y1 + 1
+    half = y1 / 2 - y0 / 2  # half the range: finite for any finite values (the range may not be)
     pad = 40
 
     def sx(x: float) -> float:
         return pad + (x - x0) / (x1 - x0) * (width - 2 * pad)
 
     def sy(y: float) -> float:
-        return height - pad + (y - y0) / (y1 - y0) * (2 * pad - height)
+        frac = (y / 2 - y0 / 2) / half if half > 0 else 0.5
+        return height - pad + frac * (2 * pad - height)
 
     line = " ".join(f"{sx(x):.1f},{sy(y):.1f}" for x, y in pts)
     parts = [f"<svg id='curve' width='{width}' height='{height}' role='img' "
@@ -231,7 +233,8 @@ class OpsServer:
                     if path == "/metrics":
                         body, kind = generate_latest(registry), "text/plain; version=0.0.4"
                     elif path == "/status.json":
-                        body, kind = json.dumps(view()).encode(), "application/json"
+                        body = finite_json(view(), "/status.json").encode()
+                        kind = "application/json"
                     elif path in ("/", "/index.html"):
                         body, kind = status_page(view()).encode(), "text/html; charset=utf-8"
                     else:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from fmlirl.common.files import finite_only
 from fmlirl.server.checkpoint import RunState
 from fmlirl.server.registry import ClientRegistry
 from fmlirl.server.rounds import OpenRound
@@ -59,11 +60,13 @@ def site_rows(registry: ClientRegistry, rnd: OpenRound | None, now: float,
 def ops_snapshot(settings: ServerSettings, state: RunState, registry: ClientRegistry,
                  rnd: OpenRound | None, names: tuple[str, ...], training_done: bool,
                  updates_accepted: int, now: float) -> dict[str, Any]:
-    """The snapshot :meth:`fmlirl.server.coordinator.Coordinator.ops_view` returns."""
+    """The snapshot :meth:`fmlirl.server.coordinator.Coordinator.ops_view` returns: every
+    number in it finite (:func:`~fmlirl.common.files.finite_only`), so that /status.json is
+    strict JSON and neither /metrics nor the status page shows inf or NaN."""
     rows = [*state.history, *([state.pending] if state.pending else [])]
     history = [{k: r[k] for k in HISTORY_KEYS if k in r} for r in rows]
     s = settings
-    return {
+    return finite_only({
         "run": {"env": s.env, "rounds": s.rounds, "local_steps": s.local_steps,
                 "aggregate": s.aggregate.value, "min_clients": s.min_clients,
                 "groups": list(names), "compression": s.compression.model_dump(),
@@ -79,4 +82,4 @@ def ops_snapshot(settings: ServerSettings, state: RunState, registry: ClientRegi
         "updates_accepted": updates_accepted,
         "sites": site_rows(registry, rnd, now, s.liveness_timeout_s),
         "history": history,
-    }
+    }, "the operators' view")

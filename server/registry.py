@@ -12,11 +12,16 @@ import math
 import uuid
 from collections.abc import Callable, MutableMapping
 from dataclasses import dataclass
+from typing import Any
 
+from fmlirl.common.secagg_maths import FixedPoint
 from fmlirl.common.shards import SpaceSpec
 from fmlirl.common.wire_limits import PROTOCOL_VERSION, show
 from fmlirl.server.checkpoint import ClientEntry
 from fmlirl.server.refusals import Code, RefusedError
+
+DEFAULT_MAX_SHARD_SIZE = 100_000
+"""Demonstrations a client may declare by default (``ServerSettings.max_shard_size``)."""
 
 
 def check_join(protocol_version: int, client_id: str, shard_size: int,
@@ -39,6 +44,47 @@ def check_join(protocol_version: int, client_id: str, shard_size: int,
         got = (show(space[0]), space[1], space[2])
         raise RefusedError(Code.FAILED_PRECONDITION, f"client has {show(env_id)} {got}; the run "
                            f"is {run.env_id} {(run.kind, run.obs_dim, run.act_dim)}")
+
+
+@dataclass(frozen=True)
+class JoinBounds:
+    """What the clients' declared sample counts (``shard_size``) may be: each at most
+    ``max_shard_size``; under secure aggregation the roster's total weight (shard sizes under
+    weighting=demos, else 1 a client) at most ``weight_capacity``, what the masking field sums
+    without overflow, so that every round's total fits and the client that would overflow it
+    is refused at join, not the rounds."""
+
+    max_shard_size: int = DEFAULT_MAX_SHARD_SIZE
+    weight_capacity: int | None = None
+    by_count: bool = False
+    """weighting=demos: a client weighs its shard size."""
+
+    @staticmethod
+    def of(settings: Any) -> JoinBounds:
+        """The run's bounds from its :class:`~fmlirl.server.settings.ServerSettings` (not
+        imported here: the settings import this module)."""
+        p = settings.privacy
+        cap = (FixedPoint(p.secagg_clip, p.secagg_frac_bits).capacity()
+               if p.secure_aggregation else None)
+        return JoinBounds(settings.max_shard_size, cap, settings.weighting.value == "demos")
+
+    def check(self, shard_size: int, weight_so_far: int | None) -> None:
+        """Refuse (FAILED_PRECONDITION, naming the field and the bound) a declared count beyond
+        the bound, or, for a client new to the roster (``weight_so_far``: the roster's), one
+        that takes the roster's total weight beyond the capacity."""
+        if shard_size > self.max_shard_size:
+            raise RefusedError(Code.FAILED_PRECONDITION, f"shard_size {shard_size} is beyond the "
+                               f"server's max_shard_size ({self.max_shard_size}): the declared "
+                               "demonstrations weigh a client's update (weighting=demos)")
+        if self.weight_capacity is None or weight_so_far is None:
+            return
+        total = weight_so_far + (shard_size if self.by_count else 1)
+        if total > self.weight_capacity:
+            raise RefusedError(Code.FAILED_PRECONDITION, f"shard_size {shard_size}: the run's "
+                               f"clients would weigh {total} in all, beyond the "
+                               f"{self.weight_capacity} that secure aggregation sums without "
+                               "overflow (privacy.secagg_clip, secagg_frac_bits): this client "
+                               "is refused, the run goes on without it")
 
 
 @dataclass
@@ -64,8 +110,11 @@ class ClientRegistry:
     who holds each index, the lowest index that may be free, and each client's newest session."""
 
     def __init__(self, roster: MutableMapping[str, ClientEntry], clock: Callable[[], float],
-                 liveness_timeout_s: float) -> None:
+                 liveness_timeout_s: float, bounds: JoinBounds | None = None) -> None:
         self.roster, self.clock, self.liveness_timeout_s = roster, clock, liveness_timeout_s
+        self.bounds = bounds or JoinBounds()
+        """Checked at every join (the servicer sets the run's: :meth:`JoinBounds.of`)."""
+        self._sizes = sum(e.shard_size for e in roster.values())
         self.epoch = uuid.uuid4().hex[:8]
         """Prefix of this process's session ids."""
         self.sessions: dict[str, Session] = {}
@@ -77,9 +126,12 @@ class ClientRegistry:
              expert_return: float | None) -> Session:
         """Register a client (idempotent per client_id): its roster entry (a new one takes the
         index asked for, else the lowest free one) and a live session; refuses an index another
-        client holds, another index than its own, and another shard size
-        (FAILED_PRECONDITION)."""
+        client holds, another index than its own, another shard size, and one beyond
+        :attr:`bounds` (FAILED_PRECONDITION), changing nothing."""
         entry = self.roster.get(client_id)
+        weight = (self._sizes if self.bounds.by_count else len(self.roster)) if entry is None \
+            else None
+        self.bounds.check(shard_size, weight)
         if entry is None:
             taken = self._index_owner
             if requested_index is not None and requested_index in taken:
@@ -94,6 +146,7 @@ class ClientRegistry:
             entry = ClientEntry(client_id, index, shard_size, expert_return)
             self.roster[client_id] = entry
             taken[index] = client_id
+            self._sizes += shard_size
         elif requested_index is not None and requested_index != entry.index:
             raise RefusedError(Code.FAILED_PRECONDITION, f"client {client_id!r} has index "
                                f"{entry.index} in this run, not {requested_index}")

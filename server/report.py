@@ -68,7 +68,8 @@ def summary_of(settings: ServerSettings, state: RunState) -> dict[str, Any]:
                           history=state.history,
                           expert_returns=[e.expert_return for e in roster],
                           random_return=rr[0] if rr else None,
-                          env_steps=int(sum(m.get("final/env_steps", 0.0) for m in finals.values())),
+                          env_steps=sum(max(0, int(m.get("final/env_steps", 0.0)))  # exact:
+                                        for m in finals.values()),  # ints do not overflow
                           wall_seconds=state.elapsed_s)
     return {**summary,
             "missing_updates": int(sum(len(r.get("missing", [])) for r in state.history)),

@@ -10,6 +10,7 @@ Refusals carry a :class:`Code`, the name of the gRPC status the servicer answers
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -35,17 +36,27 @@ MAX_METRICS = 128
 """Metrics one update or heartbeat may carry."""
 MAX_METRIC_KEY = 128
 """Characters of one metric's name."""
+METRIC_NAME = re.compile(r"[a-z][a-z0-9_]*(/[A-Za-z0-9_.\-]+)+")
+"""A client metric's name: a namespace, ``/``, a name (more ``/`` parts allowed)."""
+EVAL_PREFIXES = ("eval/", "final/")
 
 
-def check_metrics(metrics: Mapping[str, float]) -> None:
-    """Metrics are few, short-named and finite (they go into metrics.jsonl, which must stay strict
-    JSON); anything else is refused with INVALID_ARGUMENT."""
+def check_metrics(metrics: Mapping[str, float], training: bool = False) -> None:
+    """Metrics are few, short-named, finite (they go into metrics.jsonl, which must stay strict
+    JSON) and in a client's namespace, ``namespace/name`` (:data:`METRIC_NAME`): they land only
+    in the client's own entry of a row, where the server's fields have no ``/`` (``client``);
+    ``training`` (an update's): not ``eval/`` or ``final/``, which only a report of an
+    evaluation carries. Anything else is refused with INVALID_ARGUMENT."""
     if len(metrics) > MAX_METRICS:
         raise RefusedError(Code.INVALID_ARGUMENT, f"{len(metrics)} metrics, limit {MAX_METRICS}")
     for k, v in metrics.items():
         if not k or len(k) > MAX_METRIC_KEY:
             raise RefusedError(Code.INVALID_ARGUMENT, f"metric name of {len(k)} characters "
                                f"(1..{MAX_METRIC_KEY})")
+        if not METRIC_NAME.fullmatch(k) or (training and k.startswith(EVAL_PREFIXES)):
+            raise RefusedError(Code.INVALID_ARGUMENT, f"metric {show(k)}: a client's metric is "
+                               "named namespace/name (letters, digits, _ . - /; e.g. "
+                               "irl/reward_loss), and an update's is not eval/ or final/")
         if not math.isfinite(v):
             raise RefusedError(Code.INVALID_ARGUMENT, f"metric {show(k)} is {v}")
 
@@ -119,6 +130,8 @@ class OpenRound:
     received: dict[str, list[str]] = field(default_factory=dict)
     metric_keys: set[str] = field(default_factory=set)
     ints: Groups = field(default_factory=dict)
+    refused: str = ""
+    """Why the round's aggregate was not taken (not finite), if it was not."""
     secure: SecureRound | None = None
     """Secure aggregation's state (``privacy.secure_aggregation``): updates arrive masked, and
     only their sum is ever decoded."""
@@ -181,13 +194,25 @@ class OpenRound:
         sec = self.secure
         if sec is not None:
             if sec.phase is Phase.DONE and sec.total is not None:
-                return self._unmasked_mean(sec, sec.total, template, privacy), self.arrived
+                return self._finite(self._unmasked_mean(sec, sec.total, template, privacy)), \
+                    self.arrived
             if not sec.finished:
                 sec.phase, sec.reason = Phase.ABANDONED, "the round closed first"
             return None, {}
         if self.arrived and self.sums:
-            return {g: agg.result() for g, agg in self.sums.items()}, self.arrived
+            return self._finite({g: agg.result() for g, agg in self.sums.items()}), self.arrived
         return None, self.arrived
+
+    def _finite(self, new: Groups) -> Groups | None:
+        """``new``, or None (the model stays; the row's ``aggregate_refused`` says why) when a
+        coordinate is not finite: a mean of updates that are each finite can overflow."""
+        bad = [f"{g}/{n}" for g, ts in new.items() for n, t in ts.items()
+               if t.is_floating_point() and not bool(torch.isfinite(t).all())]
+        if not bad:
+            return new
+        self.refused = (f"the aggregate of {', '.join(bad[:4])} is not finite (a sum of finite "
+                        "updates overflowed): the global model stays")
+        return None
 
     def _unmasked_mean(self, sec: SecureRound, total: np.ndarray, template: Template,
                        privacy: PrivacyConfig) -> Groups:
@@ -206,6 +231,8 @@ class OpenRound:
                         wire=(self.wire_in, self.wire_out, self.fetches, raw_bytes))
         if self.secure is not None:
             row["secagg"] = self.secure.summary()
+        if self.refused:
+            row["aggregate_refused"] = self.refused
         return row
 
     @staticmethod
@@ -225,7 +252,7 @@ class OpenRound:
         if num_local_steps != local_steps:
             raise RefusedError(bad, f"update after {num_local_steps} local steps; the run does "
                                f"{local_steps}")
-        check_metrics(metrics)
+        check_metrics(metrics, training=True)
         try:
             gset = ParsedGroupSet(payload)
         except WireError as e:

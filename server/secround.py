@@ -262,13 +262,16 @@ class SecureRound:
         if keys.index != me:
             raise RefusedError(Code.INVALID_ARGUMENT, f"keys of id {keys.index} from client "
                                f"{me - 1} (its id is {me})")
-        if len(keys.c_public) != 32 or len(keys.s_public) != 32:
-            raise RefusedError(Code.INVALID_ARGUMENT, "public keys must have 32 bytes")
+        try:
+            keys.check_keys()
+        except SecAggError as e:
+            raise RefusedError(Code.INVALID_ARGUMENT, f"client {me - 1} (secure-aggregation id "
+                               f"{me}): {e}") from None
         have = s.adverts.get(me)
         if have is not None:
             _same(me, "keys", (have.c_public, have.s_public) == (keys.c_public, keys.s_public))
         elif self.phase is Phase.ADVERTISE:
-            s.add_advert(Advert(me, bytes(keys.c_public), bytes(keys.s_public)))
+            s.add_advert(keys)
         else:
             return self._out("the round's keys were collected without this client's")
         if self.phase is Phase.ADVERTISE:

@@ -36,6 +36,7 @@ from google.protobuf.message import DecodeError, Message
 from grpc_health.v1 import health as grpc_health
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
+from fmlirl.common.credentials import CredentialsError, verify_site_signature
 from fmlirl.common.grpc_options import channel_options
 from fmlirl.common.secagg import Advert
 from fmlirl.common.wire import Chunk, chunk_message, show
@@ -54,7 +55,7 @@ from fmlirl.server.gate import (
     bounded,
     source_of,
 )
-from fmlirl.server.secround import StepReply, StepRequest
+from fmlirl.server.secround import Step, StepReply, StepRequest
 
 __all__ = ["CHUNK_CACHE", "GRPC_PREFIX", "MAX_DETAIL", "MAX_WAIT_S", "SERVICE_NAME", "Changes",
            "FederationService", "GateError", "Limits", "PeerCalls", "PenaltyBox", "RefusalLog",
@@ -76,7 +77,8 @@ def step_request(r: pb.SecAggRequest) -> StepRequest:
     refuse)."""
     k = r.keys
     return StepRequest(
-        step=int(r.step), keys=Advert(k.index, bytes(k.c_public), bytes(k.s_public)),
+        step=int(r.step), keys=Advert(k.index, bytes(k.c_public), bytes(k.s_public), k.client_id,
+                                      bytes(k.certificate), bytes(k.signature)),
         ciphertexts=[(c.peer, bytes(c.data)) for c in r.ciphertexts],
         tags=[(t.holder, t.kind, bytes(t.digest)) for t in r.tags], poll=r.poll,
         b_shares=[(v.owner, bytes(v.value)) for v in r.b_shares],
@@ -88,8 +90,9 @@ def secagg_reply(a: StepReply) -> pb.SecAggReply:
     return pb.SecAggReply(
         ready=a.ready, abandoned=a.abandoned, reason=a.reason, threshold=a.threshold,
         weight=a.weight,
-        neighbours=[pb.SecAggKeys(index=n.index, c_public=n.c_public, s_public=n.s_public)
-                    for n in a.neighbours],
+        neighbours=[pb.SecAggKeys(index=n.index, c_public=n.c_public, s_public=n.s_public,
+                                  client_id=n.client_id, certificate=n.certificate,
+                                  signature=n.signature) for n in a.neighbours],
         ciphertexts=[pb.SecAggCiphertext(peer=i, data=d) for i, d in a.ciphertexts],
         survivors=list(a.survivors))
 
@@ -271,6 +274,28 @@ class FederationService:
             raise GateError(grpc.StatusCode.PERMISSION_DENIED, f"authenticated as {identity!r}; the "
                           "session belongs to another client")
 
+    def _check_advert(self, session_id: str, round_: int, keys: Advert) -> None:
+        """Refuse (INVALID_ARGUMENT) a site's advert that the other sites would refuse, so one
+        site cannot make them leave the round: signed, it must verify under a certificate of
+        the session's client (issued by the client CA, under mutual TLS); under mutual TLS it
+        must be signed. An advert for a round that is not open is the coordinator's to answer."""
+        ca = self.auth.security.client_ca if self.auth is not None else None
+        with self.c.cond:
+            rnd, owner = self.c.round, self.c.session_owner(session_id)
+            sec = rnd.secure if rnd is not None and rnd.number == round_ else None
+            context = sec.context if sec is not None else None
+        if context is None or owner is None or (ca is None and not (keys.signature or
+                                                                    keys.certificate)):
+            return
+        if keys.client_id != owner:
+            raise GateError(grpc.StatusCode.INVALID_ARGUMENT, f"an advert for site "
+                            f"{show(keys.client_id)} from client {owner!r}")
+        try:
+            verify_site_signature(keys.certificate, keys.signature, keys.message(context), owner,
+                                  ca)
+        except CredentialsError as e:
+            raise GateError(grpc.StatusCode.INVALID_ARGUMENT, f"secure aggregation: {e}") from None
+
     @staticmethod
     def _run(fn: Callable[[], Any]) -> Any:
         try:
@@ -364,6 +389,8 @@ class FederationService:
         like a long poll until what the next step needs is there."""
         self._owner_check(identity, r.session_id)
         step = step_request(r)
+        if step.step == Step.ADVERTISE:
+            self._check_advert(r.session_id, r.round, step.keys)
         end = self.loop.time() + max(0.0, min(r.wait_timeout_ms / 1000.0, MAX_WAIT_S))
         while True:
             changed = self.changes.event  # taken before looking, so no change is missed

@@ -6,8 +6,10 @@ from typing import Any
 
 from pydantic import Field, model_validator
 
+from fmlirl.common.secagg_maths import FixedPoint
 from fmlirl.common.wire import DEFAULT_CHUNK_SIZE
 from fmlirl.irl.config import RunSettings
+from fmlirl.server.registry import DEFAULT_MAX_SHARD_SIZE
 
 
 class ServerSettings(RunSettings):
@@ -52,6 +54,9 @@ class ServerSettings(RunSettings):
                               "unless set (it has no authentication)")
     tensorboard_dir: str = Field("", description="also write each round's row as TensorBoard "
                                  "scalars here (the tensorboard extra); default: off")
+    max_shard_size: int = Field(DEFAULT_MAX_SHARD_SIZE, ge=1, le=1 << 53, description="the most "
+                                "demonstrations a client may declare at join (its weight under "
+                                "weighting=demos); a larger count is refused at join")
     secagg_timeout_s: float = Field(60.0, gt=0, description="secure aggregation: how long the "
                                     "key, share and reveal steps each wait for the clients still "
                                     "in the round (the masked updates wait until the round's "
@@ -65,6 +70,18 @@ class ServerSettings(RunSettings):
                              "(the sum of one is its update): set min_clients >= 2 (it is "
                              f"{self.min_clients}) and clients_per_round 0 or >= 2 (it is "
                              f"{self.clients_per_round})")
+        return self
+
+    @model_validator(mode="after")
+    def _secure_aggregation_can_sum_min_clients(self) -> ServerSettings:
+        p = self.privacy
+        if p.secure_aggregation:
+            cap = FixedPoint(p.secagg_clip, p.secagg_frac_bits).capacity()
+            if cap < self.min_clients:
+                raise ValueError(f"privacy.secagg_clip {p.secagg_clip:g} with secagg_frac_bits "
+                                 f"{p.secagg_frac_bits} sums a total weight of at most {cap} "
+                                 f"without overflow, fewer than min_clients ({self.min_clients})"
+                                 ": lower either")
         return self
 
     @model_validator(mode="after")

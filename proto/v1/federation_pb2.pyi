@@ -268,14 +268,20 @@ class LeaveReply(_message.Message):
     def __init__(self, ok: _Optional[bool] = ...) -> None: ...
 
 class SecAggKeys(_message.Message):
-    __slots__ = ("index", "c_public", "s_public")
+    __slots__ = ("index", "c_public", "s_public", "client_id", "certificate", "signature")
     INDEX_FIELD_NUMBER: _ClassVar[int]
     C_PUBLIC_FIELD_NUMBER: _ClassVar[int]
     S_PUBLIC_FIELD_NUMBER: _ClassVar[int]
+    CLIENT_ID_FIELD_NUMBER: _ClassVar[int]
+    CERTIFICATE_FIELD_NUMBER: _ClassVar[int]
+    SIGNATURE_FIELD_NUMBER: _ClassVar[int]
     index: int
     c_public: bytes
     s_public: bytes
-    def __init__(self, index: _Optional[int] = ..., c_public: _Optional[bytes] = ..., s_public: _Optional[bytes] = ...) -> None: ...
+    client_id: str
+    certificate: bytes
+    signature: bytes
+    def __init__(self, index: _Optional[int] = ..., c_public: _Optional[bytes] = ..., s_public: _Optional[bytes] = ..., client_id: _Optional[str] = ..., certificate: _Optional[bytes] = ..., signature: _Optional[bytes] = ...) -> None: ...
 
 class SecAggCiphertext(_message.Message):
     __slots__ = ("peer", "data")

@@ -32,6 +32,9 @@ def gaussian_delta(eps: float, mu: float) -> float:
 
 
 def test_the_accountant_is_dp_accountings_and_the_gaussian_mechanisms() -> None:
+    """Replace-one neighbours (irl/dp.py): PLD is dp-accounting's PLD for REPLACE_ONE; RDP is
+    exactly the sensitivity-2C Gaussian without sampling, and with sampling the group-privacy
+    bound, never below PLD's (its tighter estimate of the same mechanism)."""
     import dp_accounting
     from dp_accounting import pld, rdp
 
@@ -40,18 +43,23 @@ def test_the_accountant_is_dp_accountings_and_the_gaussian_mechanisms() -> None:
         step = dp_accounting.GaussianDpEvent(sigma)
         if q < 1:
             step = dp_accounting.PoissonSampledDpEvent(q, step)
-        event = dp_accounting.SelfComposedDpEvent(step, steps)
-        for kind, acc in (("rdp", rdp.RdpAccountant()), ("pld", pld.PLDAccountant())):
-            acc.compose(event)
-            assert spent(dp, steps, 1e-5, kind) == pytest.approx(acc.get_epsilon(1e-5), rel=1e-9)
-    # Without sampling, T Gaussian steps of noise sigma are one Gaussian mechanism with
-    # mu = sqrt(T) / sigma: PLD's epsilon is that mechanism's exact one (to its discretisation),
-    # RDP's an upper bound.
+        acc = pld.PLDAccountant(dp_accounting.NeighboringRelation.REPLACE_ONE)
+        acc.compose(dp_accounting.SelfComposedDpEvent(step, steps))
+        eps_pld = spent(dp, steps, 1e-5, "pld")
+        assert eps_pld == pytest.approx(acc.get_epsilon(1e-5), rel=1e-9)
+        assert spent(dp, steps, 1e-5, "rdp") >= eps_pld
+        if q == 1:
+            half = rdp.RdpAccountant()
+            half.compose(dp_accounting.SelfComposedDpEvent(
+                dp_accounting.GaussianDpEvent(sigma / 2), steps))
+            assert spent(dp, steps, 1e-5, "rdp") == pytest.approx(half.get_epsilon(1e-5), rel=1e-9)
+    # Without sampling, T Gaussian steps of noise sigma are one Gaussian mechanism, and a
+    # replacement moves it by 2C: mu = 2 sqrt(T) / sigma; PLD's epsilon is that mechanism's exact
+    # one (to its discretisation).
     sigma, steps, delta = 20.0, 200, 1e-5
     eps_pld = spent(DPConfig(noise_multiplier=sigma), steps, delta, "pld")
-    mu = math.sqrt(steps) / sigma
+    mu = 2 * math.sqrt(steps) / sigma
     assert gaussian_delta(eps_pld, mu) == pytest.approx(delta, rel=0.05)
-    assert spent(DPConfig(noise_multiplier=sigma), steps, delta, "rdp") >= eps_pld
     assert spent(DPConfig(noise_multiplier=sigma), 0, delta) == 0.0
     assert spent(DPConfig(), 10, delta) == math.inf
 

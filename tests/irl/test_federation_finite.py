@@ -8,11 +8,14 @@ from typing import Any
 
 import numpy as np
 import pytest
+import torch
 
+from fmlirl.common.aggregation import Groups
 from fmlirl.common.shards import bundled_shards, load_shard
 from fmlirl.irl.config import RunSettings
 from fmlirl.irl.factory import space_spec
 from fmlirl.irl.federation import simulate
+from fmlirl.irl.mdp import GRIDWORLD_ID as GRID
 
 
 def run(env_id: str, mode: str, gradient: str = "exact", step_decay: float = 0.0) -> dict[str, Any]:
@@ -73,3 +76,31 @@ def test_sampled_gradient_also_learns() -> None:
     exact = run("fmlirl/Gridworld-v0", "dual")
     rand = s["random_return"]
     assert (s["true_return_mean"] - rand) / (exact["true_return_mean"] - rand) > 0.9
+
+
+def test_a_non_finite_aggregate_leaves_the_global_model() -> None:
+    """As the server does (server/rounds.py), ``fml simulate`` keeps the global model when a
+    round's aggregate is not finite, instead of handing every client NaN."""
+    from fmlirl.irl.federation import build_learners, run_round
+
+    class Inf:
+        clients = (1,)
+
+        def __call__(self, client: int, round_: int, update: Groups, start: Groups) -> Groups:
+            if round_ < 2:
+                return update
+            return {g: {n: torch.full_like(t, float("inf")) for n, t in ts.items()}
+                    for g, ts in update.items()}
+
+        def describe(self) -> dict[str, Any]:
+            return {"kind": "inf"}
+
+    settings = RunSettings.model_validate({"env": GRID, "rounds": 2, "local_steps": 1})
+    shards = [load_shard(p) for p in bundled_shards(GRID)[:2]]
+    learners = build_learners(settings, shards)
+    run_round(learners, settings, None, 1, [Inf()])
+    first = learners[0].get_groups(["reward", "critic"])
+    run_round(learners, settings, first, 2, [Inf()])
+    for lr in learners:
+        got = lr.get_groups(["reward", "critic"])
+        assert all(torch.equal(got[g][n], first[g][n]) for g in got for n in got[g])
