@@ -20,7 +20,7 @@ import torch
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
-from fmlirl.bench.plots import convergence_plot
+from fmlirl.common.plots import convergence_plot
 from fmlirl.bench.provenance import short_commit
 from fmlirl.common.files import write_atomic
 from fmlirl.common.shards import bundled_shards, load_shard

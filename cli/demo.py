@@ -147,7 +147,7 @@ def run_demo(env_id: str, run_dir: Path, rounds: int | None, local_steps: int | 
                 p.wait()
     summary = json.loads((run_dir / "summary.json").read_text())
     history = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    from fmlirl.bench.plots import convergence_plot  # start-up: matplotlib, ~0.7 s on fml --help
+    from fmlirl.common.plots import convergence_plot  # start-up: matplotlib, ~0.7 s on fml --help
 
     convergence_plot(history, summary, run_dir / "convergence.png")
     lines = [f"# fml demo: {env_id}, {summary['aggregate']}, {len(shards)} client processes "

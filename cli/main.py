@@ -5,6 +5,7 @@
                  [--seed S] [--out DIR]
     fml experts --env ENV [--out DIR] [--levels N --trajectories P --length T]
     fml inspect FILE [--check-env]
+    fml data list [--env ENV]
     fml import minari DATASET | imitation PATH | arrays EPISODES.npz [--env ENV] [--out SHARD.npz]
     fml export minari SHARD --out DIR
     fml reward eval REWARD [--env ENV] [--shards ...] [--transfer STEPS] [--out DIR]
@@ -29,7 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from fmlirl.bench.attacks import AttackConfig, Poisoner
 from fmlirl.cli import credentials, data_cmd, demo, reward_cmd
 from fmlirl.common.config import ConfigError, add_flags, load_settings
-from fmlirl.common.shards import ShardError, bundled_shards, load_shard, summary
+from fmlirl.common.shards import ShardError, bundled_envs, bundled_shards, load_shard, summary
 from fmlirl.common.tensorboard import TensorBoardSink
 from fmlirl.irl.config import RunSettings
 from fmlirl.irl.experts import continuous_expert_shards, finite_expert_shards, paper_expert_shards
@@ -82,7 +83,7 @@ def data_dir(env_id: str) -> Path:
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    from fmlirl.bench.plots import convergence_plot  # start-up: matplotlib, ~0.7 s on fml --help
+    from fmlirl.common.plots import convergence_plot  # start-up: matplotlib, ~0.7 s on fml --help
 
     settings = load_settings(SimulateSettings, args, args.config)
     torch.set_num_threads(settings.threads)
@@ -162,6 +163,23 @@ def _inspect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _data_list(args: argparse.Namespace) -> int:
+    """The shards installed with the package, where they are (from a wheel too) and what is in
+    each: what ``fml demo --env`` and ``fml-client --data`` can use without a checkout."""
+    envs = [args.env] if args.env else bundled_envs()
+    if args.env and not bundled_shards(args.env):
+        raise ConfigError(f"no bundled shards for --env {args.env!r}; bundled: {', '.join(bundled_envs())}")
+    print("| env | shard | trajectories | steps | expert's mean return | path |")
+    print("|---|---|---|---|---|---|")
+    for env_id in envs:
+        for path in bundled_shards(env_id):
+            shard = load_shard(path)
+            ret = shard.meta.get("mean_return")
+            print(f"| {env_id} | {path.name} | {shard.num_trajectories} | {shard.num_steps} | "
+                  f"{'-' if ret is None else f'{float(ret):.4g}'} | {path} |")
+    return 0
+
+
 def _bench(args: argparse.Namespace) -> int:
     if args.what not in BENCHMARKS:
         raise ConfigError(f"unknown benchmark {args.what!r}")
@@ -212,6 +230,12 @@ def build_parser() -> argparse.ArgumentParser:
     ins.add_argument("--check-env", action="store_true",
                      help="also check it against its environment's spaces")
     ins.set_defaults(func=_inspect)
+
+    data = sub.add_parser("data", help="the demonstration shards installed with the package")
+    data_sub = data.add_subparsers(dest="data_command", required=True)
+    lst = data_sub.add_parser("list", help="every bundled shard: env, size, expert return, path")
+    lst.add_argument("--env", help="only this env's shards")
+    lst.set_defaults(func=_data_list)
 
     imp = sub.add_parser("import", help="demonstrations from Minari, imitation or npz arrays "
                          "into a shard (checked against its env; docs/data.md)")

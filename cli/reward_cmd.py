@@ -350,7 +350,7 @@ def markdown(result: dict[str, Any]) -> str:
 
 def plot(result: dict[str, Any], path: Path) -> None:
     """Left: learned against true return per trajectory; right: learned reward per step."""
-    from fmlirl.bench.plots import plt  # matplotlib, headless (Agg), as the repo's other plots
+    from fmlirl.common.plots import plt  # matplotlib, headless (Agg), as the repo's other plots
 
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.4))
     markers = iter("os^vD<>phX*")

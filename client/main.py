@@ -41,8 +41,19 @@ from pathlib import Path
 LOG_LEVELS = ("debug", "info", "warning", "error")
 
 
+class _Defaults(argparse.HelpFormatter):
+    """Every flag's help ends with its default, where it has one and the help does not say it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if action.default not in (None, False, argparse.SUPPRESS) and "default" not in text:
+            text += " (default: %(default)s)"
+        return text
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="fml-client", description="F-ML-IRL federation client")
+    p = argparse.ArgumentParser(prog="fml-client", description="F-ML-IRL federation client",
+                                formatter_class=_Defaults)
     p.add_argument("--data", required=True, help="this client's demonstration shard (.npz)")
     p.add_argument("--server", required=True, help="HOST:PORT of fml-server")
     p.add_argument("--env", help="environment id (default: the shard's meta.env_id)")
@@ -53,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     p.add_argument("--give-up-s", type=float, default=120.0,
                    help="stop retrying an unreachable server after this long")
-    p.add_argument("--log-level", default="info", choices=LOG_LEVELS)
+    p.add_argument("--log-level", default="info", choices=LOG_LEVELS, help="log level")
     p.add_argument("--insecure", action="store_true",
                    help="plaintext gRPC (no TLS); only for loopback tests and demos")
     p.add_argument("--credentials", metavar="DIR",
@@ -76,6 +87,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # before joining (loading, checking): nothing to leave
+        print("fml-client: interrupted", file=sys.stderr)
+        return 130
+
+
+def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
     # start-up: fml-client --help and a bad flag answer at once, not after torch, gymnasium and
     # grpc load (~2.5 s), so the rest is imported here, once the flags are known
@@ -137,6 +156,13 @@ def main(argv: list[str] | None = None) -> int:
                       Backoff(give_up_s=args.give_up_s), security=security)
     try:
         return run_client(session, env_id, args.seed, budget)
+    except KeyboardInterrupt:
+        # Leave, so that the server stops waiting for this site instead of showing it training
+        if session.session_id:
+            session.leave("interrupted")
+        print(f"fml-client: interrupted; left the run on {args.server} (start it again to rejoin "
+              "with the same index)", file=sys.stderr)
+        return 130
     except (ClientError, WireError, grpc.RpcError) as e:
         if isinstance(e, grpc.RpcError):
             code = e.code()

@@ -329,9 +329,9 @@ class Session:
         return self.call(lambda: self.stub.Heartbeat(req, timeout=HEARTBEAT_TIMEOUT_S, metadata=self.md),
                          give_up_s)
 
-    def leave(self) -> None:
+    def leave(self, reason: str = "done") -> None:
         try:
-            self.stub.Leave(pb.LeaveRequest(session_id=self.session_id, reason="done"), timeout=5,
+            self.stub.Leave(pb.LeaveRequest(session_id=self.session_id, reason=reason), timeout=5,
                            metadata=self.md)
         except grpc.RpcError as e:
             log.info("leave failed", code=e.code().name)

@@ -20,6 +20,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from fmlirl.common.config import ConfigError, add_flags, load_settings
 from fmlirl.common.logs import configure_logging, get_logger
@@ -90,7 +91,14 @@ def serve(settings: ServerSettings) -> int:
         print(f"fml-server: listening on {settings.host}:{port} ({security.describe()})", flush=True)
         log.info("listening", host=settings.host, port=port, security=security.describe(),
                  resumed_after=coordinator.state.round_done)
-        summary = coordinator.run()
+        try:
+            summary = coordinator.run()
+        except KeyboardInterrupt:
+            print(f"fml-server: interrupted after round {coordinator.state.round_done}; its "
+                  f"checkpoint is in {run_dir}: the same command resumes the run", file=sys.stderr)
+            return 130
+        finally:
+            write_final_views(coordinator, run_dir)
         time.sleep(LINGER_S)
         print(json.dumps({k: summary[k] for k in ("true_return_mean", "true_return_per_client",
                                                   "random_return", "wall_seconds")} if summary
@@ -104,12 +112,37 @@ def serve(settings: ServerSettings) -> int:
     return 0
 
 
+def write_final_views(coordinator: Any, run_dir: Path) -> None:
+    """What an operator looks at after the server is gone: the status page as it last was
+    (``status.html``) and the learning curve (``convergence.png``); a failure is logged, never
+    raised (the checkpoint is what matters)."""
+    from fmlirl.common.files import write_atomic
+    from fmlirl.common.plots import convergence_plot  # reason: matplotlib, only at the end
+    from fmlirl.server.ops import status_page
+    from fmlirl.server.report import summary_of
+
+    log = get_logger("fmlirl.server")
+    try:
+        view = coordinator.ops_view()
+        write_atomic(run_dir / "status.html", status_page(view))
+        if any("true_return_mean" in h for h in coordinator.state.history):
+            summary = summary_of(coordinator.settings, coordinator.state)
+            if summary["random_return"] is None:  # the clients' last reports have not come
+                summary["random_return"] = float("nan")
+            convergence_plot(coordinator.state.history, summary, run_dir / "convergence.png")
+    except Exception as e:  # reason: a view must not turn a finished run into a failed one
+        log.warning("final status page or plot not written", error=str(e)[:200])
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         settings = load_settings(ServerSettings, args, args.config)
         configure_logging(settings.log_level)
         return serve(settings)
+    except KeyboardInterrupt:  # before the coordinator was up: nothing to resume
+        print("fml-server: interrupted", file=sys.stderr)
+        return 130
     except (ConfigError, OSError) as e:
         print(f"fml-server: error: {e}", file=sys.stderr)
         return 2

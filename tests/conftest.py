@@ -47,6 +47,7 @@ SLOW: dict[str, tuple[str, ...]] = {
     "irl/test_dp.py": ("test_the_accountant_is_dp_accountings_and_the_gaussian_mechanisms",),
     "server/test_faults.py": ("test_server_killed_and_resumed",
                               "test_client_killed_mid_round_then_rejoins"),
+    "server/test_interrupt.py": (),
     "server/test_fuzz.py": (
         "test_coordinator_refuses_or_counts_and_global_model_changes_only_by_valid_updates",),
     "server/test_ops.py": ("test_live_server_metrics_status_page_and_tensorboard",),

@@ -101,7 +101,7 @@ def violations(graph: dict[str, set[str]], layer: str, forbidden: tuple[str, ...
 
 def test_the_graph_sees_imports_inside_functions(graph: dict[str, set[str]]) -> None:
     # fmlirl.cli.main imports the plots inside a function (start-up); fmlirl.irl.factory the learners.
-    assert "fmlirl.bench.plots" in graph["fmlirl.cli.main"]
+    assert "fmlirl.common.plots" in graph["fmlirl.cli.main"]
     assert "fmlirl.irl.baselines" in graph["fmlirl.irl.factory"]
     assert {f"{ROOT_PACKAGE}.{t}" for t in TOP_LEVEL} <= set(graph)
 

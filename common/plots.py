@@ -1,4 +1,5 @@
-"""PNG plots of runs (matplotlib, headless)."""
+"""PNG plots of runs (matplotlib, headless): what ``fml simulate``, ``fml demo``, ``fml-server``
+and the benchmarks draw of a run's rows."""
 
 from __future__ import annotations
 
@@ -23,18 +24,24 @@ def convergence_plot(history: Sequence[dict[str, Any]], summary: dict[str, Any],
     ax = axes[0][0]
     rounds = [h["round"] for h in evald]
     n_clients = len(evald[0]["clients"]) if evald else 0
+    colours = plt.get_cmap("tab10")
+    # the mean first and under the clients, so that a client's line equal to it stays visible
+    ax.plot(rounds, [h["true_return_mean"] for h in evald], color="0.55", lw=4, alpha=0.5,
+            label="mean over clients", zorder=1)
     for i in range(n_clients):
-        ax.plot(rounds, [h["clients"][i]["eval/true_return"] for h in evald], lw=0.8,
-                alpha=0.6, label=f"client {i}")
-    ax.plot(rounds, [h["true_return_mean"] for h in evald], "k-", lw=2, label="mean")
-    experts = [e for e in summary.get("expert_return_per_client", []) if e is not None]
-    for j, e in enumerate(experts):
-        ax.axhline(e, color="tab:green", ls="--", lw=0.8, label="expert" if j == 0 else None)
-    ax.axhline(summary["random_return"], color="tab:red", ls=":", lw=1, label="random")
+        ys = [h["clients"][i].get("eval/true_return") if i < len(h["clients"]) else None
+              for h in evald]
+        ax.plot(rounds, [float("nan") if y is None else y for y in ys], marker="o", ms=3, lw=1.2,
+                color=colours(i % 10), label=f"client {i}", zorder=2)
+    experts = summary.get("expert_return_per_client", []) or []
+    for i, e in enumerate(experts):
+        if e is not None:
+            ax.axhline(e, color=colours(i % 10), ls="--", lw=0.8, label=f"client {i}'s expert")
+    ax.axhline(summary["random_return"], color="tab:red", ls=":", lw=1, label="random policy")
     ax.set_xlabel("round m")
     ax.set_ylabel("true-reward return")
     ax.set_title(f"{summary['env']}: {summary['aggregate']}, T={summary['local_steps']}")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, ncol=2 if n_clients > 4 else 1)
     if theory:
         ax2 = axes[0][1]
         tr = [h["round"] for h in theory]
