@@ -102,6 +102,9 @@ class ClientRecord:
     client_id: str
     token_sha256: str | None = None
     revoked: bool = False
+    index: int | None = None
+    """The client's index (its seed slot), fixed at ``fml credentials init`` in the order of
+    ``--clients``: the server gives it this index whoever connects first."""
 
 
 @dataclass(frozen=True)
@@ -137,6 +140,7 @@ def parse_registry(text: str, source: str) -> Registry:
         raise CredentialsError(f"{source}: 'clients' must be a table of [clients.ID] entries")
     out: dict[str, ClientRecord] = {}
     digests: dict[str, str] = {}
+    indices: dict[int, str] = {}
     for cid, entry in table.items():
         where = f"{source}: clients.{cid[:40]}"
         try:
@@ -145,7 +149,7 @@ def parse_registry(text: str, source: str) -> Registry:
             raise CredentialsError(f"{where}: {e}") from None
         if not isinstance(entry, dict):
             raise CredentialsError(f"{where}: must be a table")
-        extra = sorted(set(entry) - {"token_sha256", "revoked"})
+        extra = sorted(set(entry) - {"token_sha256", "revoked", "index"})
         if extra:
             raise CredentialsError(f"{where}: unknown key {extra[0]!r}")
         digest = entry.get("token_sha256")
@@ -159,7 +163,14 @@ def parse_registry(text: str, source: str) -> Registry:
                 raise CredentialsError(f"{where}.token_sha256: same token as clients."
                                        f"{digests[digest]}")
             digests[digest] = cid
-        out[cid] = ClientRecord(cid, digest, revoked)
+        index = entry.get("index")
+        if index is not None:
+            if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < 1 << 31:
+                raise CredentialsError(f"{where}.index: must be an integer in [0, 2^31)")
+            if index in indices:
+                raise CredentialsError(f"{where}.index: {index} is clients.{indices[index]}'s too")
+            indices[index] = cid
+        out[cid] = ClientRecord(cid, digest, revoked, index)
     return Registry(out)
 
 
@@ -183,6 +194,8 @@ def render_registry(reg: Registry) -> str:
         lines.append(f'[clients."{cid}"]')
         if c.token_sha256 is not None:
             lines.append(f'token_sha256 = "{c.token_sha256}"')
+        if c.index is not None:
+            lines.append(f"index = {c.index}")
         lines += [f"revoked = {'true' if c.revoked else 'false'}", ""]
     return "\n".join(lines)
 
@@ -305,6 +318,7 @@ def init_deployment(out: str | Path, clients: Sequence[str], server_names: Seque
         rep.created.append("server")
     reg = load_registry(reg_path) if reg_path.exists() else Registry()
     records = dict(reg.clients)
+    taken = {r.index for r in records.values() if r.index is not None}
     for cid in clients:
         cdir = out / cid
         if (cdir / "client.pem").exists() and cid in records:
@@ -319,7 +333,11 @@ def init_deployment(out: str | Path, clients: Sequence[str], server_names: Seque
         _write(cdir / "ca.pem", ca_pem, private=False)
         _write(cdir / "token", (token + "\n").encode(), private=True)
         _write(cdir / "client_id", (cid + "\n").encode(), private=False)
-        records[cid] = ClientRecord(cid, hash_token(token), False)
+        index = records[cid].index if cid in records else None
+        if index is None:  # the lowest free one, in the order of --clients
+            index = min(set(range(len(taken) + 1)) - taken)
+            taken.add(index)
+        records[cid] = ClientRecord(cid, hash_token(token), False, index)
         rep.created.append(cid)
     _write(reg_path, render_registry(Registry(records)).encode(), private=True)
     if owner is not None:
@@ -337,7 +355,7 @@ def revoke_client(out: str | Path, client_id: str, revoked: bool = True) -> None
                                f"{', '.join(sorted(reg.clients)) or 'none'})")
     records = dict(reg.clients)
     old = records[client_id]
-    records[client_id] = ClientRecord(old.client_id, old.token_sha256, revoked)
+    records[client_id] = ClientRecord(old.client_id, old.token_sha256, revoked, old.index)
     st = reg_path.stat()
     _write(reg_path, render_registry(Registry(records)).encode(), private=True)
     os.chown(reg_path, st.st_uid, st.st_gid)

@@ -158,6 +158,13 @@ class Authenticator:
                 self._registry, self._stamp = reg, stamp
             return self._registry
 
+    def registered_index(self, client_id: str) -> int | None:
+        """The index the client registry gives ``client_id`` (None: none given, the server
+        picks the lowest free one)."""
+        reg = self._refresh()
+        rec = reg.clients.get(client_id) if reg is not None else None
+        return rec.index if rec is not None else None
+
     def identify(self, context: grpc.ServicerContext) -> str | None:
         """The calling client's id, None when authentication is off; raises :class:`AuthError`."""
         reg = self._refresh()

@@ -309,10 +309,15 @@ class FederationService:
         if identity is not None and r.client_id != identity:
             raise GateError(grpc.StatusCode.PERMISSION_DENIED, f"authenticated as {identity!r}, "
                           f"cannot join as {show(r.client_id)}")
+        index = r.requested_index if r.HasField("requested_index") else None
+        registered = self.auth.registered_index(identity) if self.auth and identity else None
+        if registered is not None and index not in (None, registered):
+            raise GateError(grpc.StatusCode.PERMISSION_DENIED, f"{identity!r} has index "
+                            f"{registered} in the client registry, cannot join as {index}")
         res = self._run(lambda: self.c.join(
             r.client_id, r.protocol_version, r.shard_size, r.env_id,
             (r.space.kind, r.space.obs_dim, r.space.act_dim),
-            r.requested_index if r.HasField("requested_index") else None,
+            registered if registered is not None else index,
             r.expert_return if r.HasField("expert_return") else None))
         s = self.c.settings
         return pb.JoinReply(accepted=True, session_id=res.session_id, current_round=res.next_round,

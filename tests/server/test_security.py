@@ -348,8 +348,8 @@ def test_server_tls_with_tokens_and_plaintext_with_tokens(tmp_path: Path, creds:
             base = (ClientSecurity(True) if sec.insecure
                     else ClientSecurity(False, root_ca=read(creds / "ca.pem")))
             good = ClientSecurity(**{**base.__dict__, "token": token(creds, "client2")})
-            assert srv.stub(good).Join(join_req("client2"), timeout=10,
-                                       metadata=good.metadata()).client_index == 0
+            assert srv.stub(good).Join(join_req("client2"), timeout=10,  # the registry's index
+                                       metadata=good.metadata()).client_index == 2
             code, _ = code_of(lambda base=base, srv=srv: srv.stub(base).Join(join_req("client2"),
                                                                              timeout=5))
             assert code == Code.UNAUTHENTICATED
@@ -395,3 +395,28 @@ def test_secure_client_process_refused_exits_1_with_the_reason(
     assert last.startswith("fml-client: error:") and "the certificate names 'client0'" in last
     assert not mtls.c.state.roster
     assert json.dumps(p.stderr).count("Traceback") == 0
+
+
+def test_a_registered_clients_index_is_its_own_whoever_connects_first(
+        mtls: Served, creds: Path, tmp_path: Path) -> None:
+    """Issue 35, item 6: the index (a client's seed slot) once came from the order of the joins;
+    with a client registry it is the one ``fml credentials init`` wrote, in --clients order."""
+    reg = load_registry(creds / "server" / "clients.toml")
+    assert [reg.clients[c].index for c in CLIENTS] == [0, 1, 2]
+    late = [mtls.stub(client_sec(creds, c)) for c in ("client2", "client1")]
+    got = [s.Join(join_req(c), timeout=10, metadata=client_sec(creds, c).metadata()).client_index
+           for s, c in zip(late, ("client2", "client1"), strict=True)]
+    assert got == [2, 1]  # client0 has not connected: no one took its index
+    code, details = code_of(lambda: mtls.stub(client_sec(creds, "client0")).Join(
+        join_req("client0", requested_index=5), timeout=5,
+        metadata=client_sec(creds, "client0").metadata()))
+    assert code == Code.PERMISSION_DENIED and "has index 0 in the client registry" in details
+    # Added later, a client gets the lowest free index; a revoked one keeps its own.
+    out = tmp_path / "deploy"
+    init_deployment(out, ["a", "b"], ["localhost"])
+    revoke_client(out, "a")
+    init_deployment(out, ["a", "b", "c"], ["localhost"])
+    again = load_registry(out / "server" / "clients.toml")
+    assert {c: r.index for c, r in again.clients.items()} == {"a": 0, "b": 1, "c": 2}
+    with pytest.raises(CredentialsError, match=r"clients\.y\.index: 0 is clients\.x's too"):
+        parse_registry('[clients.x]\nindex = 0\n[clients.y]\nindex = 0\n', "r.toml")
