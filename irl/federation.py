@@ -12,6 +12,7 @@ before aggregation (the core knows no experiment; a benchmark's attack is one).
 from __future__ import annotations
 
 import time
+import uuid
 from collections.abc import Callable, Collection, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple, Protocol
@@ -242,6 +243,7 @@ def simulate(settings: RunSettings, shards: Sequence[Shard], out: Path | None = 
     """Run the federation; with ``out``, write metrics.jsonl (a line per round, as it ends),
     summary.json and the learned reward(s) there. Returns the summary and the rows."""
     t0 = time.perf_counter()
+    run_id = uuid.uuid4().hex  # provenance of the reward file and the summary
     learners = build_learners(settings, shards)
     for transform in transforms:
         _check_transform(transform, settings, learners)
@@ -289,12 +291,13 @@ def simulate(settings: RunSettings, shards: Sequence[Shard], out: Path | None = 
                           wall_seconds=time.perf_counter() - t0)
     if transforms:
         summary["update_transforms"] = [t.describe() for t in transforms]
+    summary["run_id"] = run_id
     if out is not None:
         save_reward(out / "reward.safetensors", learners[0].reward_state(), settings,
-                    round_=settings.rounds, model=model_of(settings, len(learners)))
+                    round_=settings.rounds, model=model_of(settings, len(learners)), run_id=run_id)
         for i, learner in enumerate(learners[1:], start=1):
             if settings.aggregate not in (AggregateMode.DUAL, AggregateMode.REWARD_ONLY):
                 save_reward(out / f"reward_client{i}.safetensors", learner.reward_state(),
-                            settings, round_=settings.rounds, model=f"client {i}")
+                            settings, round_=settings.rounds, model=f"client {i}", run_id=run_id)
         (out / "summary.json").write_text(finite_json(summary, "summary.json", indent=2) + "\n")
     return RunResult(summary, history)

@@ -13,6 +13,7 @@ Temporary files that a killed server left behind are removed at the next checkpo
 from __future__ import annotations
 
 import json
+import uuid
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -60,6 +61,9 @@ class RunState:
     """Wall seconds of the run up to this checkpoint, over all server starts."""
     global_file: str = ""
     """The safetensors file of the global groups at this checkpoint (in the run directory)."""
+    run_id: str = field(default_factory=lambda: uuid.uuid4().hex)
+    """The run's id, made at its first start and kept over resumes: the provenance of its reward
+    file and its summary."""
     dp_steps: dict[str, int] = field(default_factory=dict)
     """Under DP: client index (as str) -> the noisy reward steps of every round it was handed,
     retried rounds included (what the ledger counts)."""
@@ -147,11 +151,12 @@ def load_checkpoint(run_dir: Path
 
 
 def write_outputs(run_dir: Path, summary: dict[str, Any], reward: dict[str, torch.Tensor] | None,
-                  settings: RunSettings, round_: int, space: SpaceSpec | None = None) -> None:
+                  settings: RunSettings, round_: int, space: SpaceSpec | None = None,
+                  run_id: str | None = None) -> None:
     """summary.json and, when the run aggregates the reward, reward.safetensors: the global
     reward after round ``round_``, self-describing (:func:`fmlirl.irl.reward_file.save_reward`,
     the writer ``fml simulate`` uses too)."""
     if reward is not None:
         save_reward(run_dir / "reward.safetensors", reward, settings, round_=round_,
-                    model="global", space=space)
+                    model="global", space=space, run_id=run_id)
     write_atomic(run_dir / "summary.json", finite_json(summary, "summary.json", indent=2) + "\n")

@@ -340,7 +340,7 @@ class Coordinator:
             summary = summary_of(self.settings, self.state)
             reward = self.global_groups.get("reward")
             write_outputs(self.run_dir, summary, reward, self.settings, self.state.round_done,
-                          self.space)
+                          self.space, self.state.run_id)
             self._checkpoint()
             log.info("run finished", true_return_mean=summary["true_return_mean"])
             self._changed(rounds=True)

@@ -71,6 +71,6 @@ def summary_of(settings: ServerSettings, state: RunState) -> dict[str, Any]:
                           env_steps=sum(max(0, int(m.get("final/env_steps", 0.0)))  # exact:
                                         for m in finals.values()),  # ints do not overflow
                           wall_seconds=state.elapsed_s)
-    return {**summary,
+    return {**summary, "run_id": state.run_id,
             "missing_updates": int(sum(len(r.get("missing", [])) for r in state.history)),
             "rounds_completed": state.round_done}

@@ -124,13 +124,16 @@ def test_simulate_writes_self_describing_rewards(tmp_path: Path) -> None:
     averaged; the learning is what it was (the file is written after it)."""
     shards = [fake_shard(0), fake_shard(1)]
     settings = RunSettings.of(TINY, env=PENDULUM, rounds=1, local_steps=1, aggregate="none")
-    simulate(settings, shards, tmp_path / "run", progress=False)
+    summary = simulate(settings, shards, tmp_path / "run", progress=False).summary
     r0 = fmlirl.load_reward(tmp_path / "run" / "reward.safetensors")
     r1 = fmlirl.load_reward(tmp_path / "run" / "reward_client1.safetensors")
-    assert r0.metadata["provenance"] == {"run_id": None, "round": 1, "aggregate": "none",
+    run_id = summary["run_id"]  # the run's id, in its summary and in each of its reward files
+    assert isinstance(run_id, str) and len(run_id) == 32
+    assert r0.metadata["provenance"] == {"run_id": run_id, "round": 1, "aggregate": "none",
                                          "model": "client 0", "seed": 0, "preset": "none",
                                          "weighting": "uniform"}
     assert r1.metadata["provenance"]["model"] == "client 1"
+    assert r1.metadata["provenance"]["run_id"] == run_id
     with safe_open(str(r0.path), framework="pt") as f:  # the keys older readers used stay
         assert {k: v for k, v in (f.metadata() or {}).items() if k != METADATA_KEY} == {
             "env_id": PENDULUM, "aggregate": "none"}
@@ -141,13 +144,14 @@ def test_server_outputs_write_the_same_file(tmp_path: Path) -> None:
     learner = make_learner(PENDULUM, [fake_shard(0)], TINY, seed=1)
     settings = RunSettings.of(TINY, env=PENDULUM, rounds=3)
     write_outputs(tmp_path, {"env": PENDULUM}, learner.reward_state(), settings, 3,
-                  space_spec(PENDULUM))
+                  space_spec(PENDULUM), run_id="r1")
     reward = fmlirl.load_reward(tmp_path / "reward.safetensors")
     assert reward.metadata["provenance"]["round"] == 3
+    assert reward.metadata["provenance"]["run_id"] == "r1"
     assert reward.metadata["provenance"]["model"] == "global"
     assert json.loads((tmp_path / "summary.json").read_text()) == {"env": PENDULUM}
     simulated = tmp_path / "sim.safetensors"
-    save_reward(simulated, learner.reward_state(), settings, round_=3, model="global")
+    save_reward(simulated, learner.reward_state(), settings, round_=3, model="global", run_id="r1")
     assert read_metadata(simulated) == reward.metadata
 
 

@@ -145,5 +145,6 @@ def test_server_steps_like_the_simulation_and_resumes_its_state(tmp_path: Path, 
                 assert torch.equal(c.global_groups[g][n], t), (r, g, n)
     resumed = Coordinator(settings, grid.space)  # from the round-2 checkpoint
     assert resumed.server_opt.steps == mirror.steps == 1
+    assert resumed.state.run_id == c.state.run_id and len(c.state.run_id) == 32  # kept over resumes
     for k, t in mirror.state_tensors().items():
         assert torch.equal(resumed.server_opt.state_tensors()[k], t), k
