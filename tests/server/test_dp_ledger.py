@@ -94,3 +94,28 @@ def test_the_client_sends_its_mean_return_only_to_a_run_without_dp(
     else:
         assert seen == [None, shard.meta["mean_return"]]
         assert entry.expert_return == shard.meta["mean_return"]
+
+
+def test_a_round_retried_after_a_server_restart_is_counted(tmp_path: Path, grid: Grid) -> None:
+    """A round handed out, then lost to a server crash, trains its clients' noisy steps into
+    their optimiser state and replay buffer: the reopened round counts again (the count is
+    checkpointed when the round opens), so the ledger is never below what the clients spent."""
+    settings = grid.settings(tmp_path, rounds=3, local_steps=2, **TARGET)
+    c = Coordinator(settings, grid.space)
+    for i in range(2):
+        c.join(f"c{i}", PROTOCOL_VERSION, 3, grid.env, grid.sp, i)
+    assert c.open_round() == 1  # handed out ...
+    state = read_state(settings.run_dir)
+    assert state is not None and state.dp_steps == {"0": 2, "1": 2} and state.round_done == 0
+    c2 = Coordinator(settings, grid.space)  # ... and lost: the server restarts from the checkpoint
+    sids = [c2.join(f"c{i}", PROTOCOL_VERSION, 3, grid.env, grid.sp, i).session_id for i in range(2)]
+    r = c2.open_round()
+    assert r == 1  # round 1 again
+    for k, sid in enumerate(sids):
+        res = grid.push_all(c2, sid, r, f"n{r}-{k}", grid.shifted(grid.groups(), 0.01 * k), steps=2)
+        assert res is not None and res.complete
+    c2.close_round()
+    state = read_state(settings.run_dir)
+    assert state is not None and state.round_done == 1 and state.dp_steps == {"0": 4, "1": 4}
+    assert state.privacy["privacy_steps"] == 4  # not 1 round x 2 steps
+    assert state.privacy["privacy_epsilon"] == spent(settings.dp, 4, 1e-5)
