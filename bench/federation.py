@@ -20,9 +20,9 @@ import torch
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
-from fmlirl.common.plots import convergence_plot
 from fmlirl.bench.provenance import short_commit
 from fmlirl.common.files import write_atomic
+from fmlirl.common.plots import convergence_plot
 from fmlirl.common.shards import bundled_shards, load_shard
 from fmlirl.irl.config import FiniteConfig, LearnerConfig, RunSettings
 from fmlirl.irl.factory import space_spec
