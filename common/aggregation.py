@@ -63,6 +63,14 @@ def groups_for_mode(mode: AggregateMode | str, available: Sequence[str]) -> tupl
     return tuple(g for g in wanted if g in available)
 
 
+def non_finite(groups: Mapping[str, Mapping[str, torch.Tensor]]) -> list[str]:
+    """``group/tensor`` of every floating tensor of ``groups`` with a NaN or infinite entry: a
+    mean of updates that are each finite can overflow, and such an aggregate is not taken
+    (the server's round and ``fml simulate``)."""
+    return [f"{g}/{n}" for g, ts in groups.items() for n, t in ts.items()
+            if t.is_floating_point() and not bool(torch.isfinite(t).all())]
+
+
 def client_weights(
     weighting: Weighting | str, demo_counts: Sequence[int]
 ) -> list[float]:

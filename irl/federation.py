@@ -18,7 +18,6 @@ from pathlib import Path
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
-import torch
 from tqdm import tqdm
 
 from fmlirl.common.aggregation import (
@@ -28,6 +27,7 @@ from fmlirl.common.aggregation import (
     aggregation_weights,
     client_weights,
     groups_for_mode,
+    non_finite,
 )
 from fmlirl.common.compression import roundtrip_groups
 from fmlirl.common.config import ConfigError
@@ -138,8 +138,7 @@ def run_round(learners: Sequence[Learner], settings: RunSettings, reference: Gro
             merged = aggregate(updates, weights, names, settings.robust, reference)
         if server_opt is not None:
             merged = server_opt.step(merged, reference)
-        bad = [f"{g}/{n}" for g, ts in merged.items() for n, t in ts.items()
-               if t.is_floating_point() and not bool(torch.isfinite(t).all())]
+        bad = non_finite(merged)
         synced: Groups | None = merged
         if bad:  # a mean of finite updates can overflow: as the server, the model stays
             log.warning("aggregate not finite: the global model stays", round=round_, tensors=bad[:4])

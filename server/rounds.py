@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from fmlirl.common.aggregation import GroupAggregator, Groups, RobustConfig
+from fmlirl.common.aggregation import GroupAggregator, Groups, RobustConfig, non_finite
 from fmlirl.common.compression import CodecError, CompressionConfig, decode_group, groups_wire_spec
 from fmlirl.common.secagg import MASKED, PrivacyConfig, Template, decode_mean, float_count, split
 from fmlirl.common.wire_chunks import Chunk, cut_payload
@@ -206,8 +206,7 @@ class OpenRound:
     def _finite(self, new: Groups) -> Groups | None:
         """``new``, or None (the model stays; the row's ``aggregate_refused`` says why) when a
         coordinate is not finite: a mean of updates that are each finite can overflow."""
-        bad = [f"{g}/{n}" for g, ts in new.items() for n, t in ts.items()
-               if t.is_floating_point() and not bool(torch.isfinite(t).all())]
+        bad = non_finite(new)
         if not bad:
             return new
         self.refused = (f"the aggregate of {', '.join(bad[:4])} is not finite (a sum of finite "
