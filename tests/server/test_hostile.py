@@ -432,9 +432,12 @@ def test_stalled_and_unauthenticated_streams_while_honest_clients_finish(
             s.close()
         srv.close()
     # Beyond its limit a staller is refused (RESOURCE_EXHAUSTED); streams beyond a connection's
-    # HTTP/2 limit are reset by the transport (REFUSED_STREAM, UNAVAILABLE to the caller).
+    # HTTP/2 limit may be reset by the transport (REFUSED_STREAM, UNAVAILABLE to the caller):
+    # whether that happens depends on how grpc's core packs the 40 streams onto connections, so
+    # it is allowed, not required (the fresh-clone CI saw none).
     assert codes["stalled"].count(None) == 8 * 16
-    assert set(codes["stalled"]) == {None, Code.RESOURCE_EXHAUSTED, Code.UNAVAILABLE}
+    assert Code.RESOURCE_EXHAUSTED in codes["stalled"]
+    assert set(codes["stalled"]) <= {None, Code.RESOURCE_EXHAUSTED, Code.UNAVAILABLE}
     assert set(codes["no token"]) <= {Code.UNAUTHENTICATED, Code.UNAVAILABLE}
     assert codes["no token"].count(Code.UNAUTHENTICATED) >= 8 * 32 * 0.5
     refused = rec.refused()  # every refusal logged, or counted once its source's burst is logged
