@@ -33,6 +33,7 @@ from fmlirl.common.config import ConfigError, add_flags, load_settings
 from fmlirl.common.shards import ShardError, bundled_envs, bundled_shards, load_shard, summary
 from fmlirl.common.tensorboard import TensorBoardSink
 from fmlirl.irl.config import RunSettings
+from fmlirl.irl.device import DeviceName, DeviceUnavailableError, use_device
 from fmlirl.irl.experts import continuous_expert_shards, finite_expert_shards, paper_expert_shards
 from fmlirl.irl.factory import is_finite, space_spec
 from fmlirl.irl.federation import simulate
@@ -51,6 +52,7 @@ BENCHMARKS: dict[str, str] = {
     "compression": "fmlirl.bench.compression:main",
     "privacy": "fmlirl.bench.privacy:main",
     "throughput": "fmlirl.bench.throughput:main",
+    "device": "fmlirl.bench.device_check:main",
 }
 """``fml bench NAME ARGS...`` -> the ``module:function`` called with ARGS; the module is imported
 only when its benchmark runs (start-up: they pull in matplotlib, stable-baselines3, the paper's
@@ -67,6 +69,9 @@ class SimulateSettings(RunSettings):
     out: str = Field("", description="run directory; default runs/<env>-<aggregate>[-<method>]-s<seed>")
     threads: int = Field(1, ge=1, description="torch intra-op threads (small nets run fastest "
                          "on one; the clients of a simulation share the cores anyway)")
+    device: DeviceName = Field("cpu", description="where SAC, the reward nets and the batched "
+                               "learner compute: cpu, cuda, or auto (cuda if torch sees one); "
+                               "random draws and the replay buffer stay on the CPU (irl/device.py)")
     tensorboard: str = Field("", description="also write each round's row as TensorBoard scalars "
                              "into this directory (the tensorboard extra); default: off")
 
@@ -87,6 +92,10 @@ def _simulate(args: argparse.Namespace) -> int:
 
     settings = load_settings(SimulateSettings, args, args.config)
     torch.set_num_threads(settings.threads)
+    try:
+        use_device(settings.device)
+    except DeviceUnavailableError as e:
+        raise ConfigError(str(e)) from e
     shard_paths = [Path(p) for p in (args.shards or settings.shards)]
     if not shard_paths:
         shard_paths = bundled_shards(settings.env)

@@ -62,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--index", type=int, help="ask for client index I (seed slot seed*1000+I)")
     p.add_argument("--seed", type=int, help="expected run seed (checked against the server's)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    p.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu",
+                   help="where SAC and the reward net compute (auto: cuda if torch sees one); "
+                   "what goes on the wire is the same on every device")
     p.add_argument("--give-up-s", type=float, default=120.0,
                    help="stop retrying an unreachable server after this long")
     p.add_argument("--log-level", default="info", choices=LOG_LEVELS, help="log level")
@@ -107,11 +110,17 @@ def _main(argv: list[str] | None) -> int:
     from fmlirl.common.logs import configure_logging
     from fmlirl.common.shards import ShardError, load_shard
     from fmlirl.common.wire import WireError
+    from fmlirl.irl.device import DeviceUnavailableError, use_device
     from fmlirl.irl.dp import LedgerError, PrivacyBudget
     from fmlirl.irl.factory import space_spec
 
     torch.set_num_threads(args.threads)
     configure_logging(args.log_level)
+    try:
+        use_device(args.device)
+    except DeviceUnavailableError as e:
+        print(f"fml-client: error: {e}", file=sys.stderr)
+        return 2
     try:
         shard = load_shard(args.data)
         env_id = args.env or shard.meta["env_id"]

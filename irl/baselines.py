@@ -37,6 +37,7 @@ from fmlirl.common.aggregation import Groups
 from fmlirl.common.shards import Shard
 from fmlirl.irl.config import FIRL_METHODS, LearnerConfig
 from fmlirl.irl.continuous import EVAL_SEED, ContinuousLearner, random_policy_return, true_return_metrics
+from fmlirl.irl.device import CPU, integers, moved, on_cpu, to_device, uniform
 from fmlirl.irl.sac import LOG_STD_MAX, LOG_STD_MIN, SAC, Actor
 
 Divergence = Literal["fkl", "rkl", "js"]
@@ -117,9 +118,9 @@ def train_discriminator(disc: Discriminator, opt: torch.optim.Optimizer, expert:
     the steps as ``irl/disc_loss`` (BCE), ``irl/disc_grad_penalty``, ``irl/disc_accuracy``."""
     sums = torch.zeros(3)
     for _ in range(steps):
-        e = expert[torch.randint(expert.shape[0], (batch,), generator=generator)]
+        e = expert[integers(expert.shape[0], (batch,), generator)]
         a = agent_batch(batch)
-        eps = torch.rand((batch, 1), generator=generator)
+        eps = uniform((batch, 1), generator)
         total, bce, penalty, accuracy = discriminator_loss(disc, e, a, eps, gp_weight)
         opt.zero_grad(set_to_none=True)
         total.backward()
@@ -189,9 +190,10 @@ class GAILLearner(ContinuousLearner):
         self.expert_states = _expert_states(self)
         mean, std = self.expert_states.mean(0), self.expert_states.std(0, unbiased=False)
         std = torch.where(std == 0, torch.ones_like(std), std)  # constant features: no scaling
-        with torch.random.fork_rng(devices=[]):
+        with torch.random.fork_rng(devices=[]), on_cpu():  # initialised on the CPU, then moved
             torch.manual_seed((seed if init_seed is None else init_seed) + 104_729)
-            self.discriminator = Discriminator(self.obs_dim, cfg.disc_hidden, False, mean, std)
+            disc = Discriminator(self.obs_dim, cfg.disc_hidden, False, mean.cpu(), std.cpu())
+        self.discriminator = moved(disc)
         # The reference GAIL's Adam has beta1 = 0 ("disc_momentum: 0.0") and no weight decay.
         self.disc_opt = torch.optim.Adam(self.discriminator.parameters(), lr=cfg.disc_lr,
                                          betas=(0.0, 0.999))
@@ -230,7 +232,7 @@ class GAILLearner(ContinuousLearner):
             states = a_obs[a_mask > 0]
 
             def agent_batch(n: int) -> Tensor:
-                return states[torch.randint(states.shape[0], (n,), generator=self.disc_generator)]
+                return states[integers(states.shape[0], (n,), self.disc_generator)]
         metrics = train_discriminator(self.discriminator, self.disc_opt, self.expert_states,
                                       agent_batch, self.disc_steps, self.disc_batch,
                                       cfg.gail_grad_penalty, self.disc_generator)
@@ -242,7 +244,7 @@ class GAILLearner(ContinuousLearner):
         out = super().get_groups([n for n in names if n != "reward"]) \
             if any(n != "reward" for n in names) else {}
         if "reward" in names:
-            out["reward"] = {k: v.detach().clone()
+            out["reward"] = {k: v.detach().clone().cpu()
                              for k, v in self.discriminator.state_dict().items()}
         return {n: out[n] for n in names}
 
@@ -279,9 +281,10 @@ class FIRLLearner(ContinuousLearner):
         cfg = config.irl
         self.div = cast(Divergence, cfg.method)  # checked above
         self.expert_states = _expert_states(self)
-        with torch.random.fork_rng(devices=[]):
+        with torch.random.fork_rng(devices=[]), on_cpu():  # initialised on the CPU, then moved
             torch.manual_seed((seed if init_seed is None else init_seed) + 104_729)
-            self.discriminator = Discriminator(self.obs_dim, cfg.disc_hidden, True)
+            disc = Discriminator(self.obs_dim, cfg.disc_hidden, True)
+        self.discriminator = moved(disc)
         self.disc_opt = torch.optim.Adam(self.discriminator.parameters(), lr=cfg.disc_lr,
                                          betas=(0.9, 0.999), weight_decay=1e-4)
         self.disc_generator = torch.Generator().manual_seed(seed + 15_485_863)
@@ -294,15 +297,14 @@ class FIRLLearner(ContinuousLearner):
         states = a_obs[a_mask > 0]
 
         def agent_batch(n: int) -> Tensor:
-            return states[torch.randint(states.shape[0], (n,), generator=self.disc_generator)]
+            return states[integers(states.shape[0], (n,), self.disc_generator)]
 
         metrics = train_discriminator(self.discriminator, self.disc_opt, self.expert_states,
                                       agent_batch, self.disc_steps, self.disc_batch, 0.0,
                                       self.disc_generator)
         obs, act, mask = a_obs, a_act, a_mask
         if cfg.firl_expert_resample:
-            idx = torch.randint(self.num_demos, (cfg.firl_expert_resample,),
-                                generator=self.disc_generator)
+            idx = integers(self.num_demos, (cfg.firl_expert_resample,), self.disc_generator)
             obs = torch.cat([obs, self.expert_obs[idx]])
             act = torch.cat([act, self.expert_act[idx]])
             mask = torch.cat([mask, self.expert_mask[idx]])
@@ -404,7 +406,8 @@ class BCLearner:
         n = self.expert_obs.shape[0]
         total = torch.zeros(())
         for _ in range(steps):
-            idx = None if n <= batch else torch.randperm(n, generator=self.sac.generator)[:batch]
+            idx = None if n <= batch else to_device(
+                torch.randperm(n, generator=self.sac.generator, device=CPU)[:batch])
             loss = self.nll(idx)
             self.opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -28,6 +28,7 @@ from torch.func import functional_call, grad, vmap
 from fmlirl.common.aggregation import Groups
 from fmlirl.common.shards import Shard
 from fmlirl.irl.config import LearnerConfig
+from fmlirl.irl.device import CPU, moved, normal, on_cpu, to_device, to_numpy
 from fmlirl.irl.dp import noise_generator, poisson_sample, release
 from fmlirl.irl.sac import SAC, ReplayBuffer, evaluate_rollouts
 
@@ -106,7 +107,7 @@ class Rollouts:
     def absorbing_mask(self) -> Tensor:
         """(K, H): 1 at the steps after a real termination, up to the horizon (where the
         trajectory sits in the absorbing state), else 0."""
-        return torch.from_numpy((self.mask == 0) & self.terminated[:, None]).float()
+        return to_device(torch.from_numpy((self.mask == 0) & self.terminated[:, None])).float()
 
     def step(self, learner: ContinuousLearner, t: int, actions: np.ndarray) -> None:
         """Record step t (the current observations, ``actions`` (K, act)), then step every env
@@ -121,8 +122,10 @@ class Rollouts:
                 self.alive[k] = False
 
     def tensors(self) -> tuple[Tensor, Tensor, Tensor]:
-        """(obs, act, mask) as tensors, what `ContinuousLearner.reward_step` takes."""
-        return torch.from_numpy(self.obs), torch.from_numpy(self.act), torch.from_numpy(self.mask)
+        """(obs, act, mask) as tensors on the learners' device, what
+        `ContinuousLearner.reward_step` takes."""
+        return (to_device(torch.from_numpy(self.obs)), to_device(torch.from_numpy(self.act)),
+                to_device(torch.from_numpy(self.mask)))
 
 
 class ContinuousLearner:
@@ -149,10 +152,11 @@ class ContinuousLearner:
             self.sac.load_critic(init.critic_state())
         self.buffer = ReplayBuffer(self.obs_dim, self.act_dim, config.sac.buffer_size)
         in_dim = self.obs_dim + (self.act_dim if cfg.reward_input == "sa" else 0)
-        with torch.random.fork_rng(devices=[]):
+        with torch.random.fork_rng(devices=[]), on_cpu():  # initialised on the CPU, then moved
             torch.manual_seed(init_seed + 7919)
-            self.reward_net = RewardNet(in_dim, cfg.reward_hidden, cfg.reward_clamp,
-                                        absorbing=cfg.terminations == "absorbing")
+            net = RewardNet(in_dim, cfg.reward_hidden, cfg.reward_clamp,
+                            absorbing=cfg.terminations == "absorbing")
+        self.reward_net = moved(net)
         if cfg.terminations == "absorbing" and config.dp.enabled:
             raise ValueError("irl.terminations absorbing is not available with differential "
                              "privacy yet (the released expert term has no absorbing part)")
@@ -194,7 +198,7 @@ class ContinuousLearner:
         self.expert_obs = torch.as_tensor(np.concatenate(obs)[:, : self.horizon], dtype=torch.float32)
         self.expert_act = torch.as_tensor(np.concatenate(act)[:, : self.horizon], dtype=torch.float32)
         self.expert_mask = torch.as_tensor(np.concatenate(mask)[:, : self.horizon], dtype=torch.float32)
-        fell_within = torch.from_numpy(np.concatenate(ended))[:, None]
+        fell_within = to_device(torch.from_numpy(np.concatenate(ended)))[:, None]
         self.expert_absorbing = ((self.expert_mask == 0) & fell_within).float()
         """(K, H): the demonstrations' steps in the absorbing state (after a real termination)."""
         self.num_demos = int(self.expert_obs.shape[0])
@@ -235,8 +239,9 @@ class ContinuousLearner:
             if self.env_steps < cfg.start_steps:
                 action = self.random_action()
             else:
-                noise = torch.randn(1, self.act_dim, generator=self.sac.generator)
-                action = self.sac.sample_actions(torch.from_numpy(self.current_obs)[None], noise).numpy()[0]
+                noise = normal((1, self.act_dim), self.sac.generator)
+                obs = to_device(torch.from_numpy(self.current_obs))[None]
+                action = to_numpy(self.sac.sample_actions(obs, noise))[0]
             self.step_env(action)
             if self.env_steps >= cfg.start_steps and len(self.buffer) >= cfg.batch_size:
                 for _ in range(cfg.updates_per_step):
@@ -254,9 +259,9 @@ class ContinuousLearner:
         each ended."""
         rollouts, t = Rollouts(self), 0
         while rollouts.running(t):
-            noise = torch.randn(len(self.sample_envs), self.act_dim, generator=self.sac.generator)
-            actions = self.sac.sample_actions(torch.from_numpy(rollouts.current), noise)
-            rollouts.step(self, t, actions.numpy())
+            noise = normal((len(self.sample_envs), self.act_dim), self.sac.generator)
+            actions = self.sac.sample_actions(to_device(torch.from_numpy(rollouts.current)), noise)
+            rollouts.step(self, t, to_numpy(actions))
             t += 1
         return rollouts
 
@@ -328,7 +333,7 @@ class ContinuousLearner:
 
     def random_action(self) -> np.ndarray:
         """A uniformly random normalised action (SAC's warm-up), from the learner's generator."""
-        return (torch.rand(self.act_dim, generator=self.sac.generator) * 2 - 1).numpy()
+        return (torch.rand(self.act_dim, generator=self.sac.generator, device=CPU) * 2 - 1).numpy()
 
     def step_env(self, action: np.ndarray) -> None:
         """One training env step with the normalised ``action``, stored in the replay buffer
@@ -378,7 +383,7 @@ class ContinuousLearner:
             obs = obs.reshape(-1, 1, obs.shape[-1])[real]
             act = act.reshape(-1, 1, act.shape[-1])[real]
             w = w.reshape(-1, 1)[real]
-        idx = poisson_sample(obs.shape[0], dp, self.dp_generator)
+        idx = to_device(poisson_sample(obs.shape[0], dp, self.dp_generator))
         params = {k: v.detach() for k, v in self.reward_net.named_parameters()}
 
         def value(p: dict[str, Tensor], o: Tensor, a: Tensor, wt: Tensor) -> Tensor:
@@ -412,7 +417,7 @@ class ContinuousLearner:
         out: Groups = {}
         for n in names or self.group_names:
             if n == "reward":
-                out[n] = {k: v.detach().clone() for k, v in self.reward_net.state_dict().items()}
+                out[n] = {k: v.detach().clone().cpu() for k, v in self.reward_net.state_dict().items()}
             elif n == "critic":
                 out[n] = self.sac.critic_state()
             elif n == "actor":

@@ -79,10 +79,11 @@ def noise_generator() -> torch.Generator:
 
 
 def poisson_sample(n: int, dp: DPConfig, generator: torch.Generator) -> torch.Tensor:
-    """The indices of a Poisson sample of ``n`` units: each in with probability ``q``."""
+    """The indices of a Poisson sample of ``n`` units: each in with probability ``q`` (on the
+    CPU, where ``generator`` draws)."""
     if dp.sample_rate >= 1:
-        return torch.arange(n)
-    return torch.nonzero(torch.rand(n, generator=generator, dtype=torch.float64)
+        return torch.arange(n, device="cpu")
+    return torch.nonzero(torch.rand(n, generator=generator, dtype=torch.float64, device="cpu")
                          < dp.sample_rate).flatten()
 
 
@@ -96,7 +97,7 @@ def release(sampled: torch.Tensor, trajectories: int, dp: DPConfig,
     norms = rows.norm(dim=1, keepdim=True)
     rows = rows * torch.clamp(dp.clip / torch.clamp(norms, min=1e-12), max=1.0)
     noise = torch.normal(0.0, dp.noise_multiplier * dp.clip, (rows.shape[1],),
-                         generator=generator, dtype=torch.float64)
+                         generator=generator, dtype=torch.float64, device="cpu").to(rows.device)
     return (rows.sum(0) + noise) / (dp.sample_rate * trajectories)
 
 

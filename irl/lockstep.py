@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 
 from fmlirl.irl.continuous import ContinuousLearner, Rollouts, reward_nets_forward
+from fmlirl.irl.device import CPU, to_device, to_numpy
 from fmlirl.irl.sac import Batch
 from fmlirl.irl.sac_batched import BatchedSAC
 
@@ -52,16 +53,19 @@ def train_policies(learners: Sequence[ContinuousLearner], steps: int,
         acting = [lr for lr in learners if lr.env_steps >= cfg.start_steps]
         actions = {id(lr): lr.random_action() for lr in learners if lr.env_steps < cfg.start_steps}
         if acting:
-            obs = torch.from_numpy(np.stack([lr.current_obs for lr in acting]))[:, None]
-            noise = torch.stack([torch.randn(1, act_dim, generator=lr.sac.generator) for lr in acting])
-            for lr, a in zip(acting, engine.act([lr.sac for lr in acting], obs, noise).numpy(), strict=True):
+            obs = to_device(torch.from_numpy(np.stack([lr.current_obs for lr in acting])))[:, None]
+            noise = to_device(torch.stack([torch.randn(1, act_dim, generator=lr.sac.generator, device=CPU)
+                                           for lr in acting]))
+            for lr, a in zip(acting, to_numpy(engine.act([lr.sac for lr in acting], obs, noise)),
+                             strict=True):
                 actions[id(lr)] = a[0]
         for lr in learners:
             lr.step_env(actions[id(lr)])
         active = [lr for lr in learners
                   if lr.env_steps >= cfg.start_steps and len(lr.buffer) >= batch_size]
         for _ in range(cfg.updates_per_step if active else 0):
-            rows = torch.stack([lr.buffer.sample_rows(batch_size, lr.sac.generator) for lr in active])
+            rows = to_device(torch.stack([lr.buffer.sample_rows(batch_size, lr.sac.generator)
+                                          for lr in active]))
             batch = lead.buffer.split(rows)
             with torch.no_grad():  # relabel with the current reward at sampling time
                 reward = relabel_rewards(active, batch.obs, batch.act)
@@ -73,8 +77,9 @@ def train_policies(learners: Sequence[ContinuousLearner], steps: int,
             if len(active) == 1:
                 active[0].sac.update(Batch(*(t[0] for t in batch)))
             else:
-                noise = torch.stack([torch.randn((2, batch_size, act_dim), generator=lr.sac.generator)
-                                     for lr in active])
+                noise = to_device(torch.stack([
+                    torch.randn((2, batch_size, act_dim), generator=lr.sac.generator, device=CPU)
+                    for lr in active]))
                 engine.update([lr.sac for lr in active], batch, noise)
 
 
@@ -89,9 +94,10 @@ def agent_trajectories(learners: Sequence[ContinuousLearner], engine: BatchedSAC
         live = [i for i, r in enumerate(rollouts) if r.running(t)]
         if not live:
             break
-        noise = torch.stack([torch.randn(K, act_dim, generator=learners[i].sac.generator) for i in live])
-        acts = engine.act([learners[i].sac for i in live],
-                          torch.from_numpy(np.stack([rollouts[i].current for i in live])), noise).numpy()
+        noise = to_device(torch.stack([torch.randn(K, act_dim, generator=learners[i].sac.generator,
+                                                   device=CPU) for i in live]))
+        obs = to_device(torch.from_numpy(np.stack([rollouts[i].current for i in live])))
+        acts = to_numpy(engine.act([learners[i].sac for i in live], obs, noise))
         for i, a in zip(live, acts, strict=True):
             rollouts[i].step(learners[i], t, a)
     return rollouts

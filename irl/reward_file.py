@@ -30,6 +30,7 @@ from fmlirl.common.tensors import save_tensors
 from fmlirl.irl.baselines import DISC_CLAMP, Discriminator, gail_reward
 from fmlirl.irl.config import RunSettings
 from fmlirl.irl.continuous import RewardNet
+from fmlirl.irl.device import on_cpu
 from fmlirl.irl.factory import space_spec
 from fmlirl.irl.finite import default_gamma, default_reward
 from fmlirl.irl.mdp import make_mdp
@@ -232,14 +233,15 @@ class LearnedReward:
         self.input: str = md["input"]
         in_dim = self.obs_dim + (self.act_dim if self.input == "sa" else 0)
         self.r_abs: float | None = None
-        if net["type"] == "mlp":
-            hidden = [int(h) for h in net["hidden"]]
-            absorbing = md["terminations"] == "absorbing"
-            module: torch.nn.Module = RewardNet(in_dim, hidden, float(net["clamp"]), absorbing)
-        elif net["type"] == "gail_discriminator":
-            module = Discriminator(self.obs_dim, int(net["hidden"]), False)
-        else:
-            raise RewardFileError(f"{self.path}: unknown reward network {net['type']!r}")
+        with on_cpu():  # a loaded reward computes on the CPU, whatever torch's default device
+            if net["type"] == "mlp":
+                hidden = [int(h) for h in net["hidden"]]
+                absorbing = md["terminations"] == "absorbing"
+                module: torch.nn.Module = RewardNet(in_dim, hidden, float(net["clamp"]), absorbing)
+            elif net["type"] == "gail_discriminator":
+                module = Discriminator(self.obs_dim, int(net["hidden"]), False)
+            else:
+                raise RewardFileError(f"{self.path}: unknown reward network {net['type']!r}")
         self._expect(tensors, {k: tuple(v.shape) for k, v in module.state_dict().items()})
         module.load_state_dict(tensors)
         module.eval().requires_grad_(False)

@@ -19,6 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from torch import Tensor
 from tqdm import tqdm
 
+from fmlirl.irl.device import CPU, moved, normal, on_cpu, to_device, to_numpy
 from fmlirl.irl.flat import FlatAdam, FlatParameters
 from fmlirl.irl.sac_fast import FastUpdate
 from fmlirl.irl.sac_nets import (
@@ -71,13 +72,15 @@ class SACConfig(BaseModel):
 class ReplayBuffer:
     """FIFO buffer of transitions in one float32 table, grown by doubling up to `capacity`.
 
-    A row is [obs | act | reward | next_obs | terminal], so a sample is a single gather.
+    A row is [obs | act | reward | next_obs | terminal], so a sample is a single gather. The
+    table stays on the CPU whatever the learners' device (irl/device.py): `sample` moves the
+    gathered batch there.
     """
 
     def __init__(self, obs_dim: int, act_dim: int, capacity: int) -> None:
         self.obs_dim, self.act_dim, self.capacity = obs_dim, act_dim, capacity
         self._width = 2 * obs_dim + act_dim + 2
-        self._table = torch.empty((min(capacity, 1024), self._width), dtype=torch.float32)
+        self._table = torch.empty((min(capacity, 1024), self._width), dtype=torch.float32, device=CPU)
         self._np = self._table.numpy()  # shares memory: numpy slice writes are cheaper per add
         self._next = 0  # row the next transition is written to
         self._size = 0
@@ -90,7 +93,8 @@ class ReplayBuffer:
     ) -> None:
         """Store one transition (`act` normalised to [-1, 1]), overwriting the oldest when full."""
         if self._next == self._table.shape[0] and self._next < self.capacity:
-            grown = torch.empty((min(2 * self._next, self.capacity), self._width), dtype=torch.float32)
+            grown = torch.empty((min(2 * self._next, self.capacity), self._width), dtype=torch.float32,
+                                device=CPU)
             grown[: self._next] = self._table
             self._table, self._np = grown, grown.numpy()
         o, a = self.obs_dim, self.act_dim
@@ -104,15 +108,16 @@ class ReplayBuffer:
         self._size = min(self._size + 1, self.capacity)
 
     def sample(self, batch_size: int, generator: torch.Generator) -> Batch:
-        """Sample `batch_size` transitions uniformly with replacement (views of one gather)."""
-        return self.split(self.sample_rows(batch_size, generator))
+        """Sample `batch_size` transitions uniformly with replacement (views of one gather, on
+        the learners' device)."""
+        return self.split(to_device(self.sample_rows(batch_size, generator)))
 
     def sample_rows(self, batch_size: int, generator: torch.Generator,
                     out: Tensor | None = None) -> Tensor:
-        """The rows of `sample` (batch_size, width), gathered into ``out`` if given."""
+        """The rows of `sample` (batch_size, width) on the CPU, gathered into ``out`` if given."""
         if self._size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
-        idx = torch.randint(self._size, (batch_size,), generator=generator)
+        idx = torch.randint(self._size, (batch_size,), generator=generator, device=CPU)
         return torch.index_select(self._table, 0, idx, out=out) if out is not None \
             else self._table.index_select(0, idx)
 
@@ -159,10 +164,14 @@ class SAC:
         if not (np.all(np.isfinite(self.action_low)) and np.all(np.isfinite(self.action_high))):
             raise ValueError("SAC needs finite action bounds")
         init_seed, sample_seed = _split_seed(seed)
-        with torch.random.fork_rng(devices=[]):  # seeded init without disturbing the global RNG
+        # seeded init on the CPU (the same networks on every device) without disturbing the
+        # global RNG, then moved to the learners' device
+        with torch.random.fork_rng(devices=[]), on_cpu():
             torch.manual_seed(init_seed)
-            self.actor = Actor(obs_dim, act_dim, config.hidden)
-            self.critic = TwinQ(obs_dim + act_dim, config.hidden)
+            actor = Actor(obs_dim, act_dim, config.hidden)
+            critic = TwinQ(obs_dim + act_dim, config.hidden)
+        self.actor, self.critic = moved(actor), moved(critic)
+        self.critic.refresh()
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.generator = torch.Generator().manual_seed(sample_seed)
         self._flatten()
@@ -188,8 +197,8 @@ class SAC:
             if deterministic:
                 a = self.actor.mean_action(x)
             else:
-                a, _ = self.actor(x, torch.randn(x.shape[0], self.act_dim, generator=self.generator))
-        out: np.ndarray = a.numpy()
+                a, _ = self.actor(x, normal((x.shape[0], self.act_dim), self.generator))
+        out = to_numpy(a)
         return out[0] if single else out
 
     def sample_actions(self, obs: Tensor, noise: Tensor) -> Tensor:
@@ -221,7 +230,7 @@ class SAC:
             actor step on mean_b (alpha logp - min_e Q_e(obs, pi)), Q the updated critic, frozen
             Q_targ <- Q_targ + tau (Q - Q_targ)
         ``noise`` (2, B, act) is drawn first from `generator`, whichever implementation runs."""
-        noise = torch.randn((2, batch.obs.shape[0], self.act_dim), generator=self.generator)
+        noise = normal((2, batch.obs.shape[0], self.act_dim), self.generator)
         self.last_update = self._update(batch, noise)
 
     def polyak(self) -> None:
@@ -255,8 +264,8 @@ class SAC:
         self.critic_opt.rebind(self.critic_flat)
 
     def critic_state(self) -> dict[str, Tensor]:
-        """Clones of the online critic's parameters, by name."""
-        return {k: v.detach().clone() for k, v in self.critic.named_parameters()}
+        """Clones of the online critic's parameters, by name, on the CPU."""
+        return {k: v.detach().clone().cpu() for k, v in self.critic.named_parameters()}
 
     def load_critic(self, state: dict[str, Tensor]) -> None:
         """Load the online critic AND copy it into the target critic: after a federated sync the
@@ -265,8 +274,8 @@ class SAC:
         self.critic_target.load_state_dict(state)
 
     def actor_state(self) -> dict[str, Tensor]:
-        """Clones of the actor's parameters, by name."""
-        return {k: v.detach().clone() for k, v in self.actor.named_parameters()}
+        """Clones of the actor's parameters, by name, on the CPU."""
+        return {k: v.detach().clone().cpu() for k, v in self.actor.named_parameters()}
 
     def load_actor(self, state: dict[str, Tensor]) -> None:
         """Load the actor's parameters in place (Adam moments are left untouched)."""
@@ -352,7 +361,7 @@ def train_sac(
     try:
         for step in bar:
             if step <= config.start_steps:
-                action = (torch.rand(act_dim, generator=sac.generator) * 2.0 - 1.0).numpy()
+                action = (torch.rand(act_dim, generator=sac.generator, device=CPU) * 2.0 - 1.0).numpy()
             else:
                 action = sac.act(obs)
             next_obs, reward, terminated, truncated, _ = env.step(sac.to_env(action))

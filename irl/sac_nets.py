@@ -149,7 +149,12 @@ class TwinQ(nn.Module):
             bound = 1.0 / math.sqrt(i)  # same distribution as nn.Linear's default init
             self.weights.append(nn.Parameter(torch.empty(members, i, o).uniform_(-bound, bound)))
             self.biases.append(nn.Parameter(torch.empty(members, 1, o).uniform_(-bound, bound)))
-        # Plain tuples of the same parameters: ParameterList indexing is slow in hot paths.
+        self.refresh()
+
+    def refresh(self) -> None:
+        """Plain tuples ``ws``, ``bs`` of the parameters (ParameterList indexing is slow in hot
+        paths); call again after a move to another device, which may replace the Parameter
+        objects (it does for meta)."""
         self.ws, self.bs = tuple(self.weights), tuple(self.biases)
 
     def forward(self, obs_act: Tensor, frozen: bool = False) -> Tensor:
