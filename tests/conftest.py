@@ -34,6 +34,7 @@ SLOW: dict[str, tuple[str, ...]] = {
                             "test_cells_record_commit_command_seeds_and_counted_env_steps",
                             "test_rerun_does_no_work_and_redoes_a_partial_cell",
                             "test_extra_methods_run_as_a_variant_with_their_own_table_column"),
+    "bench/test_device_check.py": (),
     "bench/test_paper_reports.py": (),
     "bench/test_privacy.py": ("test_cells_cost_dropout_and_section",),
     "bench/test_sac_speed.py": ("test_sac_speed_smoke",),
