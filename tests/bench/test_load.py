@@ -75,7 +75,9 @@ def test_cpu_trace_reads_the_cpu_spent_in_a_window() -> None:
 def test_cpu_trace_puts_a_late_added_process_before_the_window() -> None:
     """A process added to the trace after it has spun, then sampled at once (as the ceiling's
     senders are before they send): none of its earlier CPU falls in the window after."""
-    script = ("import sys, time\nt = time.time()\nwhile time.time() - t < 0.5: pass\n"
+    # It spins until it has used 0.5 s of CPU (not of wall time: on a loaded machine a wall-time
+    # spin gets a fraction of a core, and the CPU it was counted for fell to 0.13 s).
+    script = ("import sys, time\nwhile time.process_time() < 0.5: pass\n"
               "print('spun', flush=True)\nsys.stdin.readline()\nt = time.time()\n"
               "time.sleep(0.5)\nprint(t, time.time(), flush=True)")
     trace = CpuTrace()
