@@ -36,7 +36,7 @@ import torch
 from fmlirl.common.aggregation import aggregate
 from fmlirl.common.shards import Shard
 from fmlirl.irl.config import ContinuousConfig, LearnerConfig
-from fmlirl.irl.device import current_device, use_device
+from fmlirl.irl.device import DEVICES, current_device, use_device
 from fmlirl.irl.factory import federated_learner
 from fmlirl.irl.federation import run_clients_local_steps
 from fmlirl.irl.sac import SAC, ReplayBuffer, SACConfig
@@ -180,7 +180,7 @@ def markdown(result: dict[str, Any], command: str) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="fml bench device", description=__doc__.splitlines()[0])
     p.add_argument("--devices", nargs=2, default=["cpu", "cuda"], metavar=("REF", "OTHER"),
-                   choices=("cpu", "cuda", "auto"))
+                   choices=DEVICES)
     p.add_argument("--tiny", action="store_true", help="small sizes: the code path, in seconds")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads on the CPU")
     p.add_argument("--out", type=Path, default=Path("."), help="where device-check.{json,md} go")

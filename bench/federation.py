@@ -21,12 +21,11 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 from fmlirl.bench.provenance import short_commit
-from fmlirl.common.config import ConfigError
 from fmlirl.common.files import write_atomic
 from fmlirl.common.plots import convergence_plot
 from fmlirl.common.shards import bundled_shards, load_shard
 from fmlirl.irl.config import FiniteConfig, LearnerConfig, RunSettings
-from fmlirl.irl.device import DeviceUnavailableError, use_device
+from fmlirl.irl.device import DEVICES, use_device
 from fmlirl.irl.factory import space_spec
 from fmlirl.irl.federation import simulate
 
@@ -163,16 +162,13 @@ def main(argv: list[str] | None = None, which: str = "finite") -> int:
         p.add_argument("--modes", nargs="+", choices=MODES, default=["dual", "centralized", "none"])
         p.add_argument("--doc", default="pendulum-results.md", help="the report's file name "
                        "under --docs (its plot: the same name, .png)")
-        p.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu",
+        p.add_argument("--device", choices=DEVICES, default="cpu",
                        help="where the learners compute (docs/gpu.md)")
     p.add_argument("--rounds", type=int, default=None)
     args = p.parse_args(argv)
     torch.set_num_threads(1)  # small nets: one thread is fastest, and it avoids oversubscription
     if which == "pendulum":
-        try:
-            use_device(args.device)
-        except DeviceUnavailableError as e:
-            raise ConfigError(str(e)) from e
+        use_device(args.device)
     docs = Path(args.docs)
     docs.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()

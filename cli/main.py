@@ -33,7 +33,7 @@ from fmlirl.common.config import ConfigError, add_flags, load_settings
 from fmlirl.common.shards import ShardError, bundled_envs, bundled_shards, load_shard, summary
 from fmlirl.common.tensorboard import TensorBoardSink
 from fmlirl.irl.config import RunSettings
-from fmlirl.irl.device import DeviceName, DeviceUnavailableError, use_device
+from fmlirl.irl.device import DeviceName, use_device
 from fmlirl.irl.experts import continuous_expert_shards, finite_expert_shards, paper_expert_shards
 from fmlirl.irl.factory import is_finite, space_spec
 from fmlirl.irl.federation import simulate
@@ -92,10 +92,7 @@ def _simulate(args: argparse.Namespace) -> int:
 
     settings = load_settings(SimulateSettings, args, args.config)
     torch.set_num_threads(settings.threads)
-    try:
-        use_device(settings.device)
-    except DeviceUnavailableError as e:
-        raise ConfigError(str(e)) from e
+    use_device(settings.device)  # DeviceUnavailableError is a ConfigError: one line, exit 2
     shard_paths = [Path(p) for p in (args.shards or settings.shards)]
     if not shard_paths:
         shard_paths = bundled_shards(settings.env)

@@ -37,7 +37,7 @@ from fmlirl.common.aggregation import Groups
 from fmlirl.common.shards import Shard
 from fmlirl.irl.config import FIRL_METHODS, LearnerConfig
 from fmlirl.irl.continuous import EVAL_SEED, ContinuousLearner, random_policy_return, true_return_metrics
-from fmlirl.irl.device import CPU, integers, moved, on_cpu, to_device, uniform
+from fmlirl.irl.device import CPU, cpu_clone, integers, moved, on_cpu, to_device, uniform
 from fmlirl.irl.sac import LOG_STD_MAX, LOG_STD_MIN, SAC, Actor
 
 Divergence = Literal["fkl", "rkl", "js"]
@@ -244,8 +244,7 @@ class GAILLearner(ContinuousLearner):
         out = super().get_groups([n for n in names if n != "reward"]) \
             if any(n != "reward" for n in names) else {}
         if "reward" in names:
-            out["reward"] = {k: v.detach().clone().cpu()
-                             for k, v in self.discriminator.state_dict().items()}
+            out["reward"] = {k: cpu_clone(v) for k, v in self.discriminator.state_dict().items()}
         return {n: out[n] for n in names}
 
     def set_groups(self, groups: Groups) -> None:

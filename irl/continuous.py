@@ -28,7 +28,7 @@ from torch.func import functional_call, grad, vmap
 from fmlirl.common.aggregation import Groups
 from fmlirl.common.shards import Shard
 from fmlirl.irl.config import LearnerConfig
-from fmlirl.irl.device import CPU, moved, normal, on_cpu, to_device, to_numpy
+from fmlirl.irl.device import CPU, cpu_clone, moved, normal, on_cpu, to_device, to_numpy
 from fmlirl.irl.dp import noise_generator, poisson_sample, release
 from fmlirl.irl.sac import SAC, ReplayBuffer, evaluate_rollouts
 
@@ -417,7 +417,7 @@ class ContinuousLearner:
         out: Groups = {}
         for n in names or self.group_names:
             if n == "reward":
-                out[n] = {k: v.detach().clone().cpu() for k, v in self.reward_net.state_dict().items()}
+                out[n] = {k: cpu_clone(v) for k, v in self.reward_net.state_dict().items()}
             elif n == "critic":
                 out[n] = self.sac.critic_state()
             elif n == "actor":

@@ -26,14 +26,17 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from fmlirl.common.config import ConfigError
+
 DeviceName = Literal["cpu", "cuda", "auto"]
 DEVICES: tuple[DeviceName, ...] = ("cpu", "cuda", "auto")
 CPU = torch.device("cpu")
 M = TypeVar("M", bound=nn.Module)
 
 
-class DeviceUnavailableError(RuntimeError):
-    """``--device cuda`` where torch sees no CUDA device."""
+class DeviceUnavailableError(ConfigError):
+    """``--device cuda`` where torch sees no CUDA device: a setting that cannot be used, so the
+    commands' ConfigError handling reports it in one line."""
 
 
 def resolve_device(name: str) -> torch.device:
@@ -69,6 +72,12 @@ def current_device() -> torch.device:
 def to_device(t: Tensor) -> Tensor:
     """``t`` on the learners' device (itself on the CPU)."""
     return t.to(current_device())
+
+
+def cpu_clone(t: Tensor) -> Tensor:
+    """A detached copy of ``t`` on the CPU, made in one copy on any device: what leaves a
+    learner (its groups)."""
+    return t.detach().to(CPU, copy=True)
 
 
 def to_numpy(t: Tensor) -> np.ndarray:

@@ -19,7 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from torch import Tensor
 from tqdm import tqdm
 
-from fmlirl.irl.device import CPU, moved, normal, on_cpu, to_device, to_numpy
+from fmlirl.irl.device import CPU, cpu_clone, moved, normal, on_cpu, to_device, to_numpy
 from fmlirl.irl.flat import FlatAdam, FlatParameters
 from fmlirl.irl.sac_fast import FastUpdate
 from fmlirl.irl.sac_nets import (
@@ -265,7 +265,7 @@ class SAC:
 
     def critic_state(self) -> dict[str, Tensor]:
         """Clones of the online critic's parameters, by name, on the CPU."""
-        return {k: v.detach().clone().cpu() for k, v in self.critic.named_parameters()}
+        return {k: cpu_clone(v) for k, v in self.critic.named_parameters()}
 
     def load_critic(self, state: dict[str, Tensor]) -> None:
         """Load the online critic AND copy it into the target critic: after a federated sync the
@@ -275,7 +275,7 @@ class SAC:
 
     def actor_state(self) -> dict[str, Tensor]:
         """Clones of the actor's parameters, by name, on the CPU."""
-        return {k: v.detach().clone().cpu() for k, v in self.actor.named_parameters()}
+        return {k: cpu_clone(v) for k, v in self.actor.named_parameters()}
 
     def load_actor(self, state: dict[str, Tensor]) -> None:
         """Load the actor's parameters in place (Adam moments are left untouched)."""

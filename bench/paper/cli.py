@@ -25,7 +25,7 @@ from fmlirl.bench.paper.cost import dry_run
 from fmlirl.bench.paper.report import write_reports
 from fmlirl.bench.paper.tiers import EXPERIMENTS, METHODS, TIERS, Cell, exp_cells, resolve_tier
 from fmlirl.common.config import ConfigError
-from fmlirl.irl.device import DeviceUnavailableError, use_device
+from fmlirl.irl.device import DEVICES, use_device
 
 RESULTS = "results"
 """The results store (repository only, not in the wheel): every cell file and its run's work folder."""
@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
                    "(default: start a local Ray)")
     p.add_argument("--ray-cpus", type=int, help="--executor ray without --address: the CPUs of "
                    "the local Ray (default: all)")
-    p.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu",
+    p.add_argument("--device", choices=DEVICES, default="cpu",
                    help="--executor local: where the cells' learners compute (auto: cuda if "
                    "torch sees one); recorded in each cell's command")
     p.add_argument("--no-progress", action="store_true")
@@ -113,10 +113,7 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError("--address and --ray-cpus go with --executor ray")
     if args.device != "cpu" and args.executor == "ray":
         raise ConfigError("--device goes with --executor local (a Ray task takes one CPU core)")
-    try:
-        use_device(args.device)
-    except DeviceUnavailableError as e:
-        raise ConfigError(str(e)) from e
+    use_device(args.device)
     if args.executor == "ray" and not args.report_only:
         from fmlirl.bench.paper.ray_executor import run_cells_ray  # optional extra: ray
 
