@@ -37,7 +37,7 @@ from fmlirl.common.aggregation import aggregate
 from fmlirl.common.shards import Shard
 from fmlirl.irl.config import ContinuousConfig, LearnerConfig
 from fmlirl.irl.device import DEVICES, current_device, use_device
-from fmlirl.irl.factory import federated_learner
+from fmlirl.irl.factory import federated_learner, space_spec
 from fmlirl.irl.federation import run_clients_local_steps
 from fmlirl.irl.sac import SAC, ReplayBuffer, SACConfig
 
@@ -45,16 +45,16 @@ UPDATE_TOLERANCE = 1e-4
 RUN_TOLERANCE = 1e-2
 
 
-def _synthetic_shard(env_id: str, obs_dim: int, act_dim: int, seed: int, n: int, length: int) -> Shard:
-    """Demonstrations of the right shapes (their values do not matter to equivalence or time)."""
-    rng = np.random.default_rng(seed)
-    return Shard(rng.normal(size=(n, length, obs_dim)).astype(np.float32),
-                 rng.uniform(-1, 1, size=(n, length, act_dim)).astype(np.float32),
+def _synthetic_shard(env_id: str, seed: int, n: int, length: int) -> Shard:
+    """Demonstrations of ``env_id``'s shapes (their values do not matter to equivalence or time)."""
+    rng, spec = np.random.default_rng(seed), space_spec(env_id)
+    return Shard(rng.normal(size=(n, length, spec.obs_dim)).astype(np.float32),
+                 rng.uniform(-1, 1, size=(n, length, spec.act_dim)).astype(np.float32),
                  np.full(n, length, dtype=np.int64), {"env_id": env_id})
 
 
 def _flat(state: dict[str, torch.Tensor]) -> torch.Tensor:
-    return torch.cat([v.detach().cpu().reshape(-1).double() for _, v in sorted(state.items())])
+    return torch.cat([v.reshape(-1).double() for _, v in sorted(state.items())])  # CPU groups
 
 
 def _relative(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -86,7 +86,7 @@ def _lockstep_run(device: str, env_steps: int) -> tuple[torch.Tensor, float]:
     cfg = LearnerConfig(irl=ContinuousConfig(env_steps=env_steps, agent_trajectories=2,
                                              eval_episodes=1),
                         sac=SACConfig(hidden=(64, 64), batch_size=64, start_steps=50))
-    learners = [federated_learner("Pendulum-v1", [_synthetic_shard("Pendulum-v1", 3, 1, i, 3, 60)],
+    learners = [federated_learner("Pendulum-v1", [_synthetic_shard("Pendulum-v1", i, 3, 60)],
                                   cfg, 7, i) for i in range(3)]
     metrics = run_clients_local_steps(learners, 2)
     merged = aggregate([lr.get_groups(["reward"]) for lr in learners], [1.0] * 3, ["reward"])
@@ -100,7 +100,7 @@ def _time_local_steps(device: str, local_steps: int, env_steps: int,
     cfg = LearnerConfig(irl=ContinuousConfig(env_steps=env_steps, agent_trajectories=3,
                                              eval_episodes=1),
                         sac=SACConfig(hidden=(width, width), batch_size=256, start_steps=256))
-    learner = federated_learner("Hopper-v5", [_synthetic_shard("Hopper-v5", 11, 3, 0, 5, 200)],
+    learner = federated_learner("Hopper-v5", [_synthetic_shard("Hopper-v5", 0, 5, 200)],
                                 cfg, 0, 0)
     learner.local_step()  # untimed: allocation, kernel selection, the warm-up actions
     if current_device().type == "cuda":
