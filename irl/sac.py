@@ -1,4 +1,8 @@
-"""Soft actor-critic (SAC) with a fixed entropy temperature: the lower level for continuous control.
+"""Soft actor-critic (SAC): the lower level for continuous control.
+
+The entropy temperature alpha is fixed (the ML-IRL reference code) unless
+``SACConfig.target_entropy`` is set; then SAC's automatic entropy tuning adapts it after each
+update so that the policy's entropy tracks the target, whatever the reward's scale.
 
 Actions live in a normalised box [-1, 1]^act_dim everywhere inside this module (actor output,
 replay buffer, critic input); `SAC.to_env` / `SAC.from_env` convert to and from the env's bounds.
@@ -9,13 +13,14 @@ from `SAC.generator`, so runs are reproducible without touching torch's global R
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Callable
 from typing import Any, Literal, NamedTuple
 
 import gymnasium as gym
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from torch import Tensor
 from tqdm import tqdm
 
@@ -47,7 +52,13 @@ class SACConfig(BaseModel):
     hidden: tuple[int, ...] = Field((256, 256), description="hidden widths of actor and each Q")
     actor_lr: float = Field(1e-3, gt=0, description="Adam learning rate of the actor")
     critic_lr: float = Field(1e-3, gt=0, description="Adam learning rate of the twin critic")
-    alpha: float = Field(0.2, ge=0, description="fixed entropy temperature (no auto-tuning)")
+    alpha: float = Field(0.2, ge=0, description="entropy temperature: fixed, or the tuned one's "
+                         "starting value (see target_entropy)")
+    target_entropy: float | Literal["auto"] | None = Field(
+        None, description="None: alpha stays fixed (the reference code). A number: automatic "
+        "entropy tuning, a gradient step on log alpha after every update towards a policy "
+        "entropy of this many nats; 'auto': -act_dim (Haarnoja et al. 2018, SB3, CleanRL)")
+    alpha_lr: float = Field(3e-4, gt=0, description="Adam learning rate of log alpha (tuning only)")
     gamma: float = Field(0.99, ge=0, le=1, description="discount factor")
     tau: float = Field(0.005, gt=0, le=1, description="polyak rate: target <- (1-tau) target + tau online")
     batch_size: int = Field(100, ge=1, description="transitions per gradient update")
@@ -67,6 +78,41 @@ class SACConfig(BaseModel):
         if not v or min(v) < 1:
             raise ValueError("hidden must be a non-empty tuple of positive widths")
         return v
+
+    @model_validator(mode="after")
+    def _tuned_alpha_positive(self) -> SACConfig:
+        if self.target_entropy is not None and self.alpha <= 0:
+            raise ValueError("automatic entropy tuning (target_entropy) needs alpha > 0 to start from")
+        return self
+
+
+class TemperatureTuner:
+    """SAC's automatic entropy tuning: Adam on log alpha with the loss
+    -log_alpha (logp + target_entropy), logp the policy's log-probabilities of the last update
+    (its gradient is entropy - target: alpha falls while the policy is broader than the target).
+    Plain floats: the temperature is local learner state that never leaves a client."""
+
+    BETAS, EPS = (0.9, 0.999), 1e-8
+
+    def __init__(self, alpha: float, target_entropy: float, lr: float) -> None:
+        self.log_alpha, self.target_entropy, self.lr = math.log(alpha), target_entropy, lr
+        self.m = self.v = 0.0
+        self.t = 0
+
+    @property
+    def alpha(self) -> float:
+        return math.exp(self.log_alpha)
+
+    def step(self, logp: Tensor) -> float:
+        """One Adam step from the batch's log-probabilities; returns the new alpha."""
+        grad = -(float(logp.mean()) + self.target_entropy)
+        b1, b2 = self.BETAS
+        self.t += 1
+        self.m = b1 * self.m + (1 - b1) * grad
+        self.v = b2 * self.v + (1 - b2) * grad * grad
+        m_hat, v_hat = self.m / (1 - b1 ** self.t), self.v / (1 - b2 ** self.t)
+        self.log_alpha -= self.lr * m_hat / (math.sqrt(v_hat) + self.EPS)
+        return self.alpha
 
 
 class ReplayBuffer:
@@ -142,7 +188,7 @@ def normalise_action(action: np.ndarray, low: np.ndarray, high: np.ndarray) -> n
 
 
 class SAC:
-    """SAC agent: twin Q with min-of-targets, fixed alpha, polyak-averaged target critic.
+    """SAC agent: twin Q with min-of-targets, polyak-averaged target critic, alpha fixed or tuned.
 
     Each network's parameters live in one flat vector (:class:`~fmlirl.irl.flat.FlatParameters`),
     so an Adam step and the target's average are one vector operation each; ``config.impl``
@@ -177,6 +223,12 @@ class SAC:
         self._flatten()
         self.actor_opt = FlatAdam(self.actor_flat, config.actor_lr)
         self.critic_opt = FlatAdam(self.critic_flat, config.critic_lr)
+        self.alpha = config.alpha
+        """The entropy temperature the next update uses (config.alpha unless tuned)."""
+        self.tuner: TemperatureTuner | None = None
+        if config.target_entropy is not None:
+            target = -float(act_dim) if config.target_entropy == "auto" else config.target_entropy
+            self.tuner = TemperatureTuner(config.alpha, target, config.alpha_lr)
         self.last_update: UpdateResult | None = None
         """Tensors of the last update (views of buffers the next one overwrites), for metrics()."""
 
@@ -229,9 +281,15 @@ class SAC:
             pi, logp = actor(obs, noise[0])                        # the same, pre-update actor
             actor step on mean_b (alpha logp - min_e Q_e(obs, pi)), Q the updated critic, frozen
             Q_targ <- Q_targ + tau (Q - Q_targ)
+            then, with automatic entropy tuning, one step on log alpha (`TemperatureTuner`)
         ``noise`` (2, B, act) is drawn first from `generator`, whichever implementation runs."""
-        noise = normal((2, batch.obs.shape[0], self.act_dim), self.generator)
+        self.update_with(batch, normal((2, batch.obs.shape[0], self.act_dim), self.generator))
+
+    def update_with(self, batch: Batch, noise: Tensor) -> None:
+        """`update` with the caller's ``noise`` (2, B, act)."""
         self.last_update = self._update(batch, noise)
+        if self.tuner is not None:
+            self.alpha = self.tuner.step(self.last_update.logp)
 
     def polyak(self) -> None:
         """Q_targ <- Q_targ + tau (Q - Q_targ), every parameter at once."""
@@ -242,12 +300,15 @@ class SAC:
         if self.last_update is None:
             return {}
         diff, q_pi_min, q, logp = self.last_update
-        return {
+        out = {
             "sac/critic_loss": diff.square().mean(1).sum().item(),
-            "sac/actor_loss": (self.config.alpha * logp - q_pi_min).mean().item(),
+            "sac/actor_loss": (self.alpha * logp - q_pi_min).mean().item(),
             "sac/q_mean": q.mean().item(),
             "sac/entropy": -logp.mean().item(),
         }
+        if self.tuner is not None:
+            out["sac/alpha"] = self.alpha
+        return out
 
     def __getstate__(self) -> dict[str, Any]:
         # A copy (deepcopy, pickle) gets the networks' values but not the flat vectors they are

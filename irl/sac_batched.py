@@ -266,6 +266,10 @@ class BatchedSAC:
         """One SAC update of each agent i on its batch (row i of every (n, B, ...) tensor of
         ``batch``) with its noise ``noise[i]`` (2, B, act); sets each agent's ``last_update``."""
         n, B = len(agents), batch.obs.shape[1]
+        if agents[0].tuner is not None:  # each agent's own temperature: its own update, in turn
+            for i, agent in enumerate(agents):
+                agent.update_with(Batch(*(t[i] for t in batch)), noise[i])
+            return
         buf = self._buffers.get((n, B))
         if buf is None:
             buf = self._buffers[(n, B)] = _Buffers(agents, B)
@@ -285,7 +289,7 @@ class BatchedSAC:
         torch.cat([next_obs, buf.pi_next.transpose(1, 2)], 2, out=buf.x_next)
         q_next = twin_q_into(_members(buf, buf.x_next, buf.x_members), target, buf.s_acts)
         q_next = q_next.view(n, buf.members, B).amin(1)
-        soft_v = torch.sub(q_next, buf.logp_next, alpha=cfg.alpha)
+        soft_v = torch.sub(q_next, buf.logp_next, alpha=agents[0].alpha)
         tgt = torch.addcmul(reward, terminal.mul(-cfg.gamma).add_(cfg.gamma), soft_v)
 
         torch.cat([obs, act], 2, out=buf.x_q)
@@ -300,7 +304,7 @@ class BatchedSAC:
         torch.cat([obs, buf.pi_obs.transpose(1, 2)], 2, out=buf.x_pi)
         q_pi = twin_q_into(_members(buf, buf.x_pi, buf.x_members), critic, buf.s_acts)
         q_pi_min = _min_q_act_grad(buf, critic, q_pi)
-        _actor_backward(buf, actor, cfg.alpha)
+        _actor_backward(buf, actor, agents[0].alpha)
         actor_grads = [g for pair in zip(buf.a_gw, buf.a_gb, strict=True) for g in pair]
         for view, g in zip(buf.a_grad_views, (*actor_grads, buf.head_gw, buf.head_gb), strict=True):
             view.copy_(g)

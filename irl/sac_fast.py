@@ -256,7 +256,7 @@ class FastUpdate:
 
         torch.cat([next_obs, buf.pi_next_t], 1, out=buf.x_next)
         q_next = twin_q_into(buf.x_next_members, buf.target, buf.s_acts).amin(0)
-        soft_v = torch.sub(q_next, buf.logp_next, alpha=cfg.alpha)
+        soft_v = torch.sub(q_next, buf.logp_next, alpha=sac.alpha)
         target = torch.addcmul(reward, terminal.mul(-cfg.gamma).add_(cfg.gamma), soft_v)
 
         torch.cat([obs, act], 1, out=buf.x_q)
@@ -268,7 +268,7 @@ class FastUpdate:
         torch.cat([obs, buf.pi_obs_t], 1, out=buf.x_pi)
         q_pi = twin_q_into(buf.x_pi_members, buf.critic, buf.s_acts)  # the updated critic
         q_pi_min = _min_q_act_grad(buf, q_pi)
-        _actor_backward(buf, cfg.alpha)
+        _actor_backward(buf, sac.alpha)
         sac.actor_opt.step()
         sac.polyak()
         # q and logp live in buffers that the next update overwrites.

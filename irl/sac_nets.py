@@ -71,6 +71,7 @@ class Agent(Protocol):
     critic_flat: FlatParameters
     actor_opt: FlatAdam
     critic_opt: FlatAdam
+    alpha: float
 
     @property
     def config(self) -> Hyper: ...

@@ -29,7 +29,7 @@ class ReferenceUpdate:
         with torch.no_grad():
             next_act, next_logp = sac.actor(next_obs, noise[1])
             q_next = sac.critic_target(torch.cat([next_obs, next_act], 1)).amin(0)
-            target = reward + cfg.gamma * (1 - terminal) * (q_next - cfg.alpha * next_logp)
+            target = reward + cfg.gamma * (1 - terminal) * (q_next - sac.alpha * next_logp)
 
         q = sac.critic(torch.cat([obs, act], 1))  # (2, B)
         critic_loss = (q - target).square().mean(1).sum()
@@ -38,7 +38,7 @@ class ReferenceUpdate:
 
         pi, logp = sac.actor(obs, noise[0])
         q_pi_min = sac.critic(torch.cat([obs, pi], 1), frozen=True).amin(0)  # the updated critic
-        actor_loss = (cfg.alpha * logp - q_pi_min).mean()
+        actor_loss = (sac.alpha * logp - q_pi_min).mean()
         _set_grads(sac.actor_flat.grads, actor_loss, sac.actor_flat.params)
         sac.actor_opt.step()
         sac.polyak()
