@@ -229,6 +229,7 @@ class SAC:
         if config.target_entropy is not None:
             target = -float(act_dim) if config.target_entropy == "auto" else config.target_entropy
             self.tuner = TemperatureTuner(config.alpha, target, config.alpha_lr)
+        self.tuned = self.tuner is not None
         self.last_update: UpdateResult | None = None
         """Tensors of the last update (views of buffers the next one overwrites), for metrics()."""
 

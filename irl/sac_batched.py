@@ -29,7 +29,7 @@ from torch import Tensor
 
 from fmlirl.irl.flat import FlatParameters, adam_steps
 from fmlirl.irl.sac import SAC
-from fmlirl.irl.sac_fast import CriticActs, relu_backward_, twin_q_into
+from fmlirl.irl.sac_fast import CriticActs, relu_backward_, tuned_terms, twin_q_into
 from fmlirl.irl.sac_nets import (
     LOG_STD_MAX,
     LOG_STD_MIN,
@@ -221,10 +221,9 @@ def _min_q_act_grad(buf: _Buffers, net: _Critic, q: Tensor) -> Tensor:
     return q_min
 
 
-def _actor_backward(buf: _Buffers, actor: list[Tensor], alpha: float) -> None:
+def _actor_backward(buf: _Buffers, actor: list[Tensor], c: float | Tensor) -> None:
     """Gradients of the actor losses (into buf.a_gw, a_gb, head_gw, head_gb) given d loss / d pi
-    in buf.g_act."""
-    c = alpha / buf.batch
+    in buf.g_act and c = alpha / B (a float, or one per agent (n, 1, 1) for tuned ones)."""
     pi = buf.pi_obs
     torch.addcmul(pi * (2.0 * c), buf.g_act.transpose(1, 2), 1.0 - pi * pi, out=buf.g_mean)
     g_log_std = torch.mul(buf.g_mean, buf.std_noise_obs).sub_(c)
@@ -266,10 +265,6 @@ class BatchedSAC:
         """One SAC update of each agent i on its batch (row i of every (n, B, ...) tensor of
         ``batch``) with its noise ``noise[i]`` (2, B, act); sets each agent's ``last_update``."""
         n, B = len(agents), batch.obs.shape[1]
-        if agents[0].tuner is not None:  # each agent's own temperature: its own update, in turn
-            for i, agent in enumerate(agents):
-                agent.update_with(Batch(*(t[i] for t in batch)), noise[i])
-            return
         buf = self._buffers.get((n, B))
         if buf is None:
             buf = self._buffers[(n, B)] = _Buffers(agents, B)
@@ -289,7 +284,13 @@ class BatchedSAC:
         torch.cat([next_obs, buf.pi_next.transpose(1, 2)], 2, out=buf.x_next)
         q_next = twin_q_into(_members(buf, buf.x_next, buf.x_members), target, buf.s_acts)
         q_next = q_next.view(n, buf.members, B).amin(1)
-        soft_v = torch.sub(q_next, buf.logp_next, alpha=agents[0].alpha)
+        tuned = agents[0].tuned
+        c: float | Tensor
+        if not tuned:
+            soft_v, c = torch.sub(q_next, buf.logp_next, alpha=agents[0].alpha), agents[0].alpha / B
+        else:  # each agent's own temperature
+            alpha_logp, c_t = tuned_terms([a.alpha for a in agents], B, buf.logp_next)
+            soft_v, c = torch.sub(q_next, alpha_logp), c_t
         tgt = torch.addcmul(reward, terminal.mul(-cfg.gamma).add_(cfg.gamma), soft_v)
 
         torch.cat([obs, act], 2, out=buf.x_q)
@@ -304,7 +305,7 @@ class BatchedSAC:
         torch.cat([obs, buf.pi_obs.transpose(1, 2)], 2, out=buf.x_pi)
         q_pi = twin_q_into(_members(buf, buf.x_pi, buf.x_members), critic, buf.s_acts)
         q_pi_min = _min_q_act_grad(buf, critic, q_pi)
-        _actor_backward(buf, actor, agents[0].alpha)
+        _actor_backward(buf, actor, c)
         actor_grads = [g for pair in zip(buf.a_gw, buf.a_gb, strict=True) for g in pair]
         for view, g in zip(buf.a_grad_views, (*actor_grads, buf.head_gw, buf.head_gb), strict=True):
             view.copy_(g)
@@ -313,3 +314,5 @@ class BatchedSAC:
             agent.polyak()
             agent.last_update = UpdateResult(diff[i], q_pi_min[i], q.view(n, buf.members, B)[i],
                                              buf.logp_obs[i])
+            if agent.tuner is not None:
+                agent.alpha = agent.tuner.step(buf.logp_obs[i])

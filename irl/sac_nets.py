@@ -72,6 +72,7 @@ class Agent(Protocol):
     actor_opt: FlatAdam
     critic_opt: FlatAdam
     alpha: float
+    tuned: bool
 
     @property
     def config(self) -> Hyper: ...

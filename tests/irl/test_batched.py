@@ -81,17 +81,21 @@ def _run(env_id: str, shards: list[Shard], config: LearnerConfig, rounds: int, l
     return learners  # type: ignore[return-value]
 
 
-@pytest.mark.parametrize(("env_id", "dims", "lengths", "start_steps"), [
-    ("Pendulum-v1", (3, 1), [[60, 60], [60, 60], [60, 60]], 50),
+@pytest.mark.parametrize(("env_id", "dims", "lengths", "start_steps", "target_entropy"), [
+    ("Pendulum-v1", (3, 1), [[60, 60], [60, 60], [60, 60]], 50, None),
     # Hopper ends episodes early: clients pass start_steps at different env steps (the batch
     # updates a changing subset) and their horizons differ (shards of different lengths).
-    ("Hopper-v5", (11, 3), [[40, 25], [30], [40, 40], [20]], 130),
+    ("Hopper-v5", (11, 3), [[40, 25], [30], [40, 40], [20]], 130, None),
+    # automatic entropy tuning: each client's own temperature, in the batch too
+    ("Hopper-v5", (11, 3), [[40, 25], [30], [40, 40]], 130, "auto"),
 ])
 def test_lockstep_federation_equals_clients_one_by_one(env_id: str, dims: tuple[int, int],
-                                                      lengths: list[list[int]], start_steps: int) -> None:
+                                                      lengths: list[list[int]], start_steps: int,
+                                                      target_entropy: str | None) -> None:
     config = LearnerConfig(
         irl=ContinuousConfig(env_steps=60, agent_trajectories=2, eval_episodes=1),
-        sac=SACConfig(hidden=(64, 64), batch_size=32, start_steps=start_steps))
+        sac=SACConfig(hidden=(64, 64), batch_size=32, start_steps=start_steps,
+                      target_entropy=target_entropy))
     shards = [_shard(env_id, *dims, i, ls) for i, ls in enumerate(lengths)]
     a = _run(env_id, shards, config, rounds=3, local_steps=2, together=True)
     b = _run(env_id, shards, config, rounds=3, local_steps=2, together=False)
@@ -111,6 +115,8 @@ def test_lockstep_federation_equals_clients_one_by_one(env_id: str, dims: tuple[
         torch.testing.assert_close(x.sac.critic_target.ws[0], y.sac.critic_target.ws[0], **close)
         torch.testing.assert_close(x.reward_opt.state_dict()["state"][0]["exp_avg"],
                                    y.reward_opt.state_dict()["state"][0]["exp_avg"], **close)
+        assert x.sac.alpha == pytest.approx(y.sac.alpha, rel=1e-6)
+        assert (x.sac.alpha != 0.2) == (target_entropy is not None)
     if env_id == "Hopper-v5":
         assert len({lr.env_steps for lr in a}) > 1  # the subsets really differed
 
