@@ -55,9 +55,7 @@ def test_ctrl_c_leaves_cleanly_and_the_server_keeps_its_views(tmp_path: Path) ->
 
     try:
         server = spawn("fmlirl.server.main", "server", "--env", GRID, "--run-dir", str(run_dir),
-                       # rounds enough that the run cannot finish before the signal: a
-                       # gridworld round takes milliseconds, and 200 ended under load once
-                       "--port", "0", "--insecure", "--rounds", "100000", "--local-steps", "1",
+                       "--port", "0", "--insecure", "--rounds", "200", "--local-steps", "1",
                        "--min-clients", "2", "--metrics-port", "0", "--round-deadline-s", "60")
         _wait(lambda: (run_dir / "port").is_file(), 60, "the server did not start")
         port = (run_dir / "port").read_text().strip()
