@@ -229,7 +229,6 @@ class SAC:
         if config.target_entropy is not None:
             target = -float(act_dim) if config.target_entropy == "auto" else config.target_entropy
             self.tuner = TemperatureTuner(config.alpha, target, config.alpha_lr)
-        self.tuned = self.tuner is not None
         self.last_update: UpdateResult | None = None
         """Tensors of the last update (views of buffers the next one overwrites), for metrics()."""
 
@@ -284,13 +283,15 @@ class SAC:
             Q_targ <- Q_targ + tau (Q - Q_targ)
             then, with automatic entropy tuning, one step on log alpha (`TemperatureTuner`)
         ``noise`` (2, B, act) is drawn first from `generator`, whichever implementation runs."""
-        self.update_with(batch, normal((2, batch.obs.shape[0], self.act_dim), self.generator))
-
-    def update_with(self, batch: Batch, noise: Tensor) -> None:
-        """`update` with the caller's ``noise`` (2, B, act)."""
+        noise = normal((2, batch.obs.shape[0], self.act_dim), self.generator)
         self.last_update = self._update(batch, noise)
         if self.tuner is not None:
             self.alpha = self.tuner.step(self.last_update.logp)
+
+    @property
+    def tuned(self) -> bool:
+        """Whether alpha is tuned (``config.target_entropy`` set) rather than fixed."""
+        return self.tuner is not None
 
     def polyak(self) -> None:
         """Q_targ <- Q_targ + tau (Q - Q_targ), every parameter at once."""

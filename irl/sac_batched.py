@@ -29,7 +29,7 @@ from torch import Tensor
 
 from fmlirl.irl.flat import FlatParameters, adam_steps
 from fmlirl.irl.sac import SAC
-from fmlirl.irl.sac_fast import CriticActs, relu_backward_, tuned_terms, twin_q_into
+from fmlirl.irl.sac_fast import CriticActs, relu_backward_, soft_value, twin_q_into
 from fmlirl.irl.sac_nets import (
     LOG_STD_MAX,
     LOG_STD_MIN,
@@ -284,13 +284,7 @@ class BatchedSAC:
         torch.cat([next_obs, buf.pi_next.transpose(1, 2)], 2, out=buf.x_next)
         q_next = twin_q_into(_members(buf, buf.x_next, buf.x_members), target, buf.s_acts)
         q_next = q_next.view(n, buf.members, B).amin(1)
-        tuned = agents[0].tuned
-        c: float | Tensor
-        if not tuned:
-            soft_v, c = torch.sub(q_next, buf.logp_next, alpha=agents[0].alpha), agents[0].alpha / B
-        else:  # each agent's own temperature
-            alpha_logp, c_t = tuned_terms([a.alpha for a in agents], B, buf.logp_next)
-            soft_v, c = torch.sub(q_next, alpha_logp), c_t
+        soft_v, c = soft_value(q_next, buf.logp_next, [a.alpha for a in agents], agents[0].tuned, B)
         tgt = torch.addcmul(reward, terminal.mul(-cfg.gamma).add_(cfg.gamma), soft_v)
 
         torch.cat([obs, act], 2, out=buf.x_q)

@@ -211,7 +211,7 @@ def _min_q_act_grad(buf: _UpdateBuffers, q: Tensor) -> Tensor:
 def _actor_backward(buf: _UpdateBuffers, c: float | Tensor) -> None:
     """Gradients of the actor loss mean_b(alpha logp_b - min Q(obs_b, pi_b)) w.r.t. the actor's
     parameters (into buf.a_grads), given d loss / d pi in buf.g_act and c = alpha / B = d loss /
-    d logp_b (a float for a fixed alpha; a tensor of it for a tuned one, see `tuned_terms`)."""
+    d logp_b (a float for a fixed alpha; a tensor of it for a tuned one, see `soft_value`)."""
     pi = buf.pi_obs
     # pi = tanh(u): d pi/du = 1 - pi^2, and d logp/du = d 2 log(2 cosh u)/du = 2 tanh(u) = 2 pi.
     torch.addcmul(pi * (2.0 * c), buf.g_act_t, 1.0 - pi * pi, out=buf.g_mean)  # = d loss/du
@@ -231,17 +231,23 @@ def _actor_backward(buf: _UpdateBuffers, c: float | Tensor) -> None:
             g = torch.mm(g, buf.a_w[k], out=buf.a_g[k - 1])
 
 
-def tuned_terms(alphas: list[float], batch: int, logp_next: Tensor) -> tuple[Tensor, Tensor]:
-    """For tuned temperatures (one per agent): alpha next_logp, and c = alpha / B as float32
-    tensors shaped to broadcast over one agent's (B,) / (act, B) or a batch's (n, B) /
-    (n, act, B). Computed as plain products, the same bits for an agent alone and in a batch
-    (a fixed alpha keeps the fused ``torch.sub(..., alpha=)`` of the committed cells)."""
+def soft_value(q_next: Tensor, logp_next: Tensor, alphas: list[float], tuned: bool,
+               batch: int) -> tuple[Tensor, float | Tensor]:
+    """The target's soft value q_next - alpha next_logp, and c = alpha / B for `_actor_backward`,
+    for one agent (``q_next`` (B,)) or a batch of n ((n, B)), ``alphas`` one per agent.
+
+    A fixed alpha (shared by the batch) keeps the fused ``torch.sub(..., alpha=)`` of the
+    committed cells and a float c. Tuned temperatures, one per agent, enter as float32 tensors
+    shaped to broadcast over (B,) / (act, B) or (n, B) / (n, act, B), by plain products: the same
+    bits for an agent alone and in a batch."""
+    if not tuned:
+        return torch.sub(q_next, logp_next, alpha=alphas[0]), alphas[0] / batch
     n = len(alphas)
     alpha = torch.tensor(alphas, dtype=torch.float32)
     c = torch.tensor([a / batch for a in alphas], dtype=torch.float32)
     if logp_next.dim() == 1:
-        return alpha[0] * logp_next, c[0]
-    return alpha.view(n, 1) * logp_next, c.view(n, 1, 1)
+        return torch.sub(q_next, alpha[0] * logp_next), c[0]
+    return torch.sub(q_next, alpha.view(n, 1) * logp_next), c.view(n, 1, 1)
 
 
 class FastUpdate:
@@ -269,12 +275,7 @@ class FastUpdate:
 
         torch.cat([next_obs, buf.pi_next_t], 1, out=buf.x_next)
         q_next = twin_q_into(buf.x_next_members, buf.target, buf.s_acts).amin(0)
-        c: float | Tensor
-        if not sac.tuned:
-            soft_v, c = torch.sub(q_next, buf.logp_next, alpha=sac.alpha), sac.alpha / B
-        else:
-            alpha_logp, c_t = tuned_terms([sac.alpha], B, buf.logp_next)
-            soft_v, c = torch.sub(q_next, alpha_logp), c_t
+        soft_v, c = soft_value(q_next, buf.logp_next, [sac.alpha], sac.tuned, B)
         target = torch.addcmul(reward, terminal.mul(-cfg.gamma).add_(cfg.gamma), soft_v)
 
         torch.cat([obs, act], 1, out=buf.x_q)

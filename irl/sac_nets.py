@@ -72,7 +72,9 @@ class Agent(Protocol):
     actor_opt: FlatAdam
     critic_opt: FlatAdam
     alpha: float
-    tuned: bool
+
+    @property
+    def tuned(self) -> bool: ...
 
     @property
     def config(self) -> Hyper: ...
