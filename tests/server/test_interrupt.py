@@ -37,6 +37,13 @@ def _sites(run_dir: Path) -> dict[str, str]:
     return {s["client_id"]: s["state"] for s in view["sites"]}
 
 
+def _as_from_a_terminal() -> None:
+    # A job that a non-interactive shell starts with `&` (CI scripts, nohup ... &) inherits
+    # SIGINT ignored, and a Python started so never installs its KeyboardInterrupt handler:
+    # the children get Ctrl-C's default disposition, as a terminal's foreground job has.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_ctrl_c_leaves_cleanly_and_the_server_keeps_its_views(tmp_path: Path) -> None:
     env = {k: v for k, v in os.environ.items() if not k.startswith("FMLIRL_")}
     env.update(OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
@@ -46,7 +53,8 @@ def test_ctrl_c_leaves_cleanly_and_the_server_keeps_its_views(tmp_path: Path) ->
     def spawn(module: str, name: str, *args: str) -> subprocess.Popen[bytes]:
         with (tmp_path / f"{name}.err").open("wb") as err:
             p = subprocess.Popen([sys.executable, "-m", module, *args], stdout=subprocess.DEVNULL,
-                                 stderr=err, env=env, cwd=tmp_path)
+                                 stderr=err, env=env, cwd=tmp_path,
+                                 preexec_fn=_as_from_a_terminal)
         started.append(p)
         return p
 
