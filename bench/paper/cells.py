@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import re
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict
@@ -180,6 +181,21 @@ def run_cell(tier: Tier, cell: Cell, cells_dir: Path, command: str,
             "reward_file": str((work / "reward.safetensors").relative_to(cells_dir))}
 
 
+def blocked_transfer(cell: Cell, cells_dir: Path) -> str | None:
+    """Why transfer ``cell`` cannot run although its source run is finished: the source's learned
+    reward is not on disk (a results store that kept the cell's JSON but not its ``work/``
+    directory). None when it can run, or when it is no such transfer."""
+    if cell.kind != "transfer" or cell.method == "true_reward":
+        return None
+    source_path = cell.source().path(cells_dir)
+    source = read_cell(source_path)
+    if source is None or (cells_dir / source["reward_file"]).is_file():
+        return None
+    return (f"transfer {cell.task} {cell.name}: its source run's learned reward "
+            f"{cells_dir / source['reward_file']} is missing; to rerun the source, remove "
+            f"{source_path} and run `{source['command']}`")
+
+
 def run_transfer(tier: Tier, cell: Cell, cells_dir: Path, command: str,
                  source: dict[str, Any] | None) -> dict[str, Any]:
     """A fresh SAC trained only on the learned reward of ``source`` (or, for ``true_reward``,
@@ -223,13 +239,18 @@ def run_transfer(tier: Tier, cell: Cell, cells_dir: Path, command: str,
 def run_cells(tier: Tier, cells: Sequence[Cell], cells_dir: Path, command: str,
               progress: bool = True,
               on_cell: Callable[[Cell, dict[str, Any]], None] | None = None) -> dict[str, int]:
-    """Run every missing cell (finished ones are skipped); returns how many ran and were kept."""
+    """Run every missing cell (finished ones are skipped); returns how many ran, were kept and
+    were blocked (a transfer whose source's reward is missing: said on stderr, the rest run)."""
     code_state()  # the commit of the code this process runs, before any cell
-    ran = kept = 0
+    ran = kept = blocked = 0
     for cell in tqdm(cells, desc=f"cells ({tier.name})", unit="cell", disable=not progress):
         path = cell.path(cells_dir)
         if read_cell(path) is not None:
             kept += 1
+            continue
+        if (why := blocked_transfer(cell, cells_dir)) is not None:
+            print(f"fml bench paper: skipped {why}", file=sys.stderr, flush=True)
+            blocked += 1
             continue
         if cell.kind == "run":
             record = run_cell(tier, cell, cells_dir, command, progress=progress)
@@ -240,7 +261,7 @@ def run_cells(tier: Tier, cells: Sequence[Cell], cells_dir: Path, command: str,
         ran += 1
         if on_cell is not None:
             on_cell(cell, record)
-    return {"ran": ran, "kept": kept}
+    return {"ran": ran, "kept": kept, "blocked": blocked}
 
 
 def data_status(tier: Tier, env_id: str, clients: int, length: int) -> str:

@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     command = "fml bench paper " + shlex.join(sys.argv[3:] if argv is None else argv)
     t0 = time.perf_counter()
-    counts = {"ran": 0, "kept": 0}
+    counts = {"ran": 0, "kept": 0, "blocked": 0}
     if (args.address or args.ray_cpus) and args.executor != "ray":
         raise ConfigError("--address and --ray-cpus go with --executor ray")
     if args.device != "cpu" and args.executor == "ray":
@@ -132,5 +132,9 @@ def main(argv: list[str] | None = None) -> int:
                             readme=not args.variant)
     print(f"{counts['ran']} cells ran, {counts['kept']} kept, {wall:.0f} s; wrote "
           + ", ".join(str(w) for w in written))
+    if counts["blocked"]:
+        print(f"fml bench paper: {counts['blocked']} transfer cells skipped: their source run's "
+              "learned reward is missing (each named above)", file=sys.stderr)
+        return 1
     return 0
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import gymnasium as gym
 
-from fmlirl.bench.paper.cells import data_status, read_cell
+from fmlirl.bench.paper.cells import blocked_transfer, data_status, read_cell
 from fmlirl.bench.paper.tiers import METHODS, Cell, Tier, exp_cells, is_finite, method_config
 from fmlirl.irl.lockstep import LOCKSTEP_MAX_WIDTH
 
@@ -127,11 +127,13 @@ def dry_run(tier: Tier, exps: Sequence[str], tasks: Sequence[str] | None,
             done = read_cell(c.path(cells_dir)) is not None
             shared = str(c.path(cells_dir)) in seen
             seen.add(str(c.path(cells_dir)))
-            if not done and not shared:
+            blocked = not done and blocked_transfer(c, cells_dir) is not None
+            if not (done or shared or blocked):
                 total += secs
                 todo += 1
             steps_total += steps
-            state = "done" if done else ("shared" if shared else "todo")
+            state = ("done" if done else "shared" if shared
+                     else "blocked: its source's reward is missing" if blocked else "todo")
             lines.append(f"  {c.task:22s} {c.kind:8s} N={c.clients:<3d} L={c.length:<5d} "
                          f"M={c.rounds:<4d} T={c.local_steps:<3d} {c.method:12s} s{c.seed}  "
                          f"env steps {steps:>12,d}  ~{hms(secs):>8s}  {state}")

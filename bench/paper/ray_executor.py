@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
@@ -31,7 +32,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from fmlirl.bench.paper.cells import read_cell, write_cell
+from fmlirl.bench.paper.cells import blocked_transfer, read_cell, write_cell
 from fmlirl.bench.paper.tiers import Cell
 from fmlirl.bench.provenance import code_state
 from fmlirl.common.config import ConfigError
@@ -101,15 +102,18 @@ def run_cells_ray(tier_name: str, overrides: Sequence[str], extra_methods: Seque
     from tqdm import tqdm  # beside ray's import: this function alone needs it
 
     commit = code_state()
-    ran = kept = 0
+    ran = kept = blocked = 0
     todo: list[Cell] = []
     for cell in dict.fromkeys(cells):
         if read_cell(cell.path(cells_dir)) is not None:
             kept += 1
+        elif (why := blocked_transfer(cell, cells_dir)) is not None:
+            print(f"fml bench paper: skipped {why}", file=sys.stderr, flush=True)
+            blocked += 1
         else:
             todo.append(cell)
     if not todo:
-        return {"ran": 0, "kept": kept}
+        return {"ran": 0, "kept": kept, "blocked": blocked}
     started = not ray.is_initialized()
     if started:
         kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": True}
@@ -169,4 +173,4 @@ def run_cells_ray(tier_name: str, overrides: Sequence[str], extra_methods: Seque
             ray.shutdown()
     if progress:
         print(f"ray: {ran} cells in {time.perf_counter() - t0:.0f} s", flush=True)
-    return {"ran": ran, "kept": kept}
+    return {"ran": ran, "kept": kept, "blocked": blocked}

@@ -18,6 +18,7 @@ from fmlirl.bench.paper import cells as cells_mod
 from fmlirl.bench.paper import figures
 from fmlirl.bench.paper.cells import client_shards, level_paths, level_pools, read_cell, write_cell
 from fmlirl.bench.paper.cli import main
+from fmlirl.bench.paper.cost import dry_run
 from fmlirl.bench.paper.report import claims, components_rows, late_return, table1_rows
 from fmlirl.bench.paper.tiers import (
     CELL_VERSION,
@@ -160,6 +161,47 @@ def test_rerun_does_no_work_and_redoes_a_partial_cell(quick_run: tuple[Path, Pat
     assert "1 cells ran" in capsys.readouterr().out
     redone = read_cell(path)
     assert redone is not None and redone["result"]["true_return_mean"] == whole["result"]["true_return_mean"]
+
+
+def test_a_transfer_whose_source_lost_its_reward_is_skipped_with_the_fix_named(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    """A results store that kept a run's JSON but not its work/ directory: the transfer of that
+    run is skipped, named on stderr with the file and the source's command, the other cells
+    run, and the dry run lists it as blocked rather than to do."""
+    env = "Pendulum-v1"
+    lost = next(c for c in exp_cells(QUICK, "transfer", [env], [0], ["fmlirl"], None, None)
+                if c.kind == "transfer")
+    kept = replace(lost, seed=1)
+    for c in (lost, kept):
+        src = c.source()
+        write_cell(src.path(tmp_path), {"version": CELL_VERSION, "result": {"true_return_mean": 0.0},
+                                        "name": src.name, "command": f"fml bench paper --seeds {c.seed}",
+                                        "reward_file": f"{src.task}/work/{src.name}/reward.safetensors"})
+    reward = tmp_path / kept.source().task / "work" / kept.source().name / "reward.safetensors"
+    reward.parent.mkdir(parents=True)
+    reward.write_bytes(b"")
+    ran: list[str] = []
+
+    def transfer(tier: object, cell: Cell, *_: Any) -> dict[str, Any]:
+        ran.append(cell.name)
+        return {"version": CELL_VERSION, "result": {}}
+
+    monkeypatch.setattr(cells_mod, "run_transfer", transfer)
+    counts = cells_mod.run_cells(QUICK, [lost, kept], tmp_path, "test", progress=False)
+    assert counts == {"ran": 1, "kept": 0, "blocked": 1} and ran == [kept.name]
+    err = capsys.readouterr().err
+    assert f"skipped transfer {env} {lost.name}" in err and "reward.safetensors is missing" in err
+    assert str(lost.source().path(tmp_path)) in err and "fml bench paper --seeds 0" in err
+    assert read_cell(lost.path(tmp_path)) is None
+    assert cells_mod.blocked_transfer(kept, tmp_path) is None
+    assert cells_mod.blocked_transfer(lost.source(), tmp_path) is None  # a run is never blocked
+    lines = [line for line in dry_run(QUICK, ["transfer"], [env], [0, 1], tmp_path, ["fmlirl"])
+             if " transfer " in line or "cells to run" in line]
+    assert len(lines) == 3, lines
+    assert lines[0].endswith("s0  env steps          300  ~   0m00s  blocked: its source's reward "
+                             "is missing"), lines
+    assert lines[1].endswith("s1  env steps          300  ~   0m00s  done"), lines
+    assert lines[2].startswith("   transfer: 0 cells to run"), lines
 
 
 def test_client_mapping_cuts_one_trajectory_per_client() -> None:
