@@ -26,7 +26,8 @@ replace-one neighbours (irl/dp.py). The client refuses a run without DP, one who
 target is beyond E, or whose first round would spend beyond E, and leaves the run before any
 round that would. Exit status: 0 when the run finished, 1 when the server refused us or stayed
 unreachable, or this client's budget refused the run or its next round, 2 for a bad shard,
-ledger or flags.
+ledger or flags, 130 after Ctrl-C and 143 after SIGTERM (``docker stop``), both of which send
+Leave first.
 """
 
 from __future__ import annotations
@@ -90,11 +91,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from fmlirl.common.signals import exit_status, stop_on_sigterm, stopped_by
+
+    stop_on_sigterm()  # docker stop / Kubernetes: Leave, as on Ctrl-C
     try:
         return _main(argv)
-    except KeyboardInterrupt:  # before joining (loading, checking): nothing to leave
-        print("fml-client: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:  # before joining (loading, checking): nothing to leave
+        print(f"fml-client: {stopped_by(e)}", file=sys.stderr)
+        return exit_status(e)
 
 
 def _main(argv: list[str] | None) -> int:
@@ -109,6 +113,7 @@ def _main(argv: list[str] | None) -> int:
     from fmlirl.client.session import Backoff, ClientError, Session, run_client
     from fmlirl.common.logs import configure_logging
     from fmlirl.common.shards import ShardError, load_shard
+    from fmlirl.common.signals import exit_status, stopped_by
     from fmlirl.common.wire import WireError
     from fmlirl.irl.device import DeviceUnavailableError, use_device
     from fmlirl.irl.dp import LedgerError, PrivacyBudget
@@ -165,13 +170,13 @@ def _main(argv: list[str] | None) -> int:
                       Backoff(give_up_s=args.give_up_s), security=security)
     try:
         return run_client(session, env_id, args.seed, budget)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM (common/signals.py)
         # Leave, so that the server stops waiting for this site instead of showing it training
         if session.session_id:
-            session.leave("interrupted")
-        print(f"fml-client: interrupted; left the run on {args.server} (start it again to rejoin "
-              "with the same index)", file=sys.stderr)
-        return 130
+            session.leave(stopped_by(e))
+        print(f"fml-client: {stopped_by(e)}; left the run on {args.server} (start it again to "
+              "rejoin with the same index)", file=sys.stderr)
+        return exit_status(e)
     except (ClientError, WireError, grpc.RpcError) as e:
         if isinstance(e, grpc.RpcError):
             code = e.code()

@@ -24,6 +24,7 @@ from typing import Any
 
 from fmlirl.common.config import ConfigError, add_flags, load_settings
 from fmlirl.common.logs import configure_logging, get_logger
+from fmlirl.common.signals import exit_status, stop_on_sigterm, stopped_by
 from fmlirl.irl.presets import LEARNER_SECTIONS, epilog, preset_paths
 from fmlirl.server.settings import ServerSettings
 
@@ -93,10 +94,10 @@ def serve(settings: ServerSettings) -> int:
                  resumed_after=coordinator.state.round_done)
         try:
             summary = coordinator.run()
-        except KeyboardInterrupt:
-            print(f"fml-server: interrupted after round {coordinator.state.round_done}; its "
+        except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM (common/signals.py)
+            print(f"fml-server: {stopped_by(e)} after round {coordinator.state.round_done}; its "
                   f"checkpoint is in {run_dir}: the same command resumes the run", file=sys.stderr)
-            return 130
+            return exit_status(e)
         finally:
             write_final_views(coordinator, run_dir)
         time.sleep(LINGER_S)
@@ -136,13 +137,14 @@ def write_final_views(coordinator: Any, run_dir: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    stop_on_sigterm()  # docker stop / Kubernetes: the final views, as on Ctrl-C
     try:
         settings = load_settings(ServerSettings, args, args.config)
         configure_logging(settings.log_level)
         return serve(settings)
-    except KeyboardInterrupt:  # before the coordinator was up: nothing to resume
-        print("fml-server: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:  # before the coordinator was up: nothing to resume
+        print(f"fml-server: {stopped_by(e)}", file=sys.stderr)
+        return exit_status(e)
     except (ConfigError, OSError) as e:
         print(f"fml-server: error: {e}", file=sys.stderr)
         return 2
