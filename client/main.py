@@ -172,10 +172,13 @@ def _main(argv: list[str] | None) -> int:
         return run_client(session, env_id, args.seed, budget)
     except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM (common/signals.py)
         # Leave, so that the server stops waiting for this site instead of showing it training
-        if session.session_id:
-            session.leave(stopped_by(e))
-        print(f"fml-client: {stopped_by(e)}; left the run on {args.server} (start it again to "
-              "rejoin with the same index)", file=sys.stderr)
+        if not session.session_id:  # stopped before the server's Join reply came
+            print(f"fml-client: {stopped_by(e)} before joining the run on {args.server}",
+                  file=sys.stderr)
+            return exit_status(e)
+        left = "left" if session.leave(stopped_by(e)) else "could not tell the server it left"
+        print(f"fml-client: {stopped_by(e)}; {left} the run on {args.server} (start it again "
+              "to rejoin with the same index)", file=sys.stderr)
         return exit_status(e)
     except (ClientError, WireError, grpc.RpcError) as e:
         if isinstance(e, grpc.RpcError):

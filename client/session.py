@@ -329,12 +329,15 @@ class Session:
         return self.call(lambda: self.stub.Heartbeat(req, timeout=HEARTBEAT_TIMEOUT_S, metadata=self.md),
                          give_up_s)
 
-    def leave(self, reason: str = "done") -> None:
+    def leave(self, reason: str = "done") -> bool:
+        """Tell the server this site is gone; False when the server did not answer in 5 s."""
         try:
             self.stub.Leave(pb.LeaveRequest(session_id=self.session_id, reason=reason), timeout=5,
                            metadata=self.md)
         except grpc.RpcError as e:
             log.info("leave failed", code=e.code().name)
+            return False
+        return True
 
 
 class Pacemaker:

@@ -90,6 +90,9 @@ def test_ctrl_c_and_sigterm_leave_cleanly_and_the_server_keeps_its_views(tmp_pat
               "two rounds done")
         for i, sig, status, word in ((1, signal.SIGINT, 130, "interrupted"),
                                      (2, signal.SIGTERM, 143, "terminated (SIGTERM)")):
+            # two of the three start the rounds: a slow starter may not have joined yet
+            _wait(lambda: '"pushed"' in log(f"client{i}"), 120,  # noqa: B023
+                  f"client{i} pushed an update")
             clients[i].send_signal(sig)
             assert clients[i].wait(timeout=30) == status
             err = log(f"client{i}")
