@@ -140,13 +140,17 @@ case "$cmd" in
             shift
         fi
         bootstrap
+        # Test files spread over FMLIRL_TEST_WORKERS processes (2, one per core of the CI
+        # machine; 0 runs them in this one), a whole file on one worker: its module fixtures
+        # (the built image, a trained model) are made once, and its tests keep their order.
+        workers=(-n "${FMLIRL_TEST_WORKERS:-2}" --dist loadfile)
         "$VENV/bin/ruff" check .
         "$VENV/bin/mypy" -p fmlirl
         if [ "$quick" = 1 ]; then
             # The slow tests (marked in place or listed in tests/conftest.py) are left out; so
             # are the wheel check and the container and browser set-up, whose tests are slow.
             bash scripts/check_proto.sh
-            exec "$PY" -m pytest -m "not slow" --durations=10 "$@"
+            exec "$PY" -m pytest -m "not slow" "${workers[@]}" --durations=10 "$@"
         fi
         check_wheel
         bash scripts/check_proto.sh
@@ -154,7 +158,7 @@ case "$cmd" in
         prepare_browser
         status=0
         # The slowest tests are listed, so a CI run's log says where its minutes went.
-        "$PY" -m pytest --durations=20 "$@" || status=$?
+        "$PY" -m pytest "${workers[@]}" --durations=20 "$@" || status=$?
         exit "$status"
         ;;
     fml)
