@@ -39,6 +39,8 @@ import socket
 import sys
 from pathlib import Path
 
+from fmlirl.common.signals import exit_status, stop_on_sigterm, stopped_by
+
 LOG_LEVELS = ("debug", "info", "warning", "error")
 
 
@@ -91,8 +93,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from fmlirl.common.signals import exit_status, stop_on_sigterm, stopped_by
-
     stop_on_sigterm()  # docker stop / Kubernetes: Leave, as on Ctrl-C
     try:
         return _main(argv)
@@ -113,7 +113,6 @@ def _main(argv: list[str] | None) -> int:
     from fmlirl.client.session import Backoff, ClientError, Session, run_client
     from fmlirl.common.logs import configure_logging
     from fmlirl.common.shards import ShardError, load_shard
-    from fmlirl.common.signals import exit_status, stopped_by
     from fmlirl.common.wire import WireError
     from fmlirl.irl.device import DeviceUnavailableError, use_device
     from fmlirl.irl.dp import LedgerError, PrivacyBudget
@@ -172,13 +171,13 @@ def _main(argv: list[str] | None) -> int:
         return run_client(session, env_id, args.seed, budget)
     except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM (common/signals.py)
         # Leave, so that the server stops waiting for this site instead of showing it training
+        how = stopped_by(e)
         if not session.session_id:  # stopped before the server's Join reply came
-            print(f"fml-client: {stopped_by(e)} before joining the run on {args.server}",
-                  file=sys.stderr)
-            return exit_status(e)
-        left = "left" if session.leave(stopped_by(e)) else "could not tell the server it left"
-        print(f"fml-client: {stopped_by(e)}; {left} the run on {args.server} (start it again "
-              "to rejoin with the same index)", file=sys.stderr)
+            print(f"fml-client: {how} before joining the run on {args.server}", file=sys.stderr)
+        else:
+            left = "left" if session.leave(how) else "could not tell the server it left"
+            print(f"fml-client: {how}; {left} the run on {args.server} (start it again to rejoin "
+                  "with the same index)", file=sys.stderr)
         return exit_status(e)
     except (ClientError, WireError, grpc.RpcError) as e:
         if isinstance(e, grpc.RpcError):

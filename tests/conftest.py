@@ -113,6 +113,13 @@ def process_env() -> dict[str, str]:
     return {**env, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
 
 
+def _sigint_as_from_a_terminal() -> None:
+    # A job that a non-interactive shell starts with `&` (CI scripts, nohup ... &) inherits
+    # SIGINT ignored, and a Python started so never installs its KeyboardInterrupt handler:
+    # spawned processes get Ctrl-C's default disposition, as a terminal's foreground job has.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 class Cluster:
     """``fml-server`` and ``fml-client`` processes of one test, on localhost with the deployed
     security (mutual TLS, a token per client); every process is killed when the test ends."""
@@ -127,7 +134,7 @@ class Cluster:
     def _spawn(self, args: Sequence[str], name: str) -> subprocess.Popen[bytes]:
         with (self.tmp / f"{name}.out").open("ab") as out, (self.tmp / f"{name}.err").open("ab") as err:
             p = subprocess.Popen([sys.executable, "-m", *args], stdout=out, stderr=err, env=self.env,
-                                 cwd=self.tmp)
+                                 cwd=self.tmp, preexec_fn=_sigint_as_from_a_terminal)
         self.procs.append(p)
         return p
 
