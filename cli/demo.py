@@ -6,14 +6,21 @@ deployed: mutual TLS with certificates and tokens made for the demo by ``fml cre
 Progress is read from the server's checkpoint as rounds complete; the run ends with a table of
 each client's expert return against the return of the policy the federation recovered, and a
 learning-curve PNG.
+
+Ctrl-C or SIGTERM stops the demo as they stop a deployment: the children run in their own
+session (a terminal's Ctrl-C reaches only the demo), and the demo passes the signal on, first to
+the clients (each tells the server it left), then to the server (its last status page and
+curve), and kills what is still running after a grace period.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -24,6 +31,7 @@ from tqdm import tqdm
 
 from fmlirl.common.credentials import init_deployment
 from fmlirl.common.shards import bundled_envs, bundled_shards
+from fmlirl.common.signals import Terminated, exit_status, sigterm_as_interrupt, stopped_by
 from fmlirl.irl.config import RunSettings
 from fmlirl.server.checkpoint import read_state
 
@@ -47,6 +55,18 @@ def _rounds_done(run_dir: Path) -> int:
     except OSError:  # the run directory is being made
         return 0
     return state.round_done if state is not None else 0
+
+
+def _stop(procs: list[subprocess.Popen[bytes]], sig: int, grace_s: float) -> None:
+    """Send ``sig`` to the clients (``procs[1:]``), wait for them, then to the server."""
+    for group in (procs[1:], procs[:1]):
+        for p in group:
+            if p.poll() is None:
+                p.send_signal(sig)
+        deadline = time.monotonic() + grace_s
+        for p in group:
+            with contextlib.suppress(subprocess.TimeoutExpired):  # killed by run_demo's finally
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
 
 
 def _table(summary: dict[str, Any], shards: list[Path]) -> list[str]:
@@ -84,10 +104,20 @@ def prepare_run_dir(run_dir: Path) -> None:
     (run_dir / MARKER).write_text("a run directory of fml demo: the next demo here replaces it\n")
 
 
+STOP_GRACE_S = 30.0
+"""How long the clients, then the server, have to stop after the demo passed a signal on."""
+
+
 def run_demo(env_id: str, run_dir: Path, rounds: int | None, local_steps: int | None,
              timeout_s: float) -> int:
     """The server's cpu preset sizes the run (minutes on 2 cores); ``rounds`` and
     ``local_steps`` override it."""
+    with sigterm_as_interrupt():
+        return _run_demo(env_id, run_dir, rounds, local_steps, timeout_s)
+
+
+def _run_demo(env_id: str, run_dir: Path, rounds: int | None, local_steps: int | None,
+              timeout_s: float) -> int:
     shards = bundled_shards(env_id)
     if not shards:
         print(f"fml demo: no bundled shards for {env_id}", file=sys.stderr)
@@ -112,7 +142,8 @@ def run_demo(env_id: str, run_dir: Path, rounds: int | None, local_steps: int | 
     t0 = time.perf_counter()
     try:
         with (run_dir / "server.log").open("wb") as log:
-            server = subprocess.Popen(server_cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+            server = subprocess.Popen(server_cmd, stdout=log, stderr=subprocess.STDOUT, env=env,
+                                      start_new_session=True)
         procs.append(server)
         port = _wait_for_port(run_dir, server, 60)
         print(f"fml demo: server on 127.0.0.1:{port}, {len(shards)} clients, {env_id}, "
@@ -124,7 +155,7 @@ def run_demo(env_id: str, run_dir: Path, rounds: int | None, local_steps: int | 
                     [py, "-m", "fmlirl.client.main", "--data", str(shard), "--server",
                      f"127.0.0.1:{port}", "--client-id", f"client{i}", "--index", str(i),
                      "--credentials", str(creds / f"client{i}")],
-                    stdout=log, stderr=subprocess.STDOUT, env=env))
+                    stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True))
         with tqdm(total=rounds, desc="rounds", unit="round") as bar:
             while server.poll() is None:
                 if time.perf_counter() - t0 > timeout_s:
@@ -140,6 +171,11 @@ def run_demo(env_id: str, run_dir: Path, rounds: int | None, local_steps: int | 
     except (RuntimeError, subprocess.TimeoutExpired) as e:
         print(f"fml demo: {e}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM (common/signals.py): passed on
+        _stop(procs, signal.SIGTERM if isinstance(e, Terminated) else signal.SIGINT, STOP_GRACE_S)
+        print(f"fml demo: {stopped_by(e)}; stopped the server and its clients after round "
+              f"{_rounds_done(run_dir)}; logs in {run_dir}/", file=sys.stderr)
+        return exit_status(e)
     finally:
         for p in procs:
             if p.poll() is None:

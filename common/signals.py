@@ -11,6 +11,8 @@ process killed by SIGTERM reports, where Ctrl-C's is 130.
 from __future__ import annotations
 
 import signal
+from collections.abc import Iterator
+from contextlib import contextmanager
 from types import FrameType
 
 
@@ -27,6 +29,18 @@ def stop_on_sigterm() -> None:
         raise Terminated
 
     signal.signal(signal.SIGTERM, handler)
+
+
+@contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """:func:`stop_on_sigterm` for a block, the previous SIGTERM handler restored after it (for
+    a command that also runs inside another program, as ``fml demo`` does in the tests)."""
+    previous = signal.getsignal(signal.SIGTERM)
+    stop_on_sigterm()
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def exit_status(e: KeyboardInterrupt) -> int:
