@@ -120,6 +120,9 @@ def _sigint_as_from_a_terminal() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
+SERVER = ("-m", "fmlirl.server.main")
+
+
 class Cluster:
     """``fml-server`` and ``fml-client`` processes of one test, on localhost with the deployed
     security (mutual TLS, a token per client); every process is killed when the test ends."""
@@ -127,26 +130,35 @@ class Cluster:
     def __init__(self, tmp: Path, clients: int = 3) -> None:
         self.tmp = tmp
         self.procs: list[subprocess.Popen[bytes]] = []
+        self.started_at: dict[str, int] = {}
+        """Where each name's last start begins in its ``.err`` log."""
         self.env = process_env()
         self.creds = tmp / "credentials"
         init_deployment(self.creds, [f"client{i}" for i in range(clients)], ["127.0.0.1"])
 
     def _spawn(self, args: Sequence[str], name: str) -> subprocess.Popen[bytes]:
-        with (self.tmp / f"{name}.out").open("ab") as out, (self.tmp / f"{name}.err").open("ab") as err:
-            p = subprocess.Popen([sys.executable, "-m", *args], stdout=out, stderr=err, env=self.env,
+        """``python ARGS``; stdout and stderr appended to ``NAME.out`` and ``NAME.err``."""
+        err_path = self.tmp / f"{name}.err"
+        self.started_at[name] = err_path.stat().st_size if err_path.is_file() else 0
+        with (self.tmp / f"{name}.out").open("ab") as out, err_path.open("ab") as err:
+            p = subprocess.Popen([sys.executable, *args], stdout=out, stderr=err, env=self.env,
                                  cwd=self.tmp, preexec_fn=_sigint_as_from_a_terminal)
         self.procs.append(p)
         return p
 
-    def server(self, run_dir: Path, flags: Sequence[str], port: int = 0,
-               timeout_s: float = 30) -> tuple[subprocess.Popen[bytes], int]:
-        """Start ``fml-server`` on ``run_dir``; wait until it listens; (process, port)."""
+    def server(self, run_dir: Path, flags: Sequence[str], port: int = 0, timeout_s: float = 30,
+               head: Sequence[str] = SERVER, exit_ok: bool = False) -> tuple[subprocess.Popen[bytes], int]:
+        """Start ``fml-server`` on ``run_dir`` (``head``: what runs it, e.g. a ``-c`` wrapper);
+        wait until it listens; (process, port). With ``exit_ok`` a server that exits before it
+        listens is returned too (with ``port``), for the caller to judge."""
         (run_dir / "port").unlink(missing_ok=True)
-        p = self._spawn(["fmlirl.server.main", "--run-dir", str(run_dir), "--port", str(port),
+        p = self._spawn([*head, "--run-dir", str(run_dir), "--port", str(port),
                          "--credentials-dir", str(self.creds / "server"), *flags], "server")
         end = time.monotonic() + timeout_s
         while not (run_dir / "port").is_file():
-            assert p.poll() is None, self.log("server")
+            if p.poll() is not None:
+                assert exit_ok, self.log("server")
+                return p, port
             assert time.monotonic() < end, "server did not start"
             time.sleep(0.05)
         return p, int((run_dir / "port").read_text())
@@ -155,7 +167,7 @@ class Cluster:
                seed: int | None = None) -> subprocess.Popen[bytes]:
         """Start ``fml-client`` ``client{index}`` on ``shard``."""
         extra = [] if seed is None else ["--seed", str(seed)]
-        return self._spawn(["fmlirl.client.main", "--data", str(shard), "--server",
+        return self._spawn(["-m", "fmlirl.client.main", "--data", str(shard), "--server",
                             f"127.0.0.1:{port}", "--index", str(index), "--client-id",
                             f"client{index}", "--credentials", str(self.creds / f"client{index}"),
                             "--give-up-s", "60", *extra], name or f"client{index}")
@@ -173,10 +185,12 @@ class Cluster:
         assert codes == [0] * (len(shards) + 1), "\n".join(self.log(n) for n in names)
         return run_dir
 
-    def log(self, name: str, tail: int | None = 3000) -> str:
-        """A process's stderr: its last ``tail`` characters (for failure messages), or all."""
+    def log(self, name: str, tail: int | None = 3000, last_start: bool = False) -> str:
+        """A process's stderr: its last ``tail`` characters (for failure messages), or all; with
+        ``last_start``, only what its last start wrote."""
         path = self.tmp / f"{name}.err"
-        text = path.read_text() if path.is_file() else ""
+        data = path.read_bytes() if path.is_file() else b""
+        text = data[self.started_at.get(name, 0) if last_start else 0:].decode(errors="replace")
         return text if tail is None else text[-tail:]
 
     def wait_all(self, procs: Sequence[subprocess.Popen[bytes]], timeout_s: float) -> list[int]:

@@ -15,12 +15,10 @@ resume from the last complete checkpoint and the run must finish with no tempora
 from __future__ import annotations
 
 import json
-import os
 import random
 import re
 import signal
 import subprocess
-import sys
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -40,6 +38,7 @@ from fmlirl.server.checkpoint import STATE_FILE, load_checkpoint
 from fmlirl.server.coordinator import Coordinator
 from fmlirl.server.main import main as server_main
 from fmlirl.server.settings import ServerSettings
+from tests.conftest import SERVER, Cluster
 
 SHARDS = bundled_shards(GRID)
 pytestmark = pytest.mark.multiprocess
@@ -86,74 +85,42 @@ sys.exit(main(sys.argv[3:]))
 """
 
 
-class Procs:
-    """The processes of one test: spawned with logs under ``tmp``, all SIGKILLed on exit."""
+class Soak(Cluster):
+    """The processes of one soak test in ``tmp`` (a :class:`Cluster`: mutual TLS, all killed on
+    exit): a server on one run directory that is killed and started again on the same port, and
+    the 3 gridworld clients."""
 
-    def __init__(self, tmp: Path, run_dir: Path, server_flags: Sequence[str]) -> None:
-        self.tmp, self.run_dir, self.server_flags = tmp, run_dir, list(server_flags)
-        self.all: list[subprocess.Popen[bytes]] = []
-        self.env = {k: v for k, v in os.environ.items() if not k.startswith("FMLIRL_")}
-        self.env.update(OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    def __init__(self, tmp: Path, server_flags: Sequence[str]) -> None:
+        super().__init__(tmp)
+        self.run_dir = tmp / "run"
+        self.run_dir.mkdir()
+        self.server_flags = ["--env", GRID, *server_flags]
         self.port = 0
-        self.starts: dict[str, int] = {}
 
-    def _spawn(self, argv: list[str], name: str) -> subprocess.Popen[bytes]:
-        n = self.starts[name] = self.starts.get(name, 0) + 1
-        with (self.tmp / f"{name}.{n}.err").open("wb") as err:
-            p = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=err, env=self.env, cwd=self.tmp)
-        self.all.append(p)
-        return p
-
-    def server(self, wrap: tuple[str, int] | None = None, timeout_s: float = 60) -> subprocess.Popen[bytes]:
+    def start_server(self, wrap: tuple[str, int] | None = None) -> subprocess.Popen[bytes]:
         """Start fml-server (or the dying wrapper) on the run's port; wait until it listens."""
-        (self.run_dir / "port").unlink(missing_ok=True)
-        args = ["--env", GRID, "--run-dir", str(self.run_dir), "--port", str(self.port), "--insecure",
-                *self.server_flags]
-        head = ([sys.executable, "-c", WRAPPER, wrap[0], str(wrap[1])] if wrap
-                else [sys.executable, "-m", "fmlirl.server.main"])
-        p = self._spawn([*head, *args], "server")
-        end = time.monotonic() + timeout_s
-        while not (self.run_dir / "port").is_file():
-            if p.poll() is not None:
-                loaded = load_checkpoint(self.run_dir)
-                assert p.returncode == 0 and loaded is not None and loaded[0].finished, self.log("server")
-                return p  # killed after it had finished: the restart only says so
-            assert time.monotonic() < end, "the server did not start"
-            time.sleep(0.05)
-        self.port = int((self.run_dir / "port").read_text())
+        head = ("-c", WRAPPER, wrap[0], str(wrap[1])) if wrap else SERVER
+        p, self.port = self.server(self.run_dir, self.server_flags, self.port, 60, head, exit_ok=True)
+        if p.poll() is not None:  # killed after it had finished: the restart only says so
+            loaded = load_checkpoint(self.run_dir)
+            assert p.returncode == 0 and loaded is not None and loaded[0].finished, self.log("server")
         return p
 
     def wait_resumed(self, after: int, timeout_s: float = 30) -> None:
         """Wait until the last server start has logged that it resumed after round ``after``."""
-        path = self.tmp / f"server.{self.starts['server']}.err"
         pattern = re.compile(rf'"resumed_after": {after}[,}}]')
         end = time.monotonic() + timeout_s
-        while not pattern.search(path.read_text() if path.is_file() else ""):
+        while not pattern.search(self.log("server", tail=None, last_start=True)):
             assert time.monotonic() < end, f"no resume after round {after}\n" + self.log("server")
             time.sleep(0.05)
 
-    def client(self, i: int) -> subprocess.Popen[bytes]:
-        return self._spawn([sys.executable, "-m", "fmlirl.client.main", "--data", str(SHARDS[i]),
-                            "--server", f"127.0.0.1:{self.port}", "--client-id", f"client{i}",
-                            "--index", str(i), "--give-up-s", "60", "--insecure"], f"client{i}")
-
-    def log(self, name: str) -> str:
-        """The stderr tail of the last start of ``name``, for failure messages."""
-        path = self.tmp / f"{name}.{self.starts.get(name, 0)}.err"
-        return f"--- {path.name}:\n" + (path.read_text()[-3000:] if path.is_file() else "")
-
-    def kill_all(self) -> None:
-        for p in self.all:
-            if p.poll() is None:
-                p.send_signal(signal.SIGKILL)
-                p.wait(timeout=10)
+    def start_client(self, i: int) -> subprocess.Popen[bytes]:
+        return self.client(SHARDS[i], self.port, i)
 
 
 @contextmanager
-def procs(tmp: Path, server_flags: Sequence[str]) -> Iterator[Procs]:
-    run_dir = tmp / "run"
-    run_dir.mkdir()
-    ps = Procs(tmp, run_dir, server_flags)
+def procs(tmp: Path, server_flags: Sequence[str]) -> Iterator[Soak]:
+    ps = Soak(tmp, server_flags)
     try:
         yield ps
     finally:
@@ -226,8 +193,8 @@ def test_soak_random_kills(tmp_path: Path) -> None:
     seen: list[int] = []
     kills: list[tuple[int, str | int]] = []
     with procs(tmp_path, flags) as ps:
-        server = ps.server()
-        clients = [ps.client(i) for i in range(3)]
+        server = ps.start_server()
+        clients = [ps.start_client(i) for i in range(3)]
         end = time.monotonic() + 150
         while server.poll() is None:
             assert time.monotonic() < end, "the run did not finish\n" + ps.log("server")
@@ -242,14 +209,14 @@ def test_soak_random_kills(tmp_path: Path) -> None:
                     server.wait(timeout=10)
                     seen.append(check_checkpoint(ps.run_dir))
                     assert seen[-1] >= seen[-2]
-                    server = ps.server()
+                    server = ps.start_server()
                     if server.poll() is None:
                         ps.wait_resumed(seen[-1])  # from the checkpoint it was killed after
                 else:
                     assert isinstance(victim, int)
                     clients[victim].send_signal(signal.SIGKILL)
                     clients[victim].wait(timeout=10)
-                    clients[victim] = ps.client(victim)
+                    clients[victim] = ps.start_client(victim)
                 kills.append((done, victim))
             time.sleep(0.05)
         assert server.returncode == 0, ps.log("server")
@@ -273,8 +240,8 @@ def test_server_killed_inside_checkpoint_writes(tmp_path: Path) -> None:
     flags = ["--rounds", str(rounds), "--local-steps", "2", "--min-clients", "3",
              "--round-deadline-s", "30", "--final-grace-s", "20"]
     with procs(tmp_path, flags) as ps:
-        server = ps.server(WRITE_DEATHS[0])
-        clients = [ps.client(i) for i in range(3)]
+        server = ps.start_server(WRITE_DEATHS[0])
+        clients = [ps.start_client(i) for i in range(3)]
         for k, (mode, die_at) in enumerate(WRITE_DEATHS):
             assert server.wait(timeout=60) == 9, f"{mode}: " + ps.log("server")
             done = check_checkpoint(ps.run_dir)
@@ -286,7 +253,7 @@ def test_server_killed_inside_checkpoint_writes(tmp_path: Path) -> None:
             if mode == "after-state":  # the previous round's file is still there, unreferenced
                 assert (ps.run_dir / f"global-r{die_at - 1:04d}.safetensors").is_file()
             nxt = WRITE_DEATHS[k + 1] if k + 1 < len(WRITE_DEATHS) else None
-            server = ps.server(nxt)
+            server = ps.start_server(nxt)
             ps.wait_resumed(done)
         assert server.wait(timeout=90) == 0, ps.log("server")
         for i, c in enumerate(clients):
