@@ -97,6 +97,11 @@ class ContinuousConfig(_Frozen):
         "group): the expert and agent sums count it for the rest of the horizon, SAC bootstraps "
         "a terminal transition with r_abs / (1 - gamma) (DAC's absorbing states, f-IRL's fixed "
         "horizon); mlirl only, not with DP")
+    absorbing_reward: Literal["scalar", "input"] = Field(
+        "scalar", description="under absorbing terminations, what r_abs is: scalar = one "
+        "parameter of its own (it does not move when the net's level does); input = the reward "
+        "net's output at DAC's absorbing input (the zero state-action with an indicator feature), "
+        "so a shift of the net's level shifts r_abs too and does not change whether falling pays")
     discount_reward: bool = Field(
         False, description="weight reward sums by gamma^t as in eq. (10)-(11); off = the "
         "reference code's undiscounted sums")
@@ -137,6 +142,8 @@ class ContinuousConfig(_Frozen):
         if self.terminations == "absorbing" and self.method != "mlirl":
             raise ValueError(f"irl.terminations absorbing is an F-ML-IRL option; method is "
                              f"{self.method!r}")
+        if self.absorbing_reward == "input" and self.terminations != "absorbing":
+            raise ValueError("irl.absorbing_reward input needs irl.terminations absorbing")
         return self
 
     @model_validator(mode="before")

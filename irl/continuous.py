@@ -18,6 +18,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Sequence
+from typing import Literal
 
 import gymnasium as gym
 import numpy as np
@@ -37,11 +38,16 @@ EVAL_SEED = 1_000_003  # evaluation episodes use fixed env seeds, disjoint from 
 
 class RewardNet(nn.Module):
     """r(s) or r(s, a) (normalised action): ReLU MLP, output clamped to [-c, c]; with
-    ``absorbing``, also the reward r_abs of the absorbing state after a real termination (one
-    parameter, ``absorbing`` in the state dict, starting at 0, clamped alike)."""
+    ``absorbing``, also the reward r_abs of the absorbing state after a real termination,
+    clamped alike, from the parameter ``absorbing`` in the state dict (starting at 0): with
+    ``absorbing_kind`` scalar, r_abs is that parameter (shape (1,)); with input, it is the net's
+    output at DAC's absorbing input, the zero state-action with an indicator feature of its own,
+    and the parameter is that feature's first-layer weights (shape (width of the first
+    layer,)), so r_abs moves with the net's biases, its level."""
 
     def __init__(self, in_dim: int, hidden: Sequence[int], clamp: float,
-                 absorbing: bool = False) -> None:
+                 absorbing: bool = False,
+                 absorbing_kind: Literal["scalar", "input"] = "scalar") -> None:
         super().__init__()
         layers: list[nn.Module] = []
         for i, o in itertools.pairwise([in_dim, *hidden]):
@@ -49,7 +55,9 @@ class RewardNet(nn.Module):
         layers.append(nn.Linear([in_dim, *hidden][-1], 1))
         self.net = nn.Sequential(*layers)
         self.clamp = clamp
-        self.absorbing = nn.Parameter(torch.zeros(1)) if absorbing else None
+        self.absorbing_kind = absorbing_kind
+        width = 1 if absorbing_kind == "scalar" else [*hidden, 1][0]
+        self.absorbing = nn.Parameter(torch.zeros(width)) if absorbing else None
 
     def forward(self, x: Tensor) -> Tensor:
         return self.net(x).squeeze(-1).clamp(-self.clamp, self.clamp)
@@ -57,7 +65,14 @@ class RewardNet(nn.Module):
     def absorbing_reward(self) -> Tensor:
         """r_abs, shape (1,) (only with ``absorbing``)."""
         assert self.absorbing is not None, "this reward has no absorbing state"
-        return self.absorbing.clamp(-self.clamp, self.clamp)
+        if self.absorbing_kind == "scalar":
+            return self.absorbing.clamp(-self.clamp, self.clamp)
+        first, *rest = list(self.net)  # the absorbing input: x = 0, indicator 1
+        assert isinstance(first, nn.Linear)
+        h = (first.bias + self.absorbing).unsqueeze(0)
+        for layer in rest:
+            h = layer(h)
+        return h.squeeze(-1).clamp(-self.clamp, self.clamp)
 
 
 def reward_nets_forward(nets: Sequence[RewardNet], x: Tensor) -> Tensor:
@@ -155,7 +170,8 @@ class ContinuousLearner:
         with torch.random.fork_rng(devices=[]), on_cpu():  # initialised on the CPU, then moved
             torch.manual_seed(init_seed + 7919)
             net = RewardNet(in_dim, cfg.reward_hidden, cfg.reward_clamp,
-                            absorbing=cfg.terminations == "absorbing")
+                            absorbing=cfg.terminations == "absorbing",
+                            absorbing_kind=cfg.absorbing_reward)
         self.reward_net = moved(net)
         if cfg.terminations == "absorbing" and config.dp.enabled:
             raise ValueError("irl.terminations absorbing is not available with differential "

@@ -98,7 +98,9 @@ def reward_metadata(settings: RunSettings, space: SpaceSpec, *, round_: int, mod
         if irl.method in REWARD_NET_METHODS:
             doc.update({"input": irl.reward_input, "network": {
                 "type": "mlp", "hidden": list(irl.reward_hidden), "activation": "relu",
-                "clamp": irl.reward_clamp}, "terminations": irl.terminations})
+                "clamp": irl.reward_clamp,
+                **({"absorbing": irl.absorbing_reward} if irl.terminations == "absorbing" else {})},
+                "terminations": irl.terminations})
         elif irl.method == "gail":
             doc.update({"input": "s", "network": {
                 "type": "gail_discriminator", "hidden": irl.disc_hidden, "logit_clamp": DISC_CLAMP,
@@ -237,7 +239,11 @@ class LearnedReward:
             if net["type"] == "mlp":
                 hidden = [int(h) for h in net["hidden"]]
                 absorbing = md["terminations"] == "absorbing"
-                module: torch.nn.Module = RewardNet(in_dim, hidden, float(net["clamp"]), absorbing)
+                kind = net.get("absorbing", "scalar")
+                if kind not in ("scalar", "input"):
+                    raise RewardFileError(f"{self.path}: unknown network.absorbing {kind!r}")
+                module: torch.nn.Module = RewardNet(in_dim, hidden, float(net["clamp"]),
+                                                    absorbing, kind)
             elif net["type"] == "gail_discriminator":
                 module = Discriminator(self.obs_dim, int(net["hidden"]), False)
             else:

@@ -76,7 +76,8 @@ def _continuous(env_id: str, config: LearnerConfig) -> GroupShapes:
         else:  # mlirl and f-IRL: the reward MLP on s or (s, a)
             in_dim = obs_dim + (act_dim if irl.reward_input == "sa" else 0)
             reward_net = RewardNet(in_dim, irl.reward_hidden, irl.reward_clamp,
-                                   absorbing=irl.terminations == "absorbing")
+                                   absorbing=irl.terminations == "absorbing",
+                                   absorbing_kind=irl.absorbing_reward)
         reward = _named(reward_net.state_dict().items())
     return {"reward": reward, "critic": critic, "actor": actor}
 

@@ -185,6 +185,57 @@ def test_absorbing_terminations_learn_that_a_fall_costs() -> None:
         ContinuousConfig(method="gail", terminations="absorbing")
 
 
+def test_an_absorbing_input_ties_r_abs_to_the_nets_level() -> None:
+    """irl.absorbing_reward = input (DAC's absorbing state as an input of the reward net): r_abs
+    is the net's output at the zero state-action with an indicator feature of its own, so a
+    shift of the net's output bias shifts r_abs alike, and that shift gets no gradient when
+    every trajectory's sum spans the horizon (real steps, then absorbing ones)."""
+    rng = np.random.default_rng(0)
+    terminals = np.zeros((2, 40), dtype=bool)
+    terminals[1, 24] = True
+    fell = Shard(rng.normal(size=(2, 40, 11)).astype(np.float32),
+                 rng.uniform(-1, 1, size=(2, 40, 3)).astype(np.float32),
+                 np.array([40, 25]), {"env_id": "Hopper-v5"}, terminals)
+    config = TINY.model_copy(update={"irl": TINY.irl.model_copy(update={
+        "terminations": "absorbing", "absorbing_reward": "input", "horizon": 40})})
+    lr = ContinuousLearner("Hopper-v5", [fell], config, seed=0)
+    net = lr.reward_net
+    assert net.absorbing is not None and net.absorbing.shape == (64,)  # the first layer's width
+    with torch.no_grad():
+        net.absorbing.normal_()
+        x = torch.zeros(1, 14 + 1)
+        x[0, -1] = 1.0  # what the same net with a 15th input column = `absorbing` would read
+        first = net.net[0]
+        assert isinstance(first, torch.nn.Linear)
+        wide = torch.cat([first.weight, net.absorbing[:, None]], 1)
+        h = x @ wide.T + first.bias
+        for layer in list(net.net)[1:]:
+            h = layer(h)
+        torch.testing.assert_close(net.absorbing_reward(), h.squeeze(-1))
+        before = float(net.absorbing_reward())
+        last = net.net[-1]
+        assert isinstance(last, torch.nn.Linear)
+        last.bias += 0.25
+        assert float(net.absorbing_reward()) == pytest.approx(before + 0.25)
+    # the output bias's gradient: horizon - horizon = 0 for any agent trajectories
+    obs, act = torch.randn(3, 40, 11), torch.rand(3, 40, 3) * 2 - 1
+    mask = torch.ones(3, 40)
+    mask[0, 10:] = 0
+    mask[2, 30:] = 0
+    absorbing = 1 - mask  # both ended in a fall
+    r_expert = ((net(lr.reward_input(lr.expert_obs, lr.expert_act)) * lr.expert_mask).sum(1)
+                + net.absorbing_reward() * lr.expert_absorbing.sum(1)).mean()
+    r_agent = ((net(lr.reward_input(obs, act)) * mask).sum(1)
+               + net.absorbing_reward() * absorbing.sum(1)).mean()
+    (r_expert - r_agent).backward()
+    assert last.bias.grad is not None and abs(float(last.bias.grad)) < 1e-4
+    assert float(net.absorbing.grad.abs().sum()) > 0  # type: ignore[union-attr]
+    metrics = lr.local_step()
+    assert "irl/reward_absorbing" in metrics
+    with pytest.raises(ValueError, match=r"needs irl\.terminations absorbing"):
+        ContinuousConfig(absorbing_reward="input")
+
+
 def test_the_sgd_reward_step_is_the_likelihood_gradient_times_the_rate() -> None:
     """irl.reward_optimizer = sgd: theta <- theta + lr grad (E_expert[R] - E_agent[R]), eq. (12)
     without Adam's per-client normalisation (so averaged client steps are the pooled gradient's)."""

@@ -119,6 +119,18 @@ def test_absorbing_reward_carries_r_abs(tmp_path: Path) -> None:
     assert reward.absorbing_value() == pytest.approx(-0.5 * gamma / (1 - gamma))
 
 
+def test_an_absorbing_input_reward_loads_with_its_r_abs(tmp_path: Path) -> None:
+    """irl.absorbing_reward = input: the file says so (network.absorbing), and its r_abs is the
+    net's output at the absorbing input, as the learner computes it."""
+    config = tiny(terminations="absorbing", absorbing_reward="input")
+    learner = make_learner(PENDULUM, [fake_shard(0)], config, seed=1)
+    with torch.no_grad():
+        learner.reward_net.absorbing.normal_()  # type: ignore[attr-defined]
+    reward = fmlirl.load_reward(saved(tmp_path, learner, config))
+    assert reward.metadata["network"]["absorbing"] == "input"
+    assert reward.r_abs == pytest.approx(float(learner.reward_net.absorbing_reward().detach()))  # type: ignore[operator]
+
+
 def test_simulate_writes_self_describing_rewards(tmp_path: Path) -> None:
     """``fml simulate``'s files: the global reward, and each client's where it is not
     averaged; the learning is what it was (the file is written after it)."""
