@@ -67,11 +67,9 @@ class RewardNet(nn.Module):
         assert self.absorbing is not None, "this reward has no absorbing state"
         if self.absorbing_kind == "scalar":
             return self.absorbing.clamp(-self.clamp, self.clamp)
-        first, *rest = list(self.net)  # the absorbing input: x = 0, indicator 1
+        first = self.net[0]  # its output at the absorbing input: x = 0, indicator 1
         assert isinstance(first, nn.Linear)
-        h = (first.bias + self.absorbing).unsqueeze(0)
-        for layer in rest:
-            h = layer(h)
+        h = self.net[1:]((first.bias + self.absorbing).unsqueeze(0))
         return h.squeeze(-1).clamp(-self.clamp, self.clamp)
 
 
