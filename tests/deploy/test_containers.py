@@ -258,10 +258,12 @@ def test_compose_up_end_to_end(stack_of: Callable[..., Stack]) -> None:
 
 
 def test_container_faults_end_to_end(stack_of: Callable[..., Stack]) -> None:
-    """Three faults in one run. (1) Client 2 crashes mid-round: Docker restarts it at once, it
+    """Four faults in one run. (1) Client 2 crashes mid-round: Docker restarts it at once, it
     rejoins with its index and still delivers that round's update. (2) Client 2's container is
     killed (`docker kill`, which Docker never restarts by itself): the round closes at its
-    deadline without it; started again, it rejoins and is counted. (3) The server crashes:
+    deadline without it; started again, it rejoins and is counted. (3) Client 2's container is
+    stopped (`docker stop`: SIGTERM): the client sends Leave and exits 143; started again, it is
+    counted. (4) The server crashes:
     Docker restarts it, it resumes from its checkpoint on the volume, and the run ends with
     every round counted once."""
     # Rounds of ~4-5 s (1,500 exact local steps on each of 3 clients, 2 cores), so that a fault
@@ -269,7 +271,7 @@ def test_container_faults_end_to_end(stack_of: Callable[..., Stack]) -> None:
     # crashed client's restart, imports, rejoin and its whole round: its update came 6.2 s after
     # the crash here, but a CI machine once closed the round at 15 s without it, so it is 40 s,
     # which only fault (2) waits out.
-    rounds, deadline_s = 12, 40
+    rounds, deadline_s = 14, 40
     s = stack_of({"FML_ROUNDS": str(rounds), "FML_LOCAL_STEPS": "1500"},
                  {"FMLIRL_ROUND_DEADLINE_S": str(deadline_s), "FMLIRL_FINAL_GRACE_S": "15"})
     s.compose("up", "-d", "--no-build", timeout=600)
@@ -304,7 +306,18 @@ def test_container_faults_end_to_end(stack_of: Callable[..., Stack]) -> None:
     subprocess.run(["docker", "start", s.container("client2")], check=True, capture_output=True,
                    timeout=60)
     wait(lambda: any(r > k2 for r in counted(2)), 90, "client 2 counted again", s)
-    # (3) the server crashes mid-run.
+    # (3) docker stop: SIGTERM through the container's init; the client leaves and exits 143.
+    k3 = wait(client2_training(max(counted(2))), 120, "client 2 training after its restart", s)
+    subprocess.run(["docker", "stop", "-t", "30", s.container("client2")], check=True,
+                   capture_output=True, timeout=90)
+    stop_code = s.inspect("client2", "{{.State.ExitCode}}")
+    assert stop_code == "143", (stop_code, s.logs("client2")[-2000:])
+    assert "client2" in {e.get("client_id") for e in s.events("server", "leave")}, "no Leave"
+    assert "left the run" in s.logs("client2"), s.logs("client2")[-2000:]
+    subprocess.run(["docker", "start", s.container("client2")], check=True, capture_output=True,
+                   timeout=60)
+    wait(lambda: any(r > k3 for r in counted(2)), 90, "client 2 counted after docker stop", s)
+    # (4) the server crashes mid-run.
     killed_after = state().round_done
     assert killed_after < rounds, "the run ended before the server's fault"
     s.crash("server")
@@ -331,6 +344,7 @@ def test_container_faults_end_to_end(stack_of: Callable[..., Stack]) -> None:
     print(f"faults: client 2 crashed in round {k1} (restarted {restarts}x by the policy, its update "
           f"counted {back_s:.1f} s after the crash, the round counted {rows[k1 - 1]['updates']}); "
           f"docker kill in round {k2} (closed "
-          f"after {rows[k2 - 1]['round_seconds']:.1f} s with {rows[k2 - 1]['updates']}); server "
+          f"after {rows[k2 - 1]['round_seconds']:.1f} s with {rows[k2 - 1]['updates']}); docker "
+          f"stop in round {k3} (exit {stop_code}, left, counted again); server "
           f"crashed after round {killed_after}, resumed after {resumed[-1]}; {rounds} rounds, "
           f"missing updates {summary['missing_updates']}, run {summary['wall_seconds']:.0f} s")
