@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fmlirl.bench.paper.level import cell_metrics
+
 SAMPLED = "irl/agent_length"
 EVALUATED = "eval/reward_survive"
 
@@ -59,8 +61,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     points: list[tuple[float, float]] = []
     cells = 0
     for tier in args.tier:
-        for d in sorted((args.results / tier / "cells" / args.task / "work").glob(args.pattern)):
-            if (d / "metrics.jsonl").is_file() and (got := pairs(d / "metrics.jsonl")):
+        for m in cell_metrics(args.results, tier, args.task, args.pattern):
+            if got := pairs(m):
                 cells += 1
                 points += got
     if not points:

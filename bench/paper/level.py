@@ -43,6 +43,13 @@ def series(metrics: Path) -> tuple[list[float], list[float]]:
     return lengths, levels
 
 
+def cell_metrics(results: Path, tier: str, task: str, pattern: str) -> list[Path]:
+    """The ``metrics.jsonl`` of each of ``tier``'s ``task`` cell work directories matching
+    ``pattern``, in name order."""
+    work = results / tier / "cells" / task / "work"
+    return [d / "metrics.jsonl" for d in sorted(work.glob(pattern)) if (d / "metrics.jsonl").is_file()]
+
+
 def summary(cells: Sequence[tuple[list[float], list[float]]], threshold: float) -> dict[str, float]:
     """Over every transition (length in round r, level change r -> r + 1) of ``cells``."""
     pairs = np.array([(ln[i], lv[i + 1] - lv[i]) for ln, lv in cells for i in range(len(ln) - 1)])
@@ -68,11 +75,12 @@ def main(argv: Sequence[str] | None = None) -> None:
                    help="the clients' mean demonstration length, in steps")
     args = p.parse_args(argv)
     cells = []
-    for d in sorted((args.results / args.tier / "cells" / args.task / "work").glob(args.pattern)):
-        if (d / "metrics.jsonl").is_file() and (cell := series(d / "metrics.jsonl"))[0]:
+    for m in cell_metrics(args.results, args.tier, args.task, args.pattern):
+        if (cell := series(m))[0]:
             cells.append(cell)
-            print(f"{d.name}: agent length {' / '.join(f'{x:.0f}' for x in cell[0])}")
-            print(f"{' ' * len(d.name)}  level        {' / '.join(f'{x:+.2f}' for x in cell[1])}")
+            name = m.parent.name
+            print(f"{name}: agent length {' / '.join(f'{x:.0f}' for x in cell[0])}")
+            print(f"{' ' * len(name)}  level        {' / '.join(f'{x:+.2f}' for x in cell[1])}")
     if not cells:
         raise SystemExit(f"no cell matching {args.pattern!r} reports {LEVEL} and {LENGTH}")
     s = summary(cells, args.threshold)
