@@ -8,7 +8,8 @@ of a random policy, which only the reward steps move) goes against the change of
 entropy (``sac/entropy``) over the same round, and a rise in entropy is followed by shorter
 training trajectories (``irl/agent_length``) in the round after. For every matching cell, and
 for each tier given: both correlations, and how often the entropy rose in a round where the level
-fell, and fell where the level rose.
+fell, and fell where the level rose. Over all of them, also the entropy's value against the mean
+action's evaluated length (``eval/reward_survive``) in the same client-round.
 
     .venv/bin/python -m fmlirl.bench.paper.temperature --tier mujoco mujoco/variants/utd2 \
         --task Hopper-v5 --pattern '*fmlirl_s*'
@@ -28,6 +29,7 @@ from fmlirl.bench.paper.level import cell_metrics
 LEVEL = "irl/reward_falling_step"
 ENTROPY = "sac/entropy"
 LENGTH = "irl/agent_length"
+EVALUATED = "eval/reward_survive"
 
 
 def client_series(metrics: Path) -> list[np.ndarray]:
@@ -40,6 +42,16 @@ def client_series(metrics: Path) -> list[np.ndarray]:
                 by_client.setdefault(int(c.get("client", i)), []).append(
                     (float(c[LEVEL]), float(c[ENTROPY]), float(c[LENGTH])))
     return [np.array(v, dtype=float) for _, v in sorted(by_client.items())]
+
+
+def entropy_evaluated(metrics: Path) -> list[tuple[float, float]]:
+    """(entropy, evaluated length) of each client in each round that reports both."""
+    out = []
+    for line in metrics.read_text().splitlines():
+        row = json.loads(line) if line.strip() else {}
+        out += [(float(c[ENTROPY]), float(c[EVALUATED])) for c in row.get("clients", [])
+                if ENTROPY in c and EVALUATED in c]
+    return out
 
 
 def summary(series: Sequence[np.ndarray]) -> dict[str, float]:
@@ -79,6 +91,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--pattern", required=True, help="cell work directory names, a glob")
     args = p.parse_args(argv)
     pooled: list[np.ndarray] = []
+    evaluated: list[tuple[float, float]] = []
     cells = 0
     for tier in args.tier:
         series = []
@@ -86,6 +99,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             if got := client_series(m):
                 cells += 1
                 series += got
+                evaluated += entropy_evaluated(m)
         if series:
             print(_line(tier, summary(series)))
             pooled += series
@@ -93,6 +107,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         raise SystemExit(f"no cell matching {args.pattern!r} reports {LEVEL}, {ENTROPY} and {LENGTH}")
     if len(args.tier) > 1:
         print(_line(f"all {cells} cells", summary(pooled)))
+    if len(evaluated) > 2:
+        e = np.array(evaluated)
+        print(f"entropy against the mean action's evaluated length, same client-round: "
+              f"{np.corrcoef(e.T)[0, 1]:+.2f} over {len(e)}")
 
 
 if __name__ == "__main__":

@@ -8,7 +8,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fmlirl.bench.paper.temperature import ENTROPY, LENGTH, LEVEL, client_series, main, summary
+from fmlirl.bench.paper.temperature import (
+    ENTROPY,
+    EVALUATED,
+    LENGTH,
+    LEVEL,
+    client_series,
+    entropy_evaluated,
+    main,
+    summary,
+)
 
 
 def _cell(work: Path, name: str, clients: list[list[tuple[float, float, float]]]) -> None:
@@ -51,6 +60,21 @@ def test_main_reports_each_tier_and_the_pool(tmp_path: Path, capsys: pytest.Capt
     out = capsys.readouterr().out.splitlines()
     assert out[0].startswith("a: 4 client transitions") and "level fell in 2, entropy rose in 2" in out[0]
     assert out[1].startswith("b: 3 client transitions")
-    assert out[2].startswith("all 2 cells: 7 client transitions")
+    assert out[2].startswith("all 2 cells: 7 client transitions") and len(out) == 3
     with pytest.raises(SystemExit, match="no cell matching"):
         main(["--results", str(tmp_path), "--tier", "a", "--pattern", "x*"])
+
+
+def test_the_entropy_is_set_against_the_evaluated_length_where_a_round_evaluates(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    work = tmp_path / "a" / "cells" / "Hopper-v5" / "work"
+    _cell(work, "n5_s0", [A])
+    m = work / "n5_s0" / "metrics.jsonl"
+    rows = [json.loads(line) for line in m.read_text().splitlines()]
+    for r, ev in zip(rows, [1000.0, 0.0, 600.0], strict=False):
+        r["clients"][0][EVALUATED] = ev  # rounds 1-3 evaluate; rounds 4-6 do not
+    m.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert entropy_evaluated(m) == [(1.0, 1000.0), (1.5, 0.0), (1.2, 600.0)]
+    main(["--results", str(tmp_path), "--tier", "a", "--pattern", "n5_*"])
+    last = capsys.readouterr().out.splitlines()[-1]
+    assert last == "entropy against the mean action's evaluated length, same client-round: -1.00 over 3"
