@@ -28,13 +28,14 @@ SAMPLED = "irl/agent_length"
 EVALUATED = "eval/reward_survive"
 
 
-def pairs(metrics: Path) -> list[tuple[float, float]]:
-    """(sampled length, evaluated length) of each client in each round that reports both."""
+def pairs(metrics: Path, first: str = SAMPLED, second: str = EVALUATED) -> list[tuple[float, float]]:
+    """(``first``, ``second``) of each client in each round that reports both: by default the
+    sampled and the evaluated length."""
     out = []
     for line in metrics.read_text().splitlines():
         row = json.loads(line) if line.strip() else {}
-        out += [(float(c[SAMPLED]), float(c[EVALUATED])) for c in row.get("clients", [])
-                if SAMPLED in c and EVALUATED in c]
+        out += [(float(c[first]), float(c[second])) for c in row.get("clients", [])
+                if first in c and second in c]
     return out
 
 

@@ -24,12 +24,12 @@ from pathlib import Path
 
 import numpy as np
 
+from fmlirl.bench.paper.falls import EVALUATED, pairs
 from fmlirl.bench.paper.level import cell_metrics
 
 LEVEL = "irl/reward_falling_step"
 ENTROPY = "sac/entropy"
 LENGTH = "irl/agent_length"
-EVALUATED = "eval/reward_survive"
 
 
 def client_series(metrics: Path) -> list[np.ndarray]:
@@ -42,16 +42,6 @@ def client_series(metrics: Path) -> list[np.ndarray]:
                 by_client.setdefault(int(c.get("client", i)), []).append(
                     (float(c[LEVEL]), float(c[ENTROPY]), float(c[LENGTH])))
     return [np.array(v, dtype=float) for _, v in sorted(by_client.items())]
-
-
-def entropy_evaluated(metrics: Path) -> list[tuple[float, float]]:
-    """(entropy, evaluated length) of each client in each round that reports both."""
-    out = []
-    for line in metrics.read_text().splitlines():
-        row = json.loads(line) if line.strip() else {}
-        out += [(float(c[ENTROPY]), float(c[EVALUATED])) for c in row.get("clients", [])
-                if ENTROPY in c and EVALUATED in c]
-    return out
 
 
 def summary(series: Sequence[np.ndarray]) -> dict[str, float]:
@@ -99,7 +89,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             if got := client_series(m):
                 cells += 1
                 series += got
-                evaluated += entropy_evaluated(m)
+                evaluated += pairs(m, ENTROPY, EVALUATED)
         if series:
             print(_line(tier, summary(series)))
             pooled += series

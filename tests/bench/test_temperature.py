@@ -8,16 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fmlirl.bench.paper.temperature import (
-    ENTROPY,
-    EVALUATED,
-    LENGTH,
-    LEVEL,
-    client_series,
-    entropy_evaluated,
-    main,
-    summary,
-)
+from fmlirl.bench.paper.falls import EVALUATED, pairs
+from fmlirl.bench.paper.temperature import ENTROPY, LENGTH, LEVEL, client_series, main, summary
 
 
 def _cell(work: Path, name: str, clients: list[list[tuple[float, float, float]]]) -> None:
@@ -74,7 +66,7 @@ def test_the_entropy_is_set_against_the_evaluated_length_where_a_round_evaluates
     for r, ev in zip(rows, [1000.0, 0.0, 600.0], strict=False):
         r["clients"][0][EVALUATED] = ev  # rounds 1-3 evaluate; rounds 4-6 do not
     m.write_text("".join(json.dumps(r) + "\n" for r in rows))
-    assert entropy_evaluated(m) == [(1.0, 1000.0), (1.5, 0.0), (1.2, 600.0)]
+    assert pairs(m, ENTROPY, EVALUATED) == [(1.0, 1000.0), (1.5, 0.0), (1.2, 600.0)]
     main(["--results", str(tmp_path), "--tier", "a", "--pattern", "n5_*"])
     last = capsys.readouterr().out.splitlines()[-1]
     assert last == "entropy against the mean action's evaluated length, same client-round: -1.00 over 3"
