@@ -15,14 +15,13 @@ a round whose sampled trajectories are short (``--short``) has a mean action tha
 
 from __future__ import annotations
 
-import argparse
 import json
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-from fmlirl.bench.paper.level import cell_metrics
+from fmlirl.bench.paper.level import cell_metrics, cells_parser
 
 SAMPLED = "irl/agent_length"
 EVALUATED = "eval/reward_survive"
@@ -51,11 +50,7 @@ def summary(points: Sequence[tuple[float, float]], short: float, stands: float) 
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--results", type=Path, default=Path("results"))
-    p.add_argument("--tier", nargs="+", default=["mujoco"], help="tiers, or TIER/variants/NAME")
-    p.add_argument("--task", default="Hopper-v5")
-    p.add_argument("--pattern", required=True, help="cell work directory names, a glob")
+    p = cells_parser(__doc__, several_tiers=True)
     p.add_argument("--short", type=float, default=400, help="sampled trajectories shorter: short")
     p.add_argument("--stands", type=float, default=900, help="evaluated this long or more: stands")
     args = p.parse_args(argv)

@@ -50,6 +50,20 @@ def cell_metrics(results: Path, tier: str, task: str, pattern: str) -> list[Path
     return [d / "metrics.jsonl" for d in sorted(work.glob(pattern)) if (d / "metrics.jsonl").is_file()]
 
 
+def cells_parser(description: str | None, several_tiers: bool = False) -> argparse.ArgumentParser:
+    """The arguments of every diagnostic over a tier's cells: ``--results``, ``--tier`` (one, or
+    with ``several_tiers`` one or more), ``--task`` and ``--pattern``."""
+    p = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--results", type=Path, default=Path("results"))
+    if several_tiers:
+        p.add_argument("--tier", nargs="+", default=["mujoco"], help="tiers, or TIER/variants/NAME")
+    else:
+        p.add_argument("--tier", default="mujoco", help="a tier, or TIER/variants/NAME")
+    p.add_argument("--task", default="Hopper-v5")
+    p.add_argument("--pattern", required=True, help="cell work directory names, a glob")
+    return p
+
+
 def summary(cells: Sequence[tuple[list[float], list[float]]], threshold: float) -> dict[str, float]:
     """Over every transition (length in round r, level change r -> r + 1) of ``cells``."""
     pairs = np.array([(ln[i], lv[i + 1] - lv[i]) for ln, lv in cells for i in range(len(ln) - 1)])
@@ -66,11 +80,7 @@ def summary(cells: Sequence[tuple[list[float], list[float]]], threshold: float) 
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--results", type=Path, default=Path("results"))
-    p.add_argument("--tier", default="mujoco", help="a tier, or TIER/variants/NAME")
-    p.add_argument("--task", default="Hopper-v5")
-    p.add_argument("--pattern", required=True, help="cell work directory names, a glob")
+    p = cells_parser(__doc__)
     p.add_argument("--threshold", type=float, required=True,
                    help="the clients' mean demonstration length, in steps")
     args = p.parse_args(argv)

@@ -17,7 +17,6 @@ action's evaluated length (``eval/reward_survive``) in the same client-round.
 
 from __future__ import annotations
 
-import argparse
 import json
 from collections.abc import Sequence
 from pathlib import Path
@@ -25,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from fmlirl.bench.paper.falls import EVALUATED, pairs
-from fmlirl.bench.paper.level import cell_metrics
+from fmlirl.bench.paper.level import cell_metrics, cells_parser
 
 LEVEL = "irl/reward_falling_step"
 ENTROPY = "sac/entropy"
@@ -74,11 +73,7 @@ def _line(name: str, s: dict[str, float]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--results", type=Path, default=Path("results"))
-    p.add_argument("--tier", nargs="+", default=["mujoco"], help="tiers, or TIER/variants/NAME")
-    p.add_argument("--task", default="Hopper-v5")
-    p.add_argument("--pattern", required=True, help="cell work directory names, a glob")
+    p = cells_parser(__doc__, several_tiers=True)
     args = p.parse_args(argv)
     pooled: list[np.ndarray] = []
     evaluated: list[tuple[float, float]] = []
